@@ -1,0 +1,17 @@
+"""Batch keys and fixed names shared by data, training, evaluation and serving.
+
+Observation batches (what a policy consumes) and training batches (what a dataset yields) use
+these keys and shapes; B = batch, To = observation horizon, V = camera views, H = prediction
+horizon, Da = action dim, Ds = state dim.
+"""
+
+OBS_IMAGES = "observation.images"  # (B, To, V, 3, h, w) uint8, views in the policy's camera order
+OBS_STATE = "observation.state"  # (B, To, Ds) float32, optional (off in the paper's preset)
+TASK = "task"  # list[str] of length B: the language instruction
+ACTION = "action"  # (B, H, Da) float32, raw (unnormalised) actions
+ACTION_IS_PAD = "action_is_pad"  # (B, H) bool, True where the window ran past the episode
+OBS_IS_PAD = "observation_is_pad"  # (B, To) bool, True where the window ran before the episode
+
+# Decoder taps of the SD U-Net, numbered as in CleanDIFT / the paper (FACTS.md section 1).
+UNET_MAP_NAMES = ("mid", "us1", "us2", "us3", "us4", "us5", "us6", "us7", "us8", "us9", "us10")
+DEFAULT_FPN_MAPS = ("us3", "us6", "us8")
