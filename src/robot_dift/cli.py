@@ -1,0 +1,64 @@
+"""`robot-dift <command>`: a thin dispatcher.
+
+Each command lives next to the code it drives and exposes `register_cli(subparsers)`, which adds
+its parser and sets `func` (called with the parsed `argparse.Namespace`, returns an exit code).
+Only the module of the command being run is imported, so `robot-dift --help` stays instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# command -> (module exposing register_cli, one-line summary)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "extract": ("robot_dift.backbone.extract", "named Student feature maps of images -> safetensors"),
+    "demos": ("robot_dift.sim.demos", "scripted-expert MetaWorld demonstrations -> robomimic HDF5"),
+    "eval": ("robot_dift.eval.rollout", "closed-loop evaluation of a policy on a task suite"),
+    "serve": ("robot_dift.serve.server", "websocket policy server (openpi wire convention)"),
+    "bench": ("robot_dift.bench.cli", "benchmarks (latency, simulator speed, server load)"),
+    "pretrain-teacher": ("robot_dift.train.teacher_pretrain", "train the tiny LDM teacher (tiny preset)"),
+    "train": ("robot_dift.train.cli", "two-stage training: stage1 / stage2"),
+    "quickstart": ("robot_dift.quickstart", "the whole method at CPU scale, end to end"),
+}
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    epilog = "commands:\n" + "\n".join(f"  {name:<18}{summary}" for name, (_, summary) in COMMANDS.items())
+    parser = argparse.ArgumentParser(
+        prog="robot-dift",
+        description="Robot-DIFT command line. `robot-dift COMMAND --help` explains each command.",
+        epilog=epilog,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("command", nargs="?", help="one of: " + ", ".join(COMMANDS))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in COMMANDS:
+        parser = _top_parser()
+        if argv and not argv[0].startswith("-"):
+            parser.error(f"unknown command {argv[0]!r}; choose from: {', '.join(COMMANDS)}")
+        parser.parse_args(argv)
+        parser.print_help()
+        return 0 if argv else 2
+    module_name, summary = COMMANDS[argv[0]]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        if err.name and err.name.startswith("robot_dift"):
+            print(f"robot-dift: command {argv[0]!r} is not available in this build ({err})", file=sys.stderr)
+            return 2
+        raise
+    parser = argparse.ArgumentParser(prog="robot-dift")
+    sub = parser.add_subparsers(dest="command", required=True)
+    module.register_cli(sub)
+    args = parser.parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
