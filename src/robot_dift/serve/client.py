@@ -1,0 +1,180 @@
+"""Robot-side client for the policy server, and an action-chunk broker.
+
+    client = PolicyClient("127.0.0.1", 8000)        # receives the server metadata on connect
+    broker = ActionChunkBroker(client, action_horizon=8)
+    broker.reset()                                    # at every episode start
+    while not done:
+        obs = {"images": {"corner": rgb_uint8_hwc, ...}, "prompt": instruction}
+        action = broker.infer(obs)["actions"]         # (action_dim,) for this control step
+        ...
+
+`PolicyClient` mirrors openpi-client's `WebsocketClientPolicy` (same wire format, same
+`infer(obs) -> dict` / `reset()` / `get_server_metadata()`), and also sends the server the
+episode reset (openpi's reset() sends nothing). It depends only on numpy, msgpack and websockets.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import time
+from typing import Any
+
+import numpy as np
+import websockets
+from websockets.sync.client import ClientConnection, connect
+
+from robot_dift.serve import wire
+
+# websockets >= 17.1 warns unless a long-lived connection opts into `legacy=True` (returns it directly)
+_CONNECT_KWARGS = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
+
+
+class PolicyServerError(RuntimeError):
+    """The server refused a request or closed the connection; the text is the server's reason."""
+
+
+class PolicyClient:
+    """Synchronous websocket client: one connection, one request in flight at a time."""
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        *,
+        connect_timeout_s: float = 10.0,
+        timeout_s: float | None = 120.0,
+        wait_for_server_s: float = 0.0,
+    ) -> None:
+        """`timeout_s` bounds each reply (None waits forever); `wait_for_server_s` retries the
+        connection that long (e.g. while a server process is still loading its checkpoint)."""
+        if wait_for_server_s < 0:
+            raise ValueError(f"wait_for_server_s must be >= 0, got {wait_for_server_s=}")
+        self.uri = host if host.startswith("ws") else f"ws://{host}:{port}"
+        self.timeout_s = timeout_s
+        deadline = time.monotonic() + wait_for_server_s
+        while True:
+            try:
+                self._ws: ClientConnection = connect(
+                    self.uri,
+                    compression=None,
+                    max_size=None,
+                    open_timeout=connect_timeout_s,
+                    **_CONNECT_KWARGS,
+                )
+                break
+            except (OSError, websockets.InvalidHandshake, TimeoutError) as err:
+                if time.monotonic() >= deadline:
+                    raise ConnectionError(
+                        f"no policy server at {self.uri} ({type(err).__name__}: {err}); start one with "
+                        f"`robot-dift serve --policy DIR --port {port}`"
+                    ) from err
+                time.sleep(0.2)
+        self._metadata = self._decode(self._recv())
+
+    # -- openpi-compatible surface ---------------------------------------------------------------
+    def get_server_metadata(self) -> dict[str, Any]:
+        return self._metadata
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """Send one observation; returns {"actions": (H - To + 1, Da), "server_timing": {...}}."""
+        return self._request(obs)
+
+    def reset(self) -> None:
+        """Start a new episode: the server clears this connection's observation history."""
+        reply = self._request({"reset": True})
+        if reply.get("reset") is not True:
+            raise PolicyServerError(f"server did not acknowledge the reset: {reply!r}")
+
+    def observe(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """Record a frame in the server's history without running the policy ("infer": False)."""
+        return self._request({**obs, "infer": False})
+
+    def close(self) -> None:
+        self._ws.close()
+
+    def __enter__(self) -> PolicyClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- internals -------------------------------------------------------------------------------
+    def _recv(self) -> Any:
+        try:
+            return self._ws.recv(timeout=self.timeout_s)
+        except TimeoutError:
+            raise PolicyServerError(f"no reply from {self.uri} within {self.timeout_s} s") from None
+        except websockets.ConnectionClosed as closed:
+            rcvd = closed.rcvd
+            reason = f"code {rcvd.code}: {rcvd.reason}" if rcvd is not None else "no close frame"
+            raise PolicyServerError(f"server at {self.uri} closed the connection ({reason})") from None
+
+    def _request(self, msg: dict[str, Any]) -> dict[str, Any]:
+        try:
+            self._ws.send(wire.packb(msg))
+        except websockets.ConnectionClosed as closed:
+            raise PolicyServerError(f"connection to {self.uri} is closed ({closed})") from None
+        return self._decode(self._recv())
+
+    @staticmethod
+    def _decode(frame: Any) -> dict[str, Any]:
+        if isinstance(frame, str):  # the server's error replies are JSON text frames
+            try:
+                message = json.loads(frame)["error"]
+            except (ValueError, KeyError, TypeError):
+                message = frame
+            raise PolicyServerError(message)
+        reply = wire.unpackb(frame)
+        if not isinstance(reply, dict):
+            raise PolicyServerError(f"server sent a {type(reply).__name__}, expected a map")
+        return reply
+
+
+class ActionChunkBroker:
+    """Plays a predicted action chunk out one control step at a time and re-plans every
+    `action_horizon` steps (Diffusion Policy's Ta: execute 8 of the 16 predicted actions).
+
+    Like openpi-client's ActionChunkBroker, `infer(obs)` is called every control step and returns
+    the reply with `actions` sliced to this step's (Da,) action. Unlike it, when the server's
+    policy looks at To > 1 frames, the To-1 observations just before each re-plan are sent as
+    "infer": False frames, so the policy sees consecutive frames rather than frames Ta steps apart.
+    """
+
+    def __init__(self, client: PolicyClient, action_horizon: int = 8) -> None:
+        meta = client.get_server_metadata()
+        chunk = int(meta["actions_length"])
+        if not 1 <= action_horizon <= chunk:
+            raise ValueError(
+                f"action_horizon must be in 1..{chunk} (the server returns {chunk} actions per chunk), "
+                f"got {action_horizon=}"
+            )
+        self.client = client
+        self.action_horizon = action_horizon
+        self.n_obs_steps = int(meta["n_obs_steps"])
+        self._chunk: dict[str, Any] | None = None
+        self._step = 0  # index of the next action within the chunk
+        self._pending_reset = True
+        self.n_plans = 0  # inference requests made (for logging / tests)
+
+    def reset(self) -> None:
+        self.client.reset()
+        self._chunk = None
+        self._step = 0
+        self._pending_reset = False
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """The action for this control step: {"actions": (Da,), "server_timing": {...}}."""
+        if self._chunk is None:
+            request = {**obs, "reset": True} if self._pending_reset else obs
+            self._chunk = self.client.infer(request)
+            self._pending_reset = False
+            self._step = 0
+            self.n_plans += 1
+        elif self.action_horizon - self._step <= self.n_obs_steps - 1:
+            self.client.observe(obs)  # a history frame the next re-plan needs
+        out = {k: (v[self._step] if isinstance(v, np.ndarray) else v) for k, v in self._chunk.items()}
+        self._step += 1
+        if self._step >= self.action_horizon:
+            self._chunk = None
+        return out
