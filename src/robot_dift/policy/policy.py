@@ -1,0 +1,302 @@
+"""The Robot-DIFT policy: backbone -> S2-FPN -> language readout -> diffusion-policy head.
+
+    images (B, To, V, 3, h, w) uint8 --preprocess--> (B To V, 3, S, S) in [0, 1]
+    backbone (Student)  -> {us3, us6, us8}            one pass, all views and frames batched
+    S2-FPN              -> M_v (B To V, C, H, W)
+    readout (+ CLIP text of the instruction) -> e (B To, E); max over the V views inside
+    global_cond = [e_1 .. e_To (, state_1 .. state_To)]   (B, To E (+ To Ds))
+    head: DDIM over (B, H, Da) normalised actions -> unnormalised; executed = [To-1, To-1+Ta)
+
+Paper symbols -> code: To = n_obs_steps, H = horizon, Ta = n_action_steps (Table S1: 2 / 16 / 8).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from einops import rearrange
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from robot_dift.backbone.base import FeatureBackbone
+from robot_dift.backbone.robot_dift import RobotDiftBackbone, RobotDiftBackboneConfig
+from robot_dift.backbone.sd import load_clip_text
+from robot_dift.backbone.text import CachedTextEncoder
+from robot_dift.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_STATE, TASK
+from robot_dift.policy.head import DiffusionActionHead, HeadConfig
+from robot_dift.readout.language import LanguageReadout, ReadoutConfig
+from robot_dift.readout.s2fpn import S2FPN, FPNConfig
+
+POLICY_CONFIG = "policy_config.json"
+POLICY_WEIGHTS = "policy.safetensors"
+
+
+@dataclass
+class PolicyConfig:
+    preset: str = "tiny"
+    sd_source: str | None = None  # overrides the preset's diffusion components (hub id or folder)
+    backbone_dir: str | None = None  # an exported Robot-DIFT backbone (Stage II); wins over sd_source
+    clip_text_source: str | None = None  # overrides the preset's readout text tower
+    camera_names: tuple[str, ...] = ("corner", "gripperPOV")
+    image_size: int | None = None  # square side fed to the backbone; None = the preset's
+    n_obs_steps: int = 2  # To
+    horizon: int = 16  # H
+    n_action_steps: int = 8  # Ta
+    action_dim: int = 4  # Da
+    use_state: bool = False  # proprioception (off in the paper's preset)
+    state_dim: int = 0
+    freeze_backbone: bool = False  # Stage II: the Student is frozen
+    backbone: RobotDiftBackboneConfig = field(default_factory=RobotDiftBackboneConfig)
+    fpn: FPNConfig | None = None  # None = the preset's
+    readout: ReadoutConfig | None = None
+    head: HeadConfig | None = None
+
+    def __post_init__(self):
+        from robot_dift.presets import get_preset
+
+        preset = get_preset(self.preset)
+        self.camera_names = tuple(self.camera_names)
+        self.image_size = self.image_size or preset.image_size
+        self.fpn = self.fpn or FPNConfig(**asdict(preset.fpn))
+        self.readout = self.readout or ReadoutConfig(**asdict(preset.readout))
+        self.head = self.head or HeadConfig(**asdict(preset.head))
+        if not self.camera_names:
+            raise ValueError("camera_names is empty; give at least one camera")
+        if self.n_obs_steps < 1 or self.n_action_steps < 1:
+            raise ValueError(f"need n_obs_steps >= 1 and n_action_steps >= 1; got {self.n_obs_steps=}, "
+                             f"{self.n_action_steps=}")
+        if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
+            raise ValueError(f"executed slice [To-1, To-1+Ta) = [{self.n_obs_steps - 1}, "
+                             f"{self.n_obs_steps - 1 + self.n_action_steps}) exceeds {self.horizon=}")
+        if self.use_state and self.state_dim <= 0:
+            raise ValueError(f"use_state=True needs state_dim > 0; got {self.state_dim=}")
+        if self.action_dim <= 0:
+            raise ValueError(f"{self.action_dim=} must be > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> PolicyConfig:
+        nested = {"backbone": RobotDiftBackboneConfig, "fpn": FPNConfig, "readout": ReadoutConfig, "head": HeadConfig}
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown PolicyConfig keys {sorted(unknown)}")
+        kwargs = dict(data)
+        for key, klass in nested.items():
+            if kwargs.get(key) is not None and not is_dataclass(kwargs[key]):
+                kwargs[key] = klass(**kwargs[key])
+        return cls(**kwargs)
+
+
+def preprocess_images(images: torch.Tensor, size: int) -> torch.Tensor:
+    """uint8 (..., 3, h, w) -> float [0, 1] (..., 3, size, size); the one image path of train/eval/serve."""
+    if images.dtype != torch.uint8:
+        raise ValueError(f"{OBS_IMAGES} must be uint8 (0..255); got {images.dtype}")
+    if images.shape[-3] != 3:
+        raise ValueError(f"{OBS_IMAGES} must have 3 channels at dim -3 (..., 3, h, w); got {tuple(images.shape)}")
+    lead = images.shape[:-3]
+    x = images.reshape(-1, *images.shape[-3:]).float().div_(255.0)  # (N, 3, h, w)
+    if x.shape[-2:] != (size, size):
+        x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False).clamp_(0, 1)
+    return x.reshape(*lead, 3, size, size)
+
+
+class RobotDiftPolicy(nn.Module):
+    """Implements `robot_dift.policy.interface.VisuomotorPolicy`."""
+
+    def __init__(self, config: PolicyConfig, backbone: FeatureBackbone | None = None,
+                 readout_text: CachedTextEncoder | None = None, fpn_state: Mapping[str, torch.Tensor] | None = None):
+        super().__init__()
+        from robot_dift.presets import get_preset, resolve_clip_text_source, resolve_sd_source
+
+        self.config = config
+        preset = get_preset(config.preset)
+        if backbone is None:
+            if config.backbone_dir:
+                backbone, _, fpn_state = RobotDiftBackbone.from_pretrained(config.backbone_dir)
+            else:
+                backbone = RobotDiftBackbone.from_source(config.sd_source or resolve_sd_source(preset), config.backbone)
+        self.backbone = backbone
+        if config.freeze_backbone:
+            self.backbone.freeze()
+        if readout_text is None:
+            readout_text = CachedTextEncoder(*load_clip_text(config.clip_text_source or resolve_clip_text_source(preset)))
+        self.readout_text = readout_text
+        self.fpn = S2FPN(config.fpn, backbone.map_channels())
+        if fpn_state:
+            self.fpn.load_state_dict(fpn_state)
+        self.readout = LanguageReadout(config.readout, self.fpn.out_channels, readout_text.dim)
+        cond_dim = config.n_obs_steps * (self.readout.out_dim + (config.state_dim if config.use_state else 0))
+        self.head = DiffusionActionHead(config.head, config.action_dim, config.horizon, cond_dim)
+        self.register_buffer("action_min", -torch.ones(config.action_dim))
+        self.register_buffer("action_max", torch.ones(config.action_dim))
+        self.register_buffer("state_min", -torch.ones(max(config.state_dim, 1)))
+        self.register_buffer("state_max", torch.ones(max(config.state_dim, 1)))
+
+    # -- protocol attributes ----------------------------------------------------------------------
+    n_obs_steps = property(lambda self: self.config.n_obs_steps)
+    horizon = property(lambda self: self.config.horizon)
+    n_action_steps = property(lambda self: self.config.n_action_steps)
+    action_dim = property(lambda self: self.config.action_dim)
+    camera_names = property(lambda self: self.config.camera_names)
+    image_size = property(lambda self: self.config.image_size)
+    use_state = property(lambda self: self.config.use_state)
+
+    def reset(self) -> None:
+        """No per-episode state: the observation history is passed in each batch."""
+
+    # -- normalisation (stored with the checkpoint) ----------------------------------------------
+    def set_normalization(self, action_min, action_max, state_min=None, state_max=None) -> None:
+        """Per-dimension min/max of the training data; actions (and state) map to [-1, 1]."""
+        with torch.no_grad():
+            self.action_min.copy_(torch.as_tensor(action_min, dtype=torch.float32))
+            self.action_max.copy_(torch.as_tensor(action_max, dtype=torch.float32))
+            if state_min is not None:
+                self.state_min.copy_(torch.as_tensor(state_min, dtype=torch.float32))
+                self.state_max.copy_(torch.as_tensor(state_max, dtype=torch.float32))
+
+    @staticmethod
+    def _to_unit(x, lo, hi):
+        span = (hi - lo).clamp_min(1e-6)  # degenerate (constant) dims map to -1 and back exactly
+        return (x - lo) / span * 2.0 - 1.0
+
+    @staticmethod
+    def _from_unit(x, lo, hi):
+        return (x + 1.0) / 2.0 * (hi - lo).clamp_min(1e-6) + lo
+
+    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        return self._to_unit(actions, self.action_min, self.action_max)
+
+    def unnormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        return self._from_unit(actions, self.action_min, self.action_max)
+
+    # -- observation encoding ---------------------------------------------------------------------
+    def _check_obs(self, obs: Mapping[str, Any]) -> tuple[int, int, int]:
+        if OBS_IMAGES not in obs:
+            raise KeyError(f"observation batch lacks {OBS_IMAGES!r}; keys: {sorted(obs)}")
+        images = obs[OBS_IMAGES]
+        if images.ndim != 6:
+            raise ValueError(f"{OBS_IMAGES} must be (B, To, V, 3, h, w); got {tuple(images.shape)}")
+        b, t, v = images.shape[:3]
+        if t != self.n_obs_steps or v != len(self.camera_names):
+            raise ValueError(f"{OBS_IMAGES} has To={t}, V={v}; this policy needs To={self.n_obs_steps}, "
+                             f"V={len(self.camera_names)} ({', '.join(self.camera_names)})")
+        tasks = obs.get(TASK)
+        if tasks is None or isinstance(tasks, str) or len(tasks) != b:
+            raise ValueError(f"{TASK!r} must be a list of {b} instruction strings; got {tasks!r}")
+        if self.use_state and OBS_STATE not in obs:
+            raise KeyError(f"this policy uses proprioception: the batch needs {OBS_STATE!r} (B, To, Ds)")
+        return b, t, v
+
+    def encode_obs(self, obs: Mapping[str, Any], return_features: bool = False, extra_maps: tuple[str, ...] = ()):
+        """Observation batch -> global conditioning (B, To*E (+ To*Ds)).
+
+        With `return_features`, also returns {"z0", "text_emb", "maps"} of the backbone pass (all
+        views and frames flattened into N = B*To*V) so Stage I can align those very maps.
+        """
+        b, t, v = self._check_obs(obs)
+        device = self.action_min.device
+        images = preprocess_images(obs[OBS_IMAGES].to(device), self.image_size)  # (B, To, V, 3, S, S)
+        flat = rearrange(images, "b t v c h w -> (b t v) c h w")
+        texts = [task for task in obs[TASK] for _ in range(t * v)]  # caption per image
+        maps = tuple(dict.fromkeys((*self.fpn.config.maps, *extra_maps)))
+        features: dict[str, Any] = {}
+        if isinstance(self.backbone, RobotDiftBackbone):
+            z0 = self.backbone.encode_latents(flat, "0_1")  # (N, c, h, w)
+            text_emb = self.backbone.text_embeddings(texts, z0.shape[0])
+            backbone_maps = self.backbone.forward_latents(z0, maps=maps, text_emb=text_emb)
+            features.update(z0=z0, text_emb=text_emb)
+        else:
+            backbone_maps = self.backbone(flat, texts)
+        features["maps"] = backbone_maps
+        fused = self.fpn(backbone_maps)  # (N, C, H, W)
+        fused = rearrange(fused, "(bt v) c h w -> bt v c h w", v=v)
+        text_tokens = self.readout_text(list(obs[TASK])).to(fused.dtype)  # (B, N_l, C_l), cached per task
+        text_tokens = text_tokens.repeat_interleave(t, dim=0)  # (B To, N_l, C_l)
+        emb = self.readout(fused, text_tokens)  # (B To, E)
+        cond = [rearrange(emb, "(b t) e -> b (t e)", b=b)]
+        if self.use_state:
+            state = obs[OBS_STATE].to(device).float()  # (B, To, Ds)
+            if state.shape != (b, t, self.config.state_dim) or not torch.isfinite(state).all():
+                raise ValueError(f"{OBS_STATE} must be finite (B={b}, To={t}, Ds={self.config.state_dim}); "
+                                 f"got {tuple(state.shape)}")
+            cond.append(self._to_unit(state, self.state_min, self.state_max).flatten(1))
+        cond = torch.cat(cond, dim=-1)
+        return (cond, features) if return_features else cond
+
+    # -- training / inference ---------------------------------------------------------------------
+    def compute_loss(self, batch: Mapping[str, Any], generator: torch.Generator | None = None,
+                     extra_maps: tuple[str, ...] = ()) -> tuple[torch.Tensor, dict[str, Any]]:
+        """L_policy (epsilon MSE on normalised actions) and the backbone features for alignment."""
+        if ACTION not in batch:
+            raise KeyError(f"training batch lacks {ACTION!r}")
+        cond, features = self.encode_obs(batch, return_features=True, extra_maps=extra_maps)
+        actions = self.normalize_actions(batch[ACTION].to(cond.device).float())  # (B, H, Da)
+        if actions.shape[1:] != (self.horizon, self.action_dim):
+            raise ValueError(f"{ACTION} must be (B, H={self.horizon}, Da={self.action_dim}); got {tuple(actions.shape)}")
+        pad = batch.get(ACTION_IS_PAD)
+        loss = self.head.loss(cond, actions, pad.to(cond.device) if pad is not None else None, generator)
+        return loss, features
+
+    @torch.no_grad()
+    def predict_trajectory(self, obs: Mapping[str, Any], generator: torch.Generator | None = None) -> torch.Tensor:
+        """(B, H, Da) raw actions."""
+        cond = self.encode_obs(obs)
+        return self.unnormalize_actions(self.head.sample(cond, generator))
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: Mapping[str, Any], generator: torch.Generator | None = None) -> torch.Tensor:
+        """(B, Ta, Da): predicted indices To-1 .. To-1+Ta-1, as Diffusion Policy executes them."""
+        start = self.n_obs_steps - 1
+        return self.predict_trajectory(obs, generator)[:, start:start + self.n_action_steps]
+
+    # -- persistence ------------------------------------------------------------------------------
+    def _own_state(self) -> dict[str, torch.Tensor]:
+        skip = ("backbone.", "readout_text.")
+        return {k: v.detach().contiguous() for k, v in self.state_dict().items() if not k.startswith(skip)}
+
+    def save_pretrained(self, path: str | os.PathLike) -> Path:
+        """Whole policy: policy_config.json, policy.safetensors, backbone/ (deployable), readout_text/."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        if not isinstance(self.backbone, RobotDiftBackbone):
+            raise TypeError(f"save_pretrained supports the Robot-DIFT backbone; got {type(self.backbone).__name__}")
+        self.backbone.save_pretrained(path / "backbone")
+        self.readout_text.text_model.save_pretrained(path / "readout_text" / "text_encoder")
+        self.readout_text.tokenizer.save_pretrained(path / "readout_text" / "tokenizer")
+        save_file(self._own_state(), str(path / POLICY_WEIGHTS))
+        config = self.config.to_dict()
+        config.update(backbone_dir=None, sd_source=None, clip_text_source=None)  # resolved to the subfolders
+        (path / POLICY_CONFIG).write_text(json.dumps(config, indent=2))
+        return path
+
+    def save_backbone(self, path: str | os.PathLike) -> Path:
+        """The deployable Robot-DIFT backbone: Student (+ VAE, text encoder) and this S2-FPN; no Teacher/heads."""
+        return self.backbone.save_pretrained(path, fpn=self.fpn, fpn_config=asdict(self.config.fpn))
+
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike, **config_overrides) -> RobotDiftPolicy:
+        path = Path(path)
+        for name in (POLICY_CONFIG, POLICY_WEIGHTS, "backbone", "readout_text"):
+            if not (path / name).exists():
+                raise FileNotFoundError(f"{str(path)!r} is not a saved Robot-DIFT policy: missing {name}")
+        data = json.loads((path / POLICY_CONFIG).read_text())
+        data.update(config_overrides)
+        config = PolicyConfig.from_dict(data)
+        backbone, _, _ = RobotDiftBackbone.from_pretrained(path / "backbone")
+        readout_text = CachedTextEncoder(*load_clip_text(path / "readout_text"))
+        policy = cls(config, backbone=backbone, readout_text=readout_text)
+        missing, unexpected = policy.load_state_dict(load_file(str(path / POLICY_WEIGHTS)), strict=False)
+        missing = [k for k in missing if not k.startswith(("backbone.", "readout_text."))]
+        if missing or unexpected:
+            raise ValueError(f"{path / POLICY_WEIGHTS}: missing tensors {missing[:5]}, unexpected {unexpected[:5]}")
+        return policy.eval()
