@@ -134,7 +134,10 @@ class PolicySpec:
                 f"{type(policy).__name__} does not implement VisuomotorPolicy "
                 f"(missing {missing or ['predict_trajectory']}); see robot_dift/policy/interface.py"
             )
+        # Ds is not part of the protocol: read it from the policy or its config where it is declared
         state_dim = getattr(policy, "state_dim", None)
+        if state_dim is None:
+            state_dim = getattr(getattr(policy, "config", None), "state_dim", None)
         spec = cls(
             name=str(getattr(policy, "name", type(policy).__name__)),
             camera_names=tuple(policy.camera_names),

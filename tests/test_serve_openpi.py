@@ -1,0 +1,113 @@
+"""Interop: PyPI's openpi-client (WebsocketClientPolicy, ActionChunkBroker) drives our server.
+
+openpi-client pins numpy < 2, so it runs in its own virtualenv (scripts/setup_openpi_client_venv.sh,
+default .venv-openpi; created on first use, ~10 s with PyPI reachable) in a subprocess, against a
+server in this process on loopback. Without PyPI and without that venv the test is skipped, and
+the skip reason says why.
+"""
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig, expected_dummy_actions
+from robot_dift.serve.server import serve_in_background
+
+REPO = Path(__file__).resolve().parents[1]
+
+# Runs inside the openpi-client venv: only openpi_client, numpy (< 2) and the standard library.
+DRIVER = r"""
+import json, sys
+import numpy as np
+from openpi_client import image_tools
+from openpi_client.action_chunk_broker import ActionChunkBroker
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+port = int(sys.argv[1])
+out = {"numpy": np.__version__}
+client = WebsocketClientPolicy(host="127.0.0.1", port=port)
+meta = client.get_server_metadata()
+out["metadata"] = {k: meta[k] for k in ("camera_names", "image_size", "actions_length", "action_dim")}
+size = meta["image_size"]
+
+def obs(value, **extra):
+    # a 480x640 camera frame resized on the client, as openpi's examples do
+    frame = np.full((480, 640, 3), value, dtype=np.uint8)
+    images = {c: image_tools.convert_to_uint8(image_tools.resize_with_pad(frame, size, size)) for c in meta["camera_names"]}
+    return {"images": images, "prompt": "push the puck", "state": np.array([0.5, -0.5], np.float32), **extra}
+
+reply = client.infer(obs(64, reset=True))
+out["actions"] = reply["actions"].tolist()
+out["actions_dtype"] = str(reply["actions"].dtype)
+out["timing_keys"] = sorted(reply["server_timing"])
+try:
+    client.infer({"images": {}, "prompt": "x"})
+    out["error"] = None
+except RuntimeError as err:  # openpi-client raises on the server's text-frame error reply
+    out["error"] = str(err)
+out["after_error_shape"] = list(client.infer(obs(64))["actions"].shape)
+
+broker = ActionChunkBroker(client, action_horizon=8)
+steps = [broker.infer(obs(64))["actions"].tolist() for _ in range(20)]
+out["broker_steps"] = steps
+print(json.dumps(out))
+"""
+
+
+@pytest.fixture(scope="module")
+def openpi_python() -> str:
+    venv = os.environ.get("OPENPI_CLIENT_VENV", str(REPO / ".venv-openpi"))
+    proc = subprocess.run(
+        ["bash", str(REPO / "scripts" / "setup_openpi_client_venv.sh"), venv],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    if proc.returncode != 0:
+        pytest.skip(
+            f"openpi-client venv {venv} could not be created (needs PyPI once): {proc.stderr.strip()[-400:]}; "
+            f"run scripts/setup_openpi_client_venv.sh"
+        )
+    return proc.stdout.strip().splitlines()[-1]
+
+
+def test_openpi_client_drives_our_server(openpi_python, tmp_path):
+    config = DummyPolicyConfig(camera_names=("exterior", "wrist"), image_size=32, use_state=True, state_dim=2)
+    policy = DummyPolicy(config)
+    driver = tmp_path / "openpi_driver.py"
+    driver.write_text(DRIVER)
+    with serve_in_background(policy) as srv:
+        proc = subprocess.run(
+            [openpi_python, str(driver), str(srv.port)], capture_output=True, text=True, timeout=120
+        )
+        assert proc.returncode == 0, proc.stderr
+        stats = dict(srv.server.stats)
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["numpy"].startswith("1."), "openpi-client's own numpy < 2 environment"
+    assert out["metadata"] == {
+        "camera_names": ["exterior", "wrist"],
+        "image_size": 32,
+        "actions_length": 15,
+        "action_dim": 4,
+    }
+
+    # resize_with_pad letterboxes 480x640 into 32x32: rows 4..27 hold the frame, the rest is black
+    frame_mean = 64 * (24 * 32) / (32 * 32)
+    want = expected_dummy_actions(config, frame_mean, 0.0)[1:].numpy()  # indices To-1..H-1
+    np.testing.assert_allclose(np.array(out["actions"]), want, atol=1e-5)
+    assert out["actions_dtype"] == "float32"
+    assert {"infer_ms", "queue_ms", "decode_ms", "total_ms"} <= set(out["timing_keys"])
+
+    assert out["error"] is not None and "missing cameras ['exterior', 'wrist']" in out["error"]
+    assert out["after_error_shape"] == [15, 4]
+
+    steps = np.array(out["broker_steps"])  # (20, Da): chunks of 8 played out step by step
+    assert steps.shape == (20, 4)
+    np.testing.assert_allclose(steps[:8], want[:8], atol=1e-5)
+    np.testing.assert_allclose(steps[8:16], want[:8], atol=1e-5)  # same observation -> same chunk
+    assert stats["inferences"] == 2 + 3  # two direct calls + ceil(20 / 8) broker re-plans
+    assert stats["errors"] == 1
