@@ -59,8 +59,10 @@ PRESETS: dict[str, Preset] = {
 def get_preset(name: str, **overrides) -> Preset:
     if name not in PRESETS:
         hint = difflib.get_close_matches(name, PRESETS, n=1)
-        raise KeyError(f"unknown preset {name!r}{f' (did you mean {hint[0]!r}?)' if hint else ''}; "
-                       f"choose from {', '.join(PRESETS)}")
+        raise KeyError(
+            f"unknown preset {name!r}{f' (did you mean {hint[0]!r}?)' if hint else ''}; "
+            f"choose from {', '.join(PRESETS)}"
+        )
     return replace(PRESETS[name], **overrides) if overrides else PRESETS[name]
 
 
@@ -70,9 +72,9 @@ def cache_dir() -> Path:
 
 def tiny_random_folder(seed: int = 0) -> Path:
     """The tiny random-weight component folder (written once, atomically, then reused)."""
-    from robot_dift.backbone.sd import write_tiny_folder
-
     import shutil
+
+    from robot_dift.backbone.sd import write_tiny_folder
 
     path = cache_dir() / f"tiny-random-seed{seed}"
     if not (path / "robot_dift_source.json").is_file():

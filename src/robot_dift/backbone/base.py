@@ -29,8 +29,9 @@ class FeatureBackbone(nn.Module, ABC):
         """Channels of every map in `maps`."""
 
     @abstractmethod
-    def forward(self, images: torch.Tensor, texts: Sequence[str] | None = None) -> dict[str, torch.Tensor]:
-        ...
+    def forward(
+        self, images: torch.Tensor, texts: Sequence[str] | None = None
+    ) -> dict[str, torch.Tensor]: ...
 
     def freeze(self) -> FeatureBackbone:
         """Freeze by construction: no gradients, eval mode that `train()` cannot undo."""

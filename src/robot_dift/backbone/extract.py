@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -42,7 +41,9 @@ def parse_maps(text: str) -> tuple[str, ...]:
     maps = tuple(m.strip() for m in text.split(",") if m.strip())
     bad = [m for m in maps if m not in UNET_MAP_NAMES]
     if bad or not maps:
-        raise argparse.ArgumentTypeError(f"unknown map(s) {bad or text!r}; choose from {', '.join(UNET_MAP_NAMES)}")
+        raise argparse.ArgumentTypeError(
+            f"unknown map(s) {bad or text!r}; choose from {', '.join(UNET_MAP_NAMES)}"
+        )
     return maps
 
 
@@ -70,8 +71,13 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
-    meta = {"images": json.dumps(args.images), "prompt": args.prompt, "source": str(source), "size": str(size),
-            "maps": ",".join(args.maps)}
+    meta = {
+        "images": json.dumps(args.images),
+        "prompt": args.prompt,
+        "source": str(source),
+        "size": str(size),
+        "maps": ",".join(args.maps),
+    }
     save_file({k: v.float().contiguous() for k, v in feats.items()}, str(tmp), metadata=meta)
     os.replace(tmp, out)
     print(f"{'map':<6} {'shape (N, C, H, W)':<24}")
@@ -82,18 +88,37 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register_cli(subparsers) -> None:
-    p = subparsers.add_parser("extract", help=__doc__.splitlines()[0], description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "extract",
+        help=__doc__.splitlines()[0],
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("images", nargs="+", help="PNG/JPEG image files; each becomes one batch entry")
-    p.add_argument("--prompt", default="", help="caption conditioning the Student U-Net (default: empty prompt)")
+    p.add_argument(
+        "--prompt", default="", help="caption conditioning the Student U-Net (default: empty prompt)"
+    )
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--preset", default="tiny", choices=["tiny", "paper"],
-                     help="fresh Student from the preset's diffusion model (paper = SD2.1 via from_pretrained)")
-    src.add_argument("--backbone", metavar="DIR", help="an exported Robot-DIFT backbone folder (Stage I output)")
-    p.add_argument("--maps", type=parse_maps, default=("us3", "us6", "us8"),
-                   help=f"comma-separated maps from {', '.join(UNET_MAP_NAMES)} (default us3,us6,us8)")
-    p.add_argument("--size", type=int, default=None,
-                   help="square resize in pixels (default: the preset's, 256 for paper and --backbone, 64 for tiny)")
+    src.add_argument(
+        "--preset",
+        default="tiny",
+        choices=["tiny", "paper"],
+        help="fresh Student from the preset's diffusion model (paper = SD2.1 via from_pretrained)",
+    )
+    src.add_argument(
+        "--backbone", metavar="DIR", help="an exported Robot-DIFT backbone folder (Stage I output)"
+    )
+    p.add_argument(
+        "--maps",
+        type=parse_maps,
+        default=("us3", "us6", "us8"),
+        help=f"comma-separated maps from {', '.join(UNET_MAP_NAMES)} (default us3,us6,us8)",
+    )
+    p.add_argument(
+        "--size",
+        type=int,
+        default=None,
+        help="square resize in pixels (default: the preset's, 256 for paper and --backbone, 64 for tiny)",
+    )
     p.add_argument("--out", required=True, help="output .safetensors file (one tensor per map)")
     p.set_defaults(func=run)
-

@@ -28,13 +28,17 @@ def to_signed_unit(images: torch.Tensor, input_range: ImageRange) -> torch.Tenso
             raise ValueError(f"input_range='uint8' needs a torch.uint8 tensor; got {images.dtype}")
         return images.float().div(127.5).sub(1.0)
     if not images.is_floating_point():
-        raise ValueError(f"input_range={input_range!r} needs a floating tensor; got {images.dtype} "
-                         "(declare input_range='uint8' for uint8 images)")
+        raise ValueError(
+            f"input_range={input_range!r} needs a floating tensor; got {images.dtype} "
+            "(declare input_range='uint8' for uint8 images)"
+        )
     lo, hi = (0.0, 1.0) if input_range == "0_1" else (-1.0, 1.0)
     mn, mx = float(images.min()), float(images.max())
     if mn < lo - _TOL or mx > hi + _TOL or images.isnan().any():
-        raise ValueError(f"images declared {input_range!r} must lie in [{lo}, {hi}]; got min={mn:.4g}, "
-                         f"max={mx:.4g}{' (with NaN)' if images.isnan().any() else ''}")
+        raise ValueError(
+            f"images declared {input_range!r} must lie in [{lo}, {hi}]; got min={mn:.4g}, "
+            f"max={mx:.4g}{' (with NaN)' if images.isnan().any() else ''}"
+        )
     return images * 2.0 - 1.0 if input_range == "0_1" else images
 
 

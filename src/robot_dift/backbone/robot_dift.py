@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -42,20 +42,33 @@ class RobotDiftBackboneConfig:
 
 
 class RobotDiftBackbone(FeatureBackbone):
-    def __init__(self, components: SDComponents, config: RobotDiftBackboneConfig | None = None,
-                 copy_student: bool = True):
+    def __init__(
+        self,
+        components: SDComponents,
+        config: RobotDiftBackboneConfig | None = None,
+        copy_student: bool = True,
+    ):
         super().__init__()
         self.config = config or RobotDiftBackboneConfig()
         self.maps = self.config.maps
         self.latents = LatentEncoder(components.vae)
         self.text = CachedTextEncoder(components.tokenizer, components.text_encoder)
-        self.student = StudentUNet(components.unet, self.config.timestep_init, self.config.learn_timestep,
-                                   self.config.early_stop, copy_weights=copy_student)
+        self.student = StudentUNet(
+            components.unet,
+            self.config.timestep_init,
+            self.config.learn_timestep,
+            self.config.early_stop,
+            copy_weights=copy_student,
+        )
         self.scheduler = components.scheduler  # kept so an exported folder is a complete diffusers layout
 
     @classmethod
-    def from_source(cls, source: str | os.PathLike, config: RobotDiftBackboneConfig | None = None,
-                    torch_dtype: torch.dtype | None = None) -> RobotDiftBackbone:
+    def from_source(
+        cls,
+        source: str | os.PathLike,
+        config: RobotDiftBackboneConfig | None = None,
+        torch_dtype: torch.dtype | None = None,
+    ) -> RobotDiftBackbone:
         """A fresh Student (theta <- theta_0) from a hub id or diffusers folder (SD2.1, tiny teacher)."""
         return cls(load_sd_components(source, torch_dtype), config, copy_student=False)
 
@@ -73,26 +86,37 @@ class RobotDiftBackbone(FeatureBackbone):
     def encode_latents(self, images: torch.Tensor, input_range: str = "0_1") -> torch.Tensor:
         return self.latents(images, input_range)  # (N, c, h, w), no grad: the VAE is frozen
 
-    def forward_latents(self, z0: torch.Tensor, texts: Sequence[str] | None = None,
-                        maps: Sequence[str] | None = None, text_emb: torch.Tensor | None = None
-                        ) -> dict[str, torch.Tensor]:
+    def forward_latents(
+        self,
+        z0: torch.Tensor,
+        texts: Sequence[str] | None = None,
+        maps: Sequence[str] | None = None,
+        text_emb: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         """Student maps s^(k) from clean latents z0 (N, c, h, w) (e.g. from a latent cache)."""
         if text_emb is None:
             text_emb = self.text_embeddings(texts, z0.shape[0])
         return self.student(z0, text_emb.to(z0.device), maps or self.maps)
 
-    def forward(self, images: torch.Tensor, texts: Sequence[str] | None = None,
-                maps: Sequence[str] | None = None, input_range: str = "0_1") -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        images: torch.Tensor,
+        texts: Sequence[str] | None = None,
+        maps: Sequence[str] | None = None,
+        input_range: str = "0_1",
+    ) -> dict[str, torch.Tensor]:
         z0 = self.encode_latents(images, input_range)
         return self.forward_latents(z0, texts, maps)
 
     # -- deployable export -----------------------------------------------------------------------
-    def save_pretrained(self, path: str | os.PathLike, fpn: torch.nn.Module | None = None,
-                        fpn_config: dict | None = None) -> Path:
+    def save_pretrained(
+        self, path: str | os.PathLike, fpn: torch.nn.Module | None = None, fpn_config: dict | None = None
+    ) -> Path:
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        SDComponents(self.student.unet, self.latents.vae, self.text.text_model, self.text.tokenizer,
-                     self.scheduler).save_pretrained(path)
+        SDComponents(
+            self.student.unet, self.latents.vae, self.text.text_model, self.text.tokenizer, self.scheduler
+        ).save_pretrained(path)
         tensors = {"student.timestep": self.student.timestep.detach().float().reshape(1).contiguous()}
         if fpn is not None:
             tensors.update({f"s2fpn.{k}": v.detach().contiguous() for k, v in fpn.state_dict().items()})
@@ -102,14 +126,17 @@ class RobotDiftBackbone(FeatureBackbone):
         return path
 
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike, torch_dtype: torch.dtype | None = None
-                        ) -> tuple[RobotDiftBackbone, dict | None, dict[str, torch.Tensor]]:
+    def from_pretrained(
+        cls, path: str | os.PathLike, torch_dtype: torch.dtype | None = None
+    ) -> tuple[RobotDiftBackbone, dict | None, dict[str, torch.Tensor]]:
         """Load an exported backbone: (backbone, fpn config or None, fpn state dict (maybe empty))."""
         path = Path(path)
         for name in (BACKBONE_CONFIG, BACKBONE_WEIGHTS):
             if not (path / name).is_file():
-                raise FileNotFoundError(f"{str(path)!r} is not an exported Robot-DIFT backbone: missing {name} "
-                                        "(written by RobotDiftBackbone.save_pretrained / `robot-dift train stage1`)")
+                raise FileNotFoundError(
+                    f"{str(path)!r} is not an exported Robot-DIFT backbone: missing {name} "
+                    "(written by RobotDiftBackbone.save_pretrained / `robot-dift train stage1`)"
+                )
         meta = json.loads((path / BACKBONE_CONFIG).read_text())
         config = RobotDiftBackboneConfig(**meta["config"])
         backbone = cls(load_sd_components(path, torch_dtype), config, copy_student=False)

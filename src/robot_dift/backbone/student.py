@@ -19,10 +19,17 @@ from robot_dift.backbone.unet_maps import UNetFeatureExtractor
 
 
 class StudentUNet(nn.Module):
-    def __init__(self, unet: UNet2DConditionModel, timestep_init: float = 261.0, learn_timestep: bool = True,
-                 early_stop: bool = True, copy_weights: bool = True):
+    def __init__(
+        self,
+        unet: UNet2DConditionModel,
+        timestep_init: float = 261.0,
+        learn_timestep: bool = True,
+        early_stop: bool = True,
+        copy_weights: bool = True,
+    ):
         super().__init__()
         unet = copy.deepcopy(unet) if copy_weights else unet  # theta <- theta_0
+        unet.requires_grad_(True).train()  # trainable even when copied from a frozen Teacher
         self.extractor = UNetFeatureExtractor(unet, early_stop=early_stop)
         self.timestep = nn.Parameter(torch.tensor(float(timestep_init)), requires_grad=learn_timestep)
 
@@ -33,7 +40,9 @@ class StudentUNet(nn.Module):
     def map_channels(self) -> dict[str, int]:
         return self.extractor.map_channels()
 
-    def forward(self, z0: torch.Tensor, text_emb: torch.Tensor, maps: Sequence[str]) -> dict[str, torch.Tensor]:
+    def forward(
+        self, z0: torch.Tensor, text_emb: torch.Tensor, maps: Sequence[str]
+    ) -> dict[str, torch.Tensor]:
         """z0 (N, c, h, w) clean latent, text_emb (N, L, D) -> {map: s^(k) (N, C_k, H_k, W_k)}."""
         timestep = self.timestep.to(z0.dtype).expand(z0.shape[0])  # (N,) one learned value
         return self.extractor(z0, timestep, text_emb.to(z0.dtype), maps)

@@ -16,30 +16,40 @@ from torch import nn
 from robot_dift.backbone.unet_maps import UNetFeatureExtractor
 
 
-def sample_tau(n: int, low: int = 1, high: int = 999, device: torch.device | str = "cpu",
-               generator: torch.Generator | None = None) -> torch.Tensor:
+def sample_tau(
+    n: int,
+    low: int = 1,
+    high: int = 999,
+    device: torch.device | str = "cpu",
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """tau ~ U{low, ..., high} (inclusive), one per view per step: (n,) int64."""
     if not 0 <= low <= high:
         raise ValueError(f"need 0 <= low <= high; got low={low}, high={high}")
     return torch.randint(low, high + 1, (n,), device=device, generator=generator)
 
 
-def noise_latents(scheduler: DDPMScheduler, z0: torch.Tensor, tau: torch.Tensor,
-                  generator: torch.Generator | None = None) -> torch.Tensor:
+def noise_latents(
+    scheduler: DDPMScheduler, z0: torch.Tensor, tau: torch.Tensor, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """z_tau = sqrt(abar_tau) z0 + sqrt(1 - abar_tau) eps, eps ~ N(0, I) (paper Eq. 1 / S5.2)."""
     eps = torch.randn(z0.shape, generator=generator, device=z0.device, dtype=z0.dtype)
     return scheduler.add_noise(z0, eps, tau.to(z0.device))
 
 
 class TeacherUNet(nn.Module):
-    def __init__(self, unet: UNet2DConditionModel, scheduler: DDPMScheduler, tau_low: int = 1, tau_high: int = 999):
+    def __init__(
+        self, unet: UNet2DConditionModel, scheduler: DDPMScheduler, tau_low: int = 1, tau_high: int = 999
+    ):
         super().__init__()
         self.extractor = UNetFeatureExtractor(unet, early_stop=True)
         self.extractor.requires_grad_(False).eval()
         self.scheduler = scheduler
         n_train = int(scheduler.config.num_train_timesteps)
         if not 0 <= tau_low <= tau_high < n_train:
-            raise ValueError(f"tau range [{tau_low}, {tau_high}] must lie within the scheduler's [0, {n_train - 1}]")
+            raise ValueError(
+                f"tau range [{tau_low}, {tau_high}] must lie within the scheduler's [0, {n_train - 1}]"
+            )
         self.tau_low, self.tau_high = tau_low, tau_high
 
     def train(self, mode: bool = True):  # frozen by construction
@@ -49,9 +59,14 @@ class TeacherUNet(nn.Module):
         return self.extractor.map_channels()
 
     @torch.no_grad()
-    def forward(self, z0: torch.Tensor, text_emb: torch.Tensor, maps: Sequence[str],
-                tau: torch.Tensor | None = None, generator: torch.Generator | None = None
-                ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    def forward(
+        self,
+        z0: torch.Tensor,
+        text_emb: torch.Tensor,
+        maps: Sequence[str],
+        tau: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """Teacher maps f^(k)_tau at z_tau built from z0 (N, c, h, w); returns (maps, tau (N,))."""
         if tau is None:
             tau = sample_tau(z0.shape[0], self.tau_low, self.tau_high, z0.device, generator)

@@ -41,8 +41,9 @@ class CachedTextEncoder(nn.Module):
 
     @torch.no_grad()
     def _encode(self, captions: list[str]) -> torch.Tensor:
-        tokens = self.tokenizer(captions, padding="max_length", max_length=self.max_length, truncation=True,
-                                return_tensors="pt")
+        tokens = self.tokenizer(
+            captions, padding="max_length", max_length=self.max_length, truncation=True, return_tensors="pt"
+        )
         device = next(self.text_model.parameters()).device
         return self.text_model(input_ids=tokens.input_ids.to(device)).last_hidden_state  # (n, L, D)
 

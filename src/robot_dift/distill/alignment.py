@@ -9,8 +9,9 @@ import torch
 import torch.nn.functional as F
 
 
-def cosine_alignment_terms(projected: Mapping[str, torch.Tensor], teacher: Mapping[str, torch.Tensor]
-                           ) -> dict[str, torch.Tensor]:
+def cosine_alignment_terms(
+    projected: Mapping[str, torch.Tensor], teacher: Mapping[str, torch.Tensor]
+) -> dict[str, torch.Tensor]:
     """Per-map term E_tokens[1 - <u^(k), v^(k)>] (Eqs. 2-3).
 
     u^(k) = g_phi^(k)(s^(k), tau) / ||.||_2 and v^(k) = sg(f^(k)_tau) / ||.||_2 are normalised along
@@ -23,20 +24,27 @@ def cosine_alignment_terms(projected: Mapping[str, torch.Tensor], teacher: Mappi
             raise KeyError(f"teacher has no map {k!r}; it has {sorted(teacher)}")
         v = teacher[k].detach()  # sg(.): the Teacher is a fixed anchor
         if u.shape != v.shape:
-            raise ValueError(f"map {k!r}: student/projected shape {tuple(u.shape)} != teacher {tuple(v.shape)}")
+            raise ValueError(
+                f"map {k!r}: student/projected shape {tuple(u.shape)} != teacher {tuple(v.shape)}"
+            )
         cos = F.cosine_similarity(u.float(), v.float(), dim=1, eps=1e-8)  # (N, H, W)
         terms[k] = (1.0 - cos).mean()
     return terms
 
 
-def alignment_loss(projected: Mapping[str, torch.Tensor], teacher: Mapping[str, torch.Tensor],
-                   weights: Mapping[str, float] | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def alignment_loss(
+    projected: Mapping[str, torch.Tensor],
+    teacher: Mapping[str, torch.Tensor],
+    weights: Mapping[str, float] | None = None,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_align = sum_k w_k (1 - cos) (Eq. 3); returns (total, {k: unweighted term}) for logging."""
     terms = cosine_alignment_terms(projected, teacher)
     weights = dict(weights or {})
     unknown = set(weights) - set(terms)
     if unknown:
-        raise KeyError(f"weights given for maps that are not aligned: {sorted(unknown)}; aligned: {sorted(terms)}")
+        raise KeyError(
+            f"weights given for maps that are not aligned: {sorted(unknown)}; aligned: {sorted(terms)}"
+        )
     total = sum(weights.get(k, 1.0) * t for k, t in terms.items())
     return total, terms
 
@@ -44,8 +52,14 @@ def alignment_loss(projected: Mapping[str, torch.Tensor], teacher: Mapping[str, 
 LambdaMode = Literal["anneal", "constant"]
 
 
-def alignment_weight(step: int, total_steps: int, lambda_0: float = 0.1, lambda_min: float = 0.001,
-                     decay_fraction: float = 0.5, mode: LambdaMode = "anneal") -> float:
+def alignment_weight(
+    step: int,
+    total_steps: int,
+    lambda_0: float = 0.1,
+    lambda_min: float = 0.001,
+    decay_fraction: float = 0.5,
+    mode: LambdaMode = "anneal",
+) -> float:
     """lambda(t) = lambda_min + (lambda_0 - lambda_min) * max(0, 1 - t / T_decay) (Eq. 4).
 
     t is the absolute optimiser step (it continues across resume), T_decay = floor(decay_fraction * T).

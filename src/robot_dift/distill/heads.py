@@ -20,12 +20,16 @@ from torch import nn
 class TimeConditioning(nn.Module):
     """tau (N,) in [0, max_tau] -> cond (N, D): Fourier features -> Linear -> mapping MLP."""
 
-    def __init__(self, dim: int = 256, fourier_features: int = 256, scale: float = 16.0, max_tau: float = 999.0):
+    def __init__(
+        self, dim: int = 256, fourier_features: int = 256, scale: float = 16.0, max_tau: float = 999.0
+    ):
         super().__init__()
         if fourier_features % 2:
             raise ValueError(f"fourier_features must be even; got {fourier_features}")
         self.max_tau = max_tau
-        self.fourier = GaussianFourierProjection(fourier_features // 2, scale=scale, log=False, flip_sin_to_cos=True)
+        self.fourier = GaussianFourierProjection(
+            fourier_features // 2, scale=scale, log=False, flip_sin_to_cos=True
+        )
         self.proj = nn.Linear(fourier_features, dim)
         self.mapping = nn.Sequential(nn.SiLU(), nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
 
@@ -78,12 +82,20 @@ class ProjectionHead(nn.Module):
 class ProjectionHeads(nn.Module):
     """One head per aligned map, sharing the time conditioning: {k: s^(k)}, tau -> {k: g_phi^(k)(s^(k), tau)}."""
 
-    def __init__(self, map_channels: Mapping[str, int], cond_dim: int = 256, n_blocks: int = 3,
-                 fourier_features: int = 256, max_tau: float = 999.0):
+    def __init__(
+        self,
+        map_channels: Mapping[str, int],
+        cond_dim: int = 256,
+        n_blocks: int = 3,
+        fourier_features: int = 256,
+        max_tau: float = 999.0,
+    ):
         super().__init__()
         self.maps = tuple(map_channels)
         self.time = TimeConditioning(cond_dim, fourier_features, max_tau=max_tau)
-        self.heads = nn.ModuleDict({k: ProjectionHead(c, cond_dim, n_blocks) for k, c in map_channels.items()})
+        self.heads = nn.ModuleDict(
+            {k: ProjectionHead(c, cond_dim, n_blocks) for k, c in map_channels.items()}
+        )
 
     def forward(self, features: Mapping[str, torch.Tensor], tau: torch.Tensor) -> dict[str, torch.Tensor]:
         cond = self.time(tau)  # (N, D)

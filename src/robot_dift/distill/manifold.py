@@ -9,6 +9,7 @@ exported with the deployable backbone.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -54,15 +55,31 @@ class ManifoldDistillation(nn.Module):
         self.config = config
         self.teacher = TeacherUNet(teacher_unet, scheduler, config.tau_low, config.tau_high)
         channels = self.teacher.map_channels()
-        self.heads = ProjectionHeads({k: channels[k] for k in config.maps}, config.head_cond_dim,
-                                     config.head_blocks, max_tau=float(scheduler.config.num_train_timesteps - 1))
+        self.heads = ProjectionHeads(
+            {k: channels[k] for k in config.maps},
+            config.head_cond_dim,
+            config.head_blocks,
+            max_tau=float(scheduler.config.num_train_timesteps - 1),
+        )
+
+    @classmethod
+    def from_student(
+        cls, student_unet: UNet2DConditionModel, scheduler: DDPMScheduler, config: DistillConfig
+    ) -> ManifoldDistillation:
+        """Teacher theta_0 = a frozen copy of the Student's weights at the start of Stage I."""
+        return cls(copy.deepcopy(student_unet), scheduler, config)
 
     def trainable_parameters(self):
         return self.heads.parameters()
 
-    def forward(self, z0: torch.Tensor, text_emb: torch.Tensor, student_maps: Mapping[str, torch.Tensor],
-                tau: torch.Tensor | None = None, generator: torch.Generator | None = None
-                ) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
+    def forward(
+        self,
+        z0: torch.Tensor,
+        text_emb: torch.Tensor,
+        student_maps: Mapping[str, torch.Tensor],
+        tau: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
         """z0 (N, c, h, w) with views flattened into N; student_maps {k: (N, C_k, H_k, W_k)}.
 
         Returns (L_align, {k: 1 - cos term}, tau (N,)).

@@ -47,16 +47,35 @@ class DiffusionActionHead(nn.Module):
         super().__init__()
         levels = len(config.down_dims) - 1
         if horizon % (2**levels):
-            raise ValueError(f"horizon={horizon} must be divisible by 2**{levels} for down_dims {config.down_dims}")
+            raise ValueError(
+                f"horizon={horizon} must be divisible by 2**{levels} for down_dims {config.down_dims}"
+            )
         self.config, self.action_dim, self.horizon = config, action_dim, horizon
-        self.unet = ConditionalUnet1D(action_dim, global_cond_dim, config.step_embed_dim, config.down_dims,
-                                      config.kernel_size, config.n_groups, config.cond_predict_scale)
-        self.scheduler = DDIMScheduler(num_train_timesteps=config.num_train_timesteps,
-                                       beta_schedule=config.beta_schedule, clip_sample=config.clip_sample,
-                                       prediction_type="epsilon", set_alpha_to_one=True, steps_offset=0)
+        self.unet = ConditionalUnet1D(
+            action_dim,
+            global_cond_dim,
+            config.step_embed_dim,
+            config.down_dims,
+            config.kernel_size,
+            config.n_groups,
+            config.cond_predict_scale,
+        )
+        self.scheduler = DDIMScheduler(
+            num_train_timesteps=config.num_train_timesteps,
+            beta_schedule=config.beta_schedule,
+            clip_sample=config.clip_sample,
+            prediction_type="epsilon",
+            set_alpha_to_one=True,
+            steps_offset=0,
+        )
 
-    def loss(self, global_cond: torch.Tensor, actions: torch.Tensor, action_is_pad: torch.Tensor | None = None,
-             generator: torch.Generator | None = None) -> torch.Tensor:
+    def loss(
+        self,
+        global_cond: torch.Tensor,
+        actions: torch.Tensor,
+        action_is_pad: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """global_cond (B, G), normalised actions (B, H, Da) -> scalar epsilon-MSE."""
         k = self.config.noise_samples_per_obs
         if k > 1:
@@ -64,8 +83,13 @@ class DiffusionActionHead(nn.Module):
             actions = actions.repeat_interleave(k, 0)
             action_is_pad = action_is_pad.repeat_interleave(k, 0) if action_is_pad is not None else None
         noise = torch.randn(actions.shape, device=actions.device, dtype=actions.dtype, generator=generator)
-        t = torch.randint(0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device,
-                          generator=generator)
+        t = torch.randint(
+            0,
+            self.config.num_train_timesteps,
+            (actions.shape[0],),
+            device=actions.device,
+            generator=generator,
+        )
         noisy = self.scheduler.add_noise(actions, noise, t)  # (B, H, Da)
         pred = self.unet(noisy, t, global_cond)
         err = F.mse_loss(pred.float(), noise.float(), reduction="none")  # (B, H, Da)
@@ -75,13 +99,23 @@ class DiffusionActionHead(nn.Module):
         return err.mean()
 
     @torch.no_grad()
-    def sample(self, global_cond: torch.Tensor, generator: torch.Generator | None = None,
-               num_inference_steps: int | None = None) -> torch.Tensor:
+    def sample(
+        self,
+        global_cond: torch.Tensor,
+        generator: torch.Generator | None = None,
+        num_inference_steps: int | None = None,
+    ) -> torch.Tensor:
         """DDIM sampling: global_cond (B, G) -> normalised actions (B, H, Da)."""
         scheduler = DDIMScheduler.from_config(self.scheduler.config)  # own timestep state, thread-safe
-        scheduler.set_timesteps(num_inference_steps or self.config.num_inference_steps, device=global_cond.device)
-        x = torch.randn((global_cond.shape[0], self.horizon, self.action_dim), generator=generator,
-                        device=global_cond.device, dtype=global_cond.dtype)
+        scheduler.set_timesteps(
+            num_inference_steps or self.config.num_inference_steps, device=global_cond.device
+        )
+        x = torch.randn(
+            (global_cond.shape[0], self.horizon, self.action_dim),
+            generator=generator,
+            device=global_cond.device,
+            dtype=global_cond.dtype,
+        )
         for t in scheduler.timesteps:
             eps = self.unet(x, t, global_cond)
             x = scheduler.step(eps, t, x, generator=generator).prev_sample

@@ -70,11 +70,15 @@ class PolicyConfig:
         if not self.camera_names:
             raise ValueError("camera_names is empty; give at least one camera")
         if self.n_obs_steps < 1 or self.n_action_steps < 1:
-            raise ValueError(f"need n_obs_steps >= 1 and n_action_steps >= 1; got {self.n_obs_steps=}, "
-                             f"{self.n_action_steps=}")
+            raise ValueError(
+                f"need n_obs_steps >= 1 and n_action_steps >= 1; got {self.n_obs_steps=}, "
+                f"{self.n_action_steps=}"
+            )
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
-            raise ValueError(f"executed slice [To-1, To-1+Ta) = [{self.n_obs_steps - 1}, "
-                             f"{self.n_obs_steps - 1 + self.n_action_steps}) exceeds {self.horizon=}")
+            raise ValueError(
+                f"executed slice [To-1, To-1+Ta) = [{self.n_obs_steps - 1}, "
+                f"{self.n_obs_steps - 1 + self.n_action_steps}) exceeds {self.horizon=}"
+            )
         if self.use_state and self.state_dim <= 0:
             raise ValueError(f"use_state=True needs state_dim > 0; got {self.state_dim=}")
         if self.action_dim <= 0:
@@ -85,7 +89,12 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PolicyConfig:
-        nested = {"backbone": RobotDiftBackboneConfig, "fpn": FPNConfig, "readout": ReadoutConfig, "head": HeadConfig}
+        nested = {
+            "backbone": RobotDiftBackboneConfig,
+            "fpn": FPNConfig,
+            "readout": ReadoutConfig,
+            "head": HeadConfig,
+        }
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
         if unknown:
@@ -102,19 +111,28 @@ def preprocess_images(images: torch.Tensor, size: int) -> torch.Tensor:
     if images.dtype != torch.uint8:
         raise ValueError(f"{OBS_IMAGES} must be uint8 (0..255); got {images.dtype}")
     if images.shape[-3] != 3:
-        raise ValueError(f"{OBS_IMAGES} must have 3 channels at dim -3 (..., 3, h, w); got {tuple(images.shape)}")
+        raise ValueError(
+            f"{OBS_IMAGES} must have 3 channels at dim -3 (..., 3, h, w); got {tuple(images.shape)}"
+        )
     lead = images.shape[:-3]
     x = images.reshape(-1, *images.shape[-3:]).float().div_(255.0)  # (N, 3, h, w)
     if x.shape[-2:] != (size, size):
-        x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False).clamp_(0, 1)
+        x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False).clamp_(
+            0, 1
+        )
     return x.reshape(*lead, 3, size, size)
 
 
 class RobotDiftPolicy(nn.Module):
     """Implements `robot_dift.policy.interface.VisuomotorPolicy`."""
 
-    def __init__(self, config: PolicyConfig, backbone: FeatureBackbone | None = None,
-                 readout_text: CachedTextEncoder | None = None, fpn_state: Mapping[str, torch.Tensor] | None = None):
+    def __init__(
+        self,
+        config: PolicyConfig,
+        backbone: FeatureBackbone | None = None,
+        readout_text: CachedTextEncoder | None = None,
+        fpn_state: Mapping[str, torch.Tensor] | None = None,
+    ):
         super().__init__()
         from robot_dift.presets import get_preset, resolve_clip_text_source, resolve_sd_source
 
@@ -124,12 +142,16 @@ class RobotDiftPolicy(nn.Module):
             if config.backbone_dir:
                 backbone, _, fpn_state = RobotDiftBackbone.from_pretrained(config.backbone_dir)
             else:
-                backbone = RobotDiftBackbone.from_source(config.sd_source or resolve_sd_source(preset), config.backbone)
+                backbone = RobotDiftBackbone.from_source(
+                    config.sd_source or resolve_sd_source(preset), config.backbone
+                )
         self.backbone = backbone
         if config.freeze_backbone:
             self.backbone.freeze()
         if readout_text is None:
-            readout_text = CachedTextEncoder(*load_clip_text(config.clip_text_source or resolve_clip_text_source(preset)))
+            readout_text = CachedTextEncoder(
+                *load_clip_text(config.clip_text_source or resolve_clip_text_source(preset))
+            )
         self.readout_text = readout_text
         self.fpn = S2FPN(config.fpn, backbone.map_channels())
         if fpn_state:
@@ -166,12 +188,16 @@ class RobotDiftPolicy(nn.Module):
 
     @staticmethod
     def _to_unit(x, lo, hi):
-        span = (hi - lo).clamp_min(1e-6)  # degenerate (constant) dims map to -1 and back exactly
-        return (x - lo) / span * 2.0 - 1.0
+        """min/max -> [-1, 1]; a constant (degenerate) dimension maps to 0."""
+        span = hi - lo
+        ok = span > 1e-8
+        return torch.where(ok, (x - lo) / torch.where(ok, span, 1.0) * 2.0 - 1.0, torch.zeros_like(x))
 
     @staticmethod
     def _from_unit(x, lo, hi):
-        return (x + 1.0) / 2.0 * (hi - lo).clamp_min(1e-6) + lo
+        """Inverse of `_to_unit`; a constant dimension returns exactly its value."""
+        span = hi - lo
+        return torch.where(span > 1e-8, (x + 1.0) / 2.0 * span + lo, lo.expand_as(x))
 
     def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
         return self._to_unit(actions, self.action_min, self.action_max)
@@ -188,8 +214,10 @@ class RobotDiftPolicy(nn.Module):
             raise ValueError(f"{OBS_IMAGES} must be (B, To, V, 3, h, w); got {tuple(images.shape)}")
         b, t, v = images.shape[:3]
         if t != self.n_obs_steps or v != len(self.camera_names):
-            raise ValueError(f"{OBS_IMAGES} has To={t}, V={v}; this policy needs To={self.n_obs_steps}, "
-                             f"V={len(self.camera_names)} ({', '.join(self.camera_names)})")
+            raise ValueError(
+                f"{OBS_IMAGES} has To={t}, V={v}; this policy needs To={self.n_obs_steps}, "
+                f"V={len(self.camera_names)} ({', '.join(self.camera_names)})"
+            )
         tasks = obs.get(TASK)
         if tasks is None or isinstance(tasks, str) or len(tasks) != b:
             raise ValueError(f"{TASK!r} must be a list of {b} instruction strings; got {tasks!r}")
@@ -197,7 +225,9 @@ class RobotDiftPolicy(nn.Module):
             raise KeyError(f"this policy uses proprioception: the batch needs {OBS_STATE!r} (B, To, Ds)")
         return b, t, v
 
-    def encode_obs(self, obs: Mapping[str, Any], return_features: bool = False, extra_maps: tuple[str, ...] = ()):
+    def encode_obs(
+        self, obs: Mapping[str, Any], return_features: bool = False, extra_maps: tuple[str, ...] = ()
+    ):
         """Observation batch -> global conditioning (B, To*E (+ To*Ds)).
 
         With `return_features`, also returns {"z0", "text_emb", "maps"} of the backbone pass (all
@@ -227,37 +257,49 @@ class RobotDiftPolicy(nn.Module):
         if self.use_state:
             state = obs[OBS_STATE].to(device).float()  # (B, To, Ds)
             if state.shape != (b, t, self.config.state_dim) or not torch.isfinite(state).all():
-                raise ValueError(f"{OBS_STATE} must be finite (B={b}, To={t}, Ds={self.config.state_dim}); "
-                                 f"got {tuple(state.shape)}")
+                raise ValueError(
+                    f"{OBS_STATE} must be finite (B={b}, To={t}, Ds={self.config.state_dim}); "
+                    f"got {tuple(state.shape)}"
+                )
             cond.append(self._to_unit(state, self.state_min, self.state_max).flatten(1))
         cond = torch.cat(cond, dim=-1)
         return (cond, features) if return_features else cond
 
     # -- training / inference ---------------------------------------------------------------------
-    def compute_loss(self, batch: Mapping[str, Any], generator: torch.Generator | None = None,
-                     extra_maps: tuple[str, ...] = ()) -> tuple[torch.Tensor, dict[str, Any]]:
+    def compute_loss(
+        self,
+        batch: Mapping[str, Any],
+        generator: torch.Generator | None = None,
+        extra_maps: tuple[str, ...] = (),
+    ) -> tuple[torch.Tensor, dict[str, Any]]:
         """L_policy (epsilon MSE on normalised actions) and the backbone features for alignment."""
         if ACTION not in batch:
             raise KeyError(f"training batch lacks {ACTION!r}")
         cond, features = self.encode_obs(batch, return_features=True, extra_maps=extra_maps)
         actions = self.normalize_actions(batch[ACTION].to(cond.device).float())  # (B, H, Da)
         if actions.shape[1:] != (self.horizon, self.action_dim):
-            raise ValueError(f"{ACTION} must be (B, H={self.horizon}, Da={self.action_dim}); got {tuple(actions.shape)}")
+            raise ValueError(
+                f"{ACTION} must be (B, H={self.horizon}, Da={self.action_dim}); got {tuple(actions.shape)}"
+            )
         pad = batch.get(ACTION_IS_PAD)
         loss = self.head.loss(cond, actions, pad.to(cond.device) if pad is not None else None, generator)
         return loss, features
 
     @torch.no_grad()
-    def predict_trajectory(self, obs: Mapping[str, Any], generator: torch.Generator | None = None) -> torch.Tensor:
+    def predict_trajectory(
+        self, obs: Mapping[str, Any], generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """(B, H, Da) raw actions."""
         cond = self.encode_obs(obs)
         return self.unnormalize_actions(self.head.sample(cond, generator))
 
     @torch.no_grad()
-    def predict_action_chunk(self, obs: Mapping[str, Any], generator: torch.Generator | None = None) -> torch.Tensor:
+    def predict_action_chunk(
+        self, obs: Mapping[str, Any], generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """(B, Ta, Da): predicted indices To-1 .. To-1+Ta-1, as Diffusion Policy executes them."""
         start = self.n_obs_steps - 1
-        return self.predict_trajectory(obs, generator)[:, start:start + self.n_action_steps]
+        return self.predict_trajectory(obs, generator)[:, start : start + self.n_action_steps]
 
     # -- persistence ------------------------------------------------------------------------------
     def _own_state(self) -> dict[str, torch.Tensor]:
@@ -269,7 +311,9 @@ class RobotDiftPolicy(nn.Module):
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         if not isinstance(self.backbone, RobotDiftBackbone):
-            raise TypeError(f"save_pretrained supports the Robot-DIFT backbone; got {type(self.backbone).__name__}")
+            raise TypeError(
+                f"save_pretrained supports the Robot-DIFT backbone; got {type(self.backbone).__name__}"
+            )
         self.backbone.save_pretrained(path / "backbone")
         self.readout_text.text_model.save_pretrained(path / "readout_text" / "text_encoder")
         self.readout_text.tokenizer.save_pretrained(path / "readout_text" / "tokenizer")
@@ -298,5 +342,7 @@ class RobotDiftPolicy(nn.Module):
         missing, unexpected = policy.load_state_dict(load_file(str(path / POLICY_WEIGHTS)), strict=False)
         missing = [k for k in missing if not k.startswith(("backbone.", "readout_text."))]
         if missing or unexpected:
-            raise ValueError(f"{path / POLICY_WEIGHTS}: missing tensors {missing[:5]}, unexpected {unexpected[:5]}")
+            raise ValueError(
+                f"{path / POLICY_WEIGHTS}: missing tensors {missing[:5]}, unexpected {unexpected[:5]}"
+            )
         return policy.eval()

@@ -54,7 +54,9 @@ class CrossAttention(nn.Module):
         self.kv = nn.Linear(width, 2 * width)
         self.out = nn.Linear(width, width)
 
-    def forward(self, queries: torch.Tensor, tokens: torch.Tensor, positions: torch.Tensor | None) -> torch.Tensor:
+    def forward(
+        self, queries: torch.Tensor, tokens: torch.Tensor, positions: torch.Tensor | None
+    ) -> torch.Tensor:
         # queries (N, L, C), tokens (N, T, C), positions (T, 2)
         q = rearrange(self.q(queries), "n l (h d) -> n h l d", h=self.heads)
         k, v = rearrange(self.kv(tokens), "n t (two h d) -> two n h t d", two=2, h=self.heads)
@@ -85,11 +87,15 @@ class LanguageReadout(nn.Module):
         super().__init__()
         self.config = config
         c = config.width
-        self.visual_adapter = nn.Sequential(nn.LayerNorm(visual_dim), nn.Linear(visual_dim, c))  # psi_v(LN(.))
+        self.visual_adapter = nn.Sequential(
+            nn.LayerNorm(visual_dim), nn.Linear(visual_dim, c)
+        )  # psi_v(LN(.))
         self.text_adapter = nn.Sequential(nn.LayerNorm(text_dim), nn.Linear(text_dim, c))  # psi_l(LN(.))
         rope = RoPE2D(c // config.heads, config.rope_theta) if config.rope == "keys" else None
         self.cross_attn = CrossAttention(c, config.heads, rope, config.dropout)
-        self.blocks = nn.ModuleList(TransformerBlock(c, config.heads, config.dropout) for _ in range(config.layers))
+        self.blocks = nn.ModuleList(
+            TransformerBlock(c, config.heads, config.dropout) for _ in range(config.layers)
+        )
         dims = (config.text_tokens * c, *config.mlp_hidden, config.out_dim)
         layers: list[nn.Module] = []
         for i, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
@@ -106,8 +112,9 @@ class LanguageReadout(nn.Module):
         """H~^(m) for every view: visual (B, V, C_v, H, W), text (B, N_l, C_l) -> (B, V, N_l, C)."""
         b, n_views, _, h, w = visual.shape
         if text.shape[0] != b or text.shape[1] != self.config.text_tokens:
-            raise ValueError(f"text tokens must be (B={b}, N_l={self.config.text_tokens}, C_l); "
-                             f"got {tuple(text.shape)}")
+            raise ValueError(
+                f"text tokens must be (B={b}, N_l={self.config.text_tokens}, C_l); got {tuple(text.shape)}"
+            )
         x_v = self.visual_adapter(rearrange(visual, "b v c h w -> (b v) (h w) c"))  # (BV, HW, C)
         x_l = self.text_adapter(text)  # (B, N_l, C)
         x_l_views = x_l.repeat_interleave(n_views, dim=0)  # (BV, N_l, C)

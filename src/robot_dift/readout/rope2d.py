@@ -13,8 +13,9 @@ from torch import nn
 
 def grid_positions(height: int, width: int, device: torch.device | str = "cpu") -> torch.Tensor:
     """(H*W, 2) float (row, col) of a row-major flattened H x W map."""
-    rows, cols = torch.meshgrid(torch.arange(height, device=device), torch.arange(width, device=device),
-                                indexing="ij")
+    rows, cols = torch.meshgrid(
+        torch.arange(height, device=device), torch.arange(width, device=device), indexing="ij"
+    )
     return torch.stack([rows.flatten(), cols.flatten()], dim=-1).float()
 
 

@@ -46,14 +46,17 @@ class FPNConfig:
 
 
 def _conv_gn_gelu(c_in: int, c_out: int, kernel: int, groups: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.GELU())
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.GELU()
+    )
 
 
 class ResidualConvBlock(nn.Module):
     def __init__(self, channels: int, groups: int):
         super().__init__()
-        self.body = nn.Sequential(_conv_gn_gelu(channels, channels, 3, groups),
-                                  _conv_gn_gelu(channels, channels, 3, groups))
+        self.body = nn.Sequential(
+            _conv_gn_gelu(channels, channels, 3, groups), _conv_gn_gelu(channels, channels, 3, groups)
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + self.body(x)
@@ -84,15 +87,20 @@ class S2FPN(nn.Module):
         super().__init__()
         missing = [m for m in config.maps if m not in in_channels]
         if missing:
-            raise ValueError(f"FPN maps {missing} are not produced by the backbone; it has {list(in_channels)}")
+            raise ValueError(
+                f"FPN maps {missing} are not produced by the backbone; it has {list(in_channels)}"
+            )
         self.config = config
         c, g = config.width, config.groups
         if config.mode == "concat":
             self.laterals = nn.ModuleDict(
-                {"concat": _conv_gn_gelu(sum(in_channels[m] for m in config.maps), c, 1, g)})
+                {"concat": _conv_gn_gelu(sum(in_channels[m] for m in config.maps), c, 1, g)}
+            )
         else:
             self.laterals = nn.ModuleDict({m: _conv_gn_gelu(in_channels[m], c, 1, g) for m in config.maps})
-        self.fusions = nn.ModuleList(FusionBlock(c, g) for _ in config.maps[1:]) if config.mode == "s2fpn" else None
+        self.fusions = (
+            nn.ModuleList(FusionBlock(c, g) for _ in config.maps[1:]) if config.mode == "s2fpn" else None
+        )
         self.out_block = ResidualConvBlock(c, g)
 
     @property
@@ -106,8 +114,12 @@ class S2FPN(nn.Module):
             raise ValueError(f"FPN maps {self.config.maps} must be ordered coarse to fine; got sizes {sizes}")
         if self.config.mode == "concat":
             fine = sizes[-1]
-            return self.out_block(self.laterals["concat"](torch.cat([_upsample_to(f, fine) for f in maps], 1)))
-        p = [self.laterals[m](f) for m, f in zip(self.config.maps, maps, strict=True)]  # each (N, C, H_i, W_i)
+            return self.out_block(
+                self.laterals["concat"](torch.cat([_upsample_to(f, fine) for f in maps], 1))
+            )
+        p = [
+            self.laterals[m](f) for m, f in zip(self.config.maps, maps, strict=True)
+        ]  # each (N, C, H_i, W_i)
         m = p[0]
         for fusion, p_i in zip(self.fusions or [], p[1:], strict=True):
             m = fusion(torch.cat([_upsample_to(m, p_i.shape[-2:]), p_i], dim=1))  # Eq. S4.4
