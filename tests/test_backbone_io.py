@@ -232,3 +232,15 @@ def test_extract_cli(tmp_path):
         text=True,
     )
     assert bad.returncode == 2 and "up2" in bad.stderr and "us10" in bad.stderr
+
+
+def test_cached_latents_give_the_same_actions_as_images():
+    policy = _policy().eval()
+    obs = _obs()
+    latents = policy.encode_latents(obs[OBS_IMAGES])  # (B, To, V, 4, 16, 16)
+    assert latents.shape == (2, 2, 2, 4, 16, 16)
+    from robot_dift.constants import OBS_LATENTS
+
+    a = policy.predict_trajectory(obs, torch.Generator().manual_seed(3))
+    b = policy.predict_trajectory({OBS_LATENTS: latents, TASK: obs[TASK]}, torch.Generator().manual_seed(3))
+    assert torch.allclose(a, b, atol=1e-5)

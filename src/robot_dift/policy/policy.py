@@ -29,7 +29,7 @@ from robot_dift.backbone.base import FeatureBackbone
 from robot_dift.backbone.robot_dift import RobotDiftBackbone, RobotDiftBackboneConfig
 from robot_dift.backbone.sd import load_clip_text
 from robot_dift.backbone.text import CachedTextEncoder
-from robot_dift.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_STATE, TASK
+from robot_dift.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_LATENTS, OBS_STATE, TASK
 from robot_dift.policy.head import DiffusionActionHead, HeadConfig
 from robot_dift.readout.language import LanguageReadout, ReadoutConfig
 from robot_dift.readout.s2fpn import S2FPN, FPNConfig
@@ -207,15 +207,18 @@ class RobotDiftPolicy(nn.Module):
 
     # -- observation encoding ---------------------------------------------------------------------
     def _check_obs(self, obs: Mapping[str, Any]) -> tuple[int, int, int]:
-        if OBS_IMAGES not in obs:
-            raise KeyError(f"observation batch lacks {OBS_IMAGES!r}; keys: {sorted(obs)}")
-        images = obs[OBS_IMAGES]
-        if images.ndim != 6:
-            raise ValueError(f"{OBS_IMAGES} must be (B, To, V, 3, h, w); got {tuple(images.shape)}")
-        b, t, v = images.shape[:3]
+        key = OBS_LATENTS if OBS_LATENTS in obs else OBS_IMAGES
+        if key not in obs:
+            raise KeyError(
+                f"observation batch lacks {OBS_IMAGES!r} (or cached {OBS_LATENTS!r}); keys: {sorted(obs)}"
+            )
+        frames = obs[key]
+        if frames.ndim != 6:
+            raise ValueError(f"{key} must be (B, To, V, C, h, w); got {tuple(frames.shape)}")
+        b, t, v = frames.shape[:3]
         if t != self.n_obs_steps or v != len(self.camera_names):
             raise ValueError(
-                f"{OBS_IMAGES} has To={t}, V={v}; this policy needs To={self.n_obs_steps}, "
+                f"{key} has To={t}, V={v}; this policy needs To={self.n_obs_steps}, "
                 f"V={len(self.camera_names)} ({', '.join(self.camera_names)})"
             )
         tasks = obs.get(TASK)
@@ -225,41 +228,69 @@ class RobotDiftPolicy(nn.Module):
             raise KeyError(f"this policy uses proprioception: the batch needs {OBS_STATE!r} (B, To, Ds)")
         return b, t, v
 
+    def encode_latents(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 frames (..., 3, h, w) -> cached-able VAE latents (..., c, h', w') (frozen VAE, no grad)."""
+        if not isinstance(self.backbone, RobotDiftBackbone):
+            raise TypeError(f"{type(self.backbone).__name__} has no latent stage")
+        lead = images.shape[:-3]
+        x = preprocess_images(images.to(self.action_min.device), self.image_size).flatten(0, -4)
+        z = self.backbone.encode_latents(x, "0_1")
+        return z.reshape(*lead, *z.shape[1:])
+
+    def encode_frames(
+        self, frames: torch.Tensor, tasks: list[str], latents: bool = False, extra_maps: tuple[str, ...] = ()
+    ) -> tuple[torch.Tensor, dict[str, Any]]:
+        """Per-frame observation embedding: frames (N, V, 3, h, w) uint8 (or latents (N, V, c, h', w')
+        with `latents=True`) and N instructions -> (e (N, E), backbone features).
+
+        All N*V images go through the backbone in one batched pass; the readout maxes over views.
+        Features: {"maps": {name: (N V, C, H, W)}, and for Robot-DIFT "z0", "text_emb"}.
+        """
+        n, v = frames.shape[:2]
+        device = self.action_min.device
+        texts = [task for task in tasks for _ in range(v)]  # caption per image
+        maps = tuple(dict.fromkeys((*self.fpn.config.maps, *extra_maps)))
+        features: dict[str, Any] = {}
+        if isinstance(self.backbone, RobotDiftBackbone):
+            if latents:
+                z0 = frames.to(device).flatten(0, 1).float()  # (N V, c, h', w')
+            else:
+                z0 = self.backbone.encode_latents(
+                    preprocess_images(frames.to(device), self.image_size).flatten(0, 1)
+                )
+            text_emb = self.backbone.text_embeddings(texts, z0.shape[0])
+            backbone_maps = self.backbone.forward_latents(z0, maps=maps, text_emb=text_emb)
+            features.update(z0=z0, text_emb=text_emb)
+        else:
+            if latents:
+                raise ValueError(f"{type(self.backbone).__name__} takes images, not cached latents")
+            flat = preprocess_images(frames.to(device), self.image_size).flatten(0, 1)  # (N V, 3, S, S)
+            backbone_maps = self.backbone(flat, texts)
+        features["maps"] = backbone_maps
+        fused = rearrange(self.fpn(backbone_maps), "(n v) c h w -> n v c h w", v=v)  # M_v per view
+        text_tokens = self.readout_text(list(tasks)).to(fused.dtype)  # (N, N_l, C_l), cached per instruction
+        return self.readout(fused, text_tokens), features  # (N, E)
+
     def encode_obs(
         self, obs: Mapping[str, Any], return_features: bool = False, extra_maps: tuple[str, ...] = ()
     ):
         """Observation batch -> global conditioning (B, To*E (+ To*Ds)).
 
-        With `return_features`, also returns {"z0", "text_emb", "maps"} of the backbone pass (all
-        views and frames flattened into N = B*To*V) so Stage I can align those very maps.
+        Uses OBS_LATENTS (cached VAE latents) when present, else OBS_IMAGES. With
+        `return_features`, also returns the backbone features of the one pass over all B*To*V
+        images (so Stage I aligns exactly the maps the policy used).
         """
         b, t, v = self._check_obs(obs)
-        device = self.action_min.device
-        images = preprocess_images(obs[OBS_IMAGES].to(device), self.image_size)  # (B, To, V, 3, S, S)
-        flat = rearrange(images, "b t v c h w -> (b t v) c h w")
-        texts = [task for task in obs[TASK] for _ in range(t * v)]  # caption per image
-        maps = tuple(dict.fromkeys((*self.fpn.config.maps, *extra_maps)))
-        features: dict[str, Any] = {}
-        if isinstance(self.backbone, RobotDiftBackbone):
-            z0 = self.backbone.encode_latents(flat, "0_1")  # (N, c, h, w)
-            text_emb = self.backbone.text_embeddings(texts, z0.shape[0])
-            backbone_maps = self.backbone.forward_latents(z0, maps=maps, text_emb=text_emb)
-            features.update(z0=z0, text_emb=text_emb)
-        else:
-            backbone_maps = self.backbone(flat, texts)
-        features["maps"] = backbone_maps
-        fused = self.fpn(backbone_maps)  # (N, C, H, W)
-        fused = rearrange(fused, "(bt v) c h w -> bt v c h w", v=v)
-        text_tokens = self.readout_text(list(obs[TASK])).to(fused.dtype)  # (B, N_l, C_l), cached per task
-        text_tokens = text_tokens.repeat_interleave(t, dim=0)  # (B To, N_l, C_l)
-        emb = self.readout(fused, text_tokens)  # (B To, E)
+        cached = OBS_LATENTS in obs
+        frames = obs[OBS_LATENTS if cached else OBS_IMAGES].flatten(0, 1)  # (B To, V, ...)
+        tasks = [task for task in obs[TASK] for _ in range(t)]
+        emb, features = self.encode_frames(frames, tasks, latents=cached, extra_maps=extra_maps)  # (B To, E)
         cond = [rearrange(emb, "(b t) e -> b (t e)", b=b)]
         if self.use_state:
-            state = obs[OBS_STATE].to(device).float()  # (B, To, Ds)
+            state = obs[OBS_STATE].to(emb.device).float()  # (B, To, Ds)
             if state.shape != (b, t, self.config.state_dim) or not torch.isfinite(state).all():
                 raise ValueError(
-                    f"{OBS_STATE} must be finite (B={b}, To={t}, Ds={self.config.state_dim}); "
-                    f"got {tuple(state.shape)}"
+                    f"{OBS_STATE} must be finite (B={b}, To={t}, Ds={self.config.state_dim}); got {tuple(state.shape)}"
                 )
             cond.append(self._to_unit(state, self.state_min, self.state_max).flatten(1))
         cond = torch.cat(cond, dim=-1)
