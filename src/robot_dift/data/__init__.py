@@ -1,9 +1,11 @@
 """Demonstration datasets: readers (robomimic HDF5, LeRobot v3.0), training windows, statistics, caches.
 
-reader = open_dataset("demos.hdf5")                       # or a LeRobot v3.0 directory
-windows = WindowedDataset(reader, WindowConfig(image_size=64, in_memory=True))
-loader = DataLoader(windows, batch_size=64, shuffle=True, collate_fn=collate_windows)
-action_norm = MinMaxNormalizer.from_stats(dataset_stats(reader)["action"])
+Usage:
+
+    reader = open_dataset("demos.hdf5")                       # or a LeRobot v3.0 directory
+    windows = WindowedDataset(reader, WindowConfig(image_size=64, in_memory=True))
+    loader = DataLoader(windows, batch_size=64, shuffle=True, collate_fn=collate_windows)
+    action_norm = MinMaxNormalizer.from_stats(dataset_stats(reader)["action"])
 """
 
 from robot_dift.data.base import (

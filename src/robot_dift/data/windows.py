@@ -103,7 +103,8 @@ def resize_frames(frames: np.ndarray, size: tuple[int, int] | None) -> torch.Ten
     y = F.interpolate(
         x.float(), size=size, mode="bilinear", antialias=True, align_corners=False
     )  # (n, 3, H, W)
-    return y.round_().clamp_(0, 255).to(torch.uint8)
+    # out-of-place round: in-place round_ on this channels-last layout is ~1000x slower on CPU (torch 2.13)
+    return torch.round(y).clamp_(0, 255).to(torch.uint8).contiguous()
 
 
 class WindowedDataset(Dataset):
