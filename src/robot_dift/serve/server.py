@@ -590,19 +590,27 @@ def _run_cli(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(levelname)s %(message)s"
     )
-    if (args.policy is None) == (not args.dummy_policy):
-        raise SystemExit("robot-dift serve: give exactly one of --policy DIR or --dummy-policy")
+    if not args.verbose:  # websockets logs every connection and /healthz probe at INFO
+        logging.getLogger("websockets").setLevel(logging.WARNING)
+    dummy_options = {
+        "--dummy-cameras": args.dummy_cameras,
+        "--dummy-image-size": args.dummy_image_size,
+        "--dummy-compute-ms": args.dummy_compute_ms,
+    }
     if args.dummy_policy:
         from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig
 
         policy = DummyPolicy(
             DummyPolicyConfig(
-                camera_names=tuple(args.dummy_cameras.split(",")),
-                image_size=args.dummy_image_size,
-                compute_ms=args.dummy_compute_ms,
+                camera_names=tuple((args.dummy_cameras or "corner,gripperPOV").split(",")),
+                image_size=args.dummy_image_size or 64,
+                compute_ms=args.dummy_compute_ms or 0.0,
             )
         )
     else:
+        given = [name for name, value in dummy_options.items() if value is not None]
+        if given:
+            raise SystemExit(f"robot-dift serve: {', '.join(given)} only apply with --dummy-policy")
         from robot_dift.policy import load_policy  # lazy: the policy stack pulls torch/diffusers
 
         policy = load_policy(args.policy)
@@ -629,11 +637,21 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         + "\n\nSee robot_dift/serve/server.py for the request and reply layout; clients: "
         "robot_dift.serve.client.PolicyClient or openpi_client.WebsocketClientPolicy.",
     )
-    p.add_argument(
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument(
         "--policy", metavar="DIR", help="checkpoint directory, loaded with robot_dift.policy.load_policy"
     )
+    source.add_argument(
+        "--dummy-policy",
+        action="store_true",
+        help="serve the deterministic test policy (robot_dift.serve.dummy) instead of a checkpoint, "
+        "to check robot-side wiring; its actions are NOT a controller",
+    )
     p.add_argument(
-        "--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1, loopback only)"
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1, this machine only; the server has no authentication, "
+        "so listen on other interfaces only inside a trusted network)",
     )
     p.add_argument(
         "--port", type=int, default=8000, help="TCP port (default 8000, openpi's default; 0 = any free)"
@@ -646,19 +664,18 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "close the connection",
     )
     p.add_argument(
-        "--dummy-policy",
-        action="store_true",
-        help="serve the deterministic test policy (robot_dift.serve.dummy) instead of a checkpoint, "
-        "to check robot-side wiring; its actions are NOT a controller",
+        "--dummy-cameras",
+        default=None,
+        help="--dummy-policy camera names, comma-separated (default corner,gripperPOV)",
     )
     p.add_argument(
-        "--dummy-cameras", default="corner,gripperPOV", help="--dummy-policy camera names, comma-separated"
+        "--dummy-image-size", type=int, default=None, help="--dummy-policy square image side (default 64)"
     )
     p.add_argument(
-        "--dummy-image-size", type=int, default=64, help="--dummy-policy square image side (default 64)"
-    )
-    p.add_argument(
-        "--dummy-compute-ms", type=float, default=0.0, help="--dummy-policy added cost per call, ms"
+        "--dummy-compute-ms",
+        type=float,
+        default=None,
+        help="--dummy-policy added cost per call, ms (default 0)",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="log every rejected request")
     p.set_defaults(func=_run_cli)

@@ -1,0 +1,86 @@
+"""`robot-dift serve` from the command line, and the real Robot-DIFT policy behind the server."""
+
+import os
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from robot_dift.serve.client import PolicyClient
+from robot_dift.serve.server import serve_in_background
+
+
+def test_cli_serves_until_sigint():
+    cmd = [
+        sys.executable,
+        "-m",
+        "robot_dift.cli",
+        "serve",
+        "--dummy-policy",
+        "--port",
+        "0",
+        "--dummy-image-size",
+        "16",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()  # "serving on ws://127.0.0.1:PORT"
+        assert line.startswith("serving on ws://127.0.0.1:"), (
+            line,
+            proc.stderr.read() if proc.poll() else "",
+        )
+        port = int(line.rsplit(":", 1)[1])
+        with PolicyClient(port=port) as client:
+            assert client.get_server_metadata()["image_size"] == 16
+            image = np.zeros((16, 16, 3), np.uint8)
+            reply = client.infer({"images": {"corner": image, "gripperPOV": image}, "prompt": ""})
+            assert reply["actions"].shape == (15, 4)
+        os.kill(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["serve"], "one of the arguments --policy --dummy-policy is required"),
+        (
+            ["serve", "--policy", "x", "--dummy-compute-ms", "5"],
+            "--dummy-compute-ms only apply with --dummy-policy",
+        ),
+        (["serve", "--dummy-policy", "--max-message-mb", "-1"], "must be a positive number"),
+    ],
+)
+def test_cli_rejects_bad_arguments(argv, message):
+    proc = subprocess.run(
+        [sys.executable, "-m", "robot_dift.cli", *argv], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode != 0 and message in proc.stderr
+
+
+def test_real_tiny_policy_behind_the_server(tmp_path):
+    from robot_dift.policy import load_policy
+    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
+
+    RobotDiftPolicy(PolicyConfig(preset="tiny", use_state=True, state_dim=4)).save_pretrained(
+        tmp_path / "policy"
+    )
+    policy = load_policy(tmp_path / "policy")
+    with serve_in_background(policy) as srv, PolicyClient(port=srv.port) as client:
+        meta = client.get_server_metadata()
+        assert meta["state_dim"] == 4 and meta["actions_length"] == policy.horizon - policy.n_obs_steps + 1
+        s = meta["image_size"]
+        rng = np.random.default_rng(0)
+        obs = {
+            "images": {c: rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for c in meta["camera_names"]},
+            "prompt": "press the button",
+            "state": np.zeros(4, np.float32),
+        }
+        first = client.infer(obs)["actions"]
+        second = client.infer(obs)["actions"]
+    assert first.shape == second.shape == (meta["actions_length"], meta["action_dim"])
+    assert np.isfinite(first).all() and np.isfinite(second).all()
