@@ -107,6 +107,17 @@ def test_roundtrip_actions_exact_images_within_codec_tolerance(dataset):
         assert int(np.argmin(errs)) == f
 
 
+def test_reader_pickles_for_dataloader_workers(dataset):
+    import pickle
+
+    root, eps, _ = dataset
+    r = open_dataset(root)
+    r.read_actions(0)  # fills the parquet table cache
+    r2 = pickle.loads(pickle.dumps(r))
+    np.testing.assert_array_equal(r2.read_actions(3), eps[3].actions)
+    assert r2.fingerprint == r.fingerprint
+
+
 def test_precomputed_stats_and_subset(dataset):
     root, eps, _ = dataset
     r = open_dataset(root)
@@ -136,6 +147,15 @@ def test_convert_hdf5_to_lerobot_with_mpeg4(tmp_path):
     assert err < CODEC_MEAN_TOL
     with pytest.raises(FileExistsError):
         write_lerobot_v3(tmp_path / "conv", eps, fps=20)
+
+
+def test_av1_like_lerobot_default(tmp_path):
+    eps = make_episodes((5,))
+    write_lerobot_v3(tmp_path / "av1", eps, fps=10, codec="libsvtav1", crf=30)
+    r = open_dataset(tmp_path / "av1")
+    assert r.info["features"]["observation.images.wrist"]["info"]["video.codec"] == "av1"
+    err = np.abs(r.read_images(0, "wrist").astype(int) - eps[0].images["wrist"].astype(int)).mean()
+    assert err < 2 * CODEC_MEAN_TOL
 
 
 def test_instruction_from_tasks_parquet_without_tasks_column(dataset, tmp_path):
@@ -192,6 +212,24 @@ def test_format_errors(dataset, tmp_path):
         open_dataset(root, cameras=["top"])
     with pytest.raises(DatasetFormatError, match=r"features has no 'actions'"):
         open_dataset(root, action_key="actions")
+
+
+def test_shapes_disagreeing_with_info_json(dataset, tmp_path):
+    root, _, _ = dataset
+    bad = _copy(root, tmp_path, "shapes")
+    info = json.loads((bad / "meta/info.json").read_text())
+    info["features"]["action"]["shape"] = [6]
+    info["features"]["observation.images.front"]["shape"] = [32, 32, 3]
+    (bad / "meta/info.json").write_text(json.dumps(info))
+    r = open_dataset(bad)
+    with pytest.raises(
+        DatasetFormatError, match=r"file-000.parquet:action: expected 6 rows of 6 values, got 42 values"
+    ):
+        r.read_actions(0)
+    with pytest.raises(
+        DatasetFormatError, match=r"file-000.mp4: frames are \(24, 32, 3\), info.json says \(32, 32, 3\)"
+    ):
+        r.read_images(0, "front", [0])
 
 
 def test_truncated_video_and_parquet(dataset, tmp_path):

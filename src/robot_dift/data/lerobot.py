@@ -666,10 +666,12 @@ def write_lerobot_v3(
 
     Episodes are written to data / video files of `episodes_per_file` episodes each (None: one
     file), `chunks_size` files per chunk directory, cameras as `observation.images.<camera>`
-    video features (real MP4: libx264 when PyAV has it, else mpeg4; `gop` frames between
-    keyframes, LeRobot uses 2 for fast random access), state as `observation.state`.
+    video features (real MP4: libx264 when PyAV has it, else mpeg4; LeRobot's own default is
+    "libsvtav1" with crf 30; `gop` frames between keyframes, LeRobot uses 2 for fast random
+    access), state as `observation.state`.
     The directory is assembled next to `root` and renamed into place when complete.
     """
+    import av
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -832,7 +834,7 @@ def write_lerobot_v3(
                 "info": {
                     "video.height": h,
                     "video.width": w,
-                    "video.codec": "h264" if codec == "libx264" else codec,
+                    "video.codec": av.codec.Codec(codec, "w").canonical_name,  # h264, av1, mpeg4
                     "video.pix_fmt": pix_fmt,
                     "video.is_depth_map": False,
                     "video.fps": fps,
