@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from robot_dift.serve.client import PolicyClient
-from robot_dift.serve.server import serve_in_background
+from robot_dift.serve.server import ServerConfig, serve_in_background
 
 
 def test_cli_serves_until_sigint():
@@ -70,17 +70,24 @@ def test_real_tiny_policy_behind_the_server(tmp_path):
         tmp_path / "policy"
     )
     policy = load_policy(tmp_path / "policy")
-    with serve_in_background(policy) as srv, PolicyClient(port=srv.port) as client:
-        meta = client.get_server_metadata()
-        assert meta["state_dim"] == 4 and meta["actions_length"] == policy.horizon - policy.n_obs_steps + 1
-        s = meta["image_size"]
-        rng = np.random.default_rng(0)
-        obs = {
-            "images": {c: rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for c in meta["camera_names"]},
-            "prompt": "press the button",
-            "state": np.zeros(4, np.float32),
-        }
-        first = client.infer(obs)["actions"]
-        second = client.infer(obs)["actions"]
-    assert first.shape == second.shape == (meta["actions_length"], meta["action_dim"])
-    assert np.isfinite(first).all() and np.isfinite(second).all()
+    with serve_in_background(policy, config=ServerConfig(seed=7)) as srv:
+        episodes = []
+        for _ in range(2):  # two robots, one episode each, the same observations
+            with PolicyClient(port=srv.port) as client:
+                meta = client.get_server_metadata()
+                s = meta["image_size"]
+                rng = np.random.default_rng(0)
+                obs = {
+                    "images": {
+                        c: rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for c in meta["camera_names"]
+                    },
+                    "prompt": "press the button",
+                    "state": np.zeros(4, np.float32),
+                }
+                episodes.append([client.infer(obs)["actions"] for _ in range(2)])
+    assert meta["state_dim"] == 4 and meta["actions_length"] == policy.horizon - policy.n_obs_steps + 1
+    (a1, a2), (b1, b2) = episodes
+    assert a1.shape == (meta["actions_length"], meta["action_dim"]) and np.isfinite(a1).all()
+    np.testing.assert_array_equal(a1, b1)  # seeded per episode: same observations, same actions
+    np.testing.assert_array_equal(a2, b2)
+    assert not np.array_equal(a1, a2)  # the noise moves on within an episode

@@ -10,7 +10,7 @@ import pytest
 import torch
 from websockets.sync.client import connect
 
-from robot_dift.constants import OBS_IMAGES, OBS_STATE
+from robot_dift.constants import OBS_IMAGES, OBS_IS_PAD, OBS_STATE
 from robot_dift.serve import wire
 from robot_dift.serve.client import PolicyClient, PolicyServerError
 from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig, expected_dummy_actions
@@ -88,9 +88,11 @@ def test_history_pads_then_slides_and_resets(server, policy):
     with PolicyClient(port=server.port) as client:
         client.infer(make_obs(10, state=STATE))
         assert seen_frames()[0] == [10, 10]  # first frame repeated to fill To
+        assert policy.last_obs[OBS_IS_PAD].tolist() == [[True, False]]
         client.infer(make_obs(20, state=STATE + 1))
         frames, state = seen_frames()
         assert frames == [10, 20] and state == pytest.approx([0.1, 1.1])
+        assert policy.last_obs[OBS_IS_PAD].tolist() == [[False, False]]
         assert client.observe(make_obs(30, state=STATE))["history"] == 2
         n_calls = policy.n_calls
         client.infer(make_obs(40, state=STATE))

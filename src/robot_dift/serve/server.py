@@ -14,7 +14,8 @@ Protocol (one connection = one robot; every message is msgpack-numpy, see `robot
         "infer": bool}                      # optional, default True; False = only record the frame
    The server keeps the last To frames per connection. At an episode start (a new connection or
    "reset": True) the history holds one frame, which is repeated to fill To slots (Diffusion
-   Policy's convention: pad before with the first observation).
+   Policy's convention: pad before with the first observation; OBS_IS_PAD marks those slots),
+   exactly as closed-loop evaluation (robot_dift.eval.rollout) builds its batches.
 3. The reply to an inference request is
        {"actions": (H - To + 1, action_dim) float32,
         "server_timing": {"decode_ms", "queue_ms", "infer_ms", "total_ms", "prev_total_ms"?}}
@@ -38,7 +39,9 @@ first observation and "infer": False observations for the To-1 steps before each
 The policy runs in a worker thread (`asyncio.to_thread`) under one lock, so the event loop keeps
 answering other connections, pings and /healthz (HTTP 200) while a forward runs. Because one policy
 object serves every connection, `policy.reset()` is called whenever the connection it serves
-changes, so no per-episode cache inside the policy leaks from one robot to another.
+changes, so no per-episode cache inside the policy leaks from one robot to another. With
+`ServerConfig.seed` (`--seed`) each episode draws its sampling noise from its own generator seeded
+at the episode start, so the same observations give the same actions whatever else is served.
 """
 
 from __future__ import annotations
@@ -83,6 +86,7 @@ class ServerConfig:
     max_prompt_chars: int = 4096
     ping_interval_s: float | None = 20.0  # websocket keep-alive; None disables
     ping_timeout_s: float | None = 60.0  # a CPU forward at paper scale takes seconds
+    seed: int | None = None  # seeds the sampling noise per episode: same observations -> same actions
 
     def __post_init__(self) -> None:
         if self.max_message_bytes < 1024:
@@ -94,6 +98,8 @@ class ServerConfig:
             )
         if self.max_prompt_chars < 0:
             raise ValueError(f"max_prompt_chars must be >= 0, got {self.max_prompt_chars=}")
+        if self.seed is not None and self.seed < 0:
+            raise ValueError(f"seed must be >= 0 or None, got {self.seed=}")
         for name in ("ping_interval_s", "ping_timeout_s"):
             value = getattr(self, name)
             if value is not None and not value > 0:
@@ -331,15 +337,19 @@ class History:
         return images, state, n_pad
 
 
-def observation_batch(images: np.ndarray, state: np.ndarray | None, prompt: str, use_state: bool) -> dict:
-    """The policy's observation batch (B = 1) from one connection's window."""
+def observation_batch(
+    images: np.ndarray, state: np.ndarray | None, n_pad: int, prompt: str, use_state: bool
+) -> dict:
+    """The policy's observation batch (B = 1) from one connection's window (as closed-loop eval builds it)."""
     import torch
 
-    from robot_dift.constants import OBS_IMAGES, OBS_STATE, TASK
+    from robot_dift.constants import OBS_IMAGES, OBS_IS_PAD, OBS_STATE, TASK
 
+    to = images.shape[0]
     batch: dict[str, Any] = {
         OBS_IMAGES: torch.from_numpy(images).permute(0, 1, 4, 2, 3).contiguous()[None],  # (1, To, V, 3, h, w)
         TASK: [prompt],
+        OBS_IS_PAD: (torch.arange(to) < n_pad)[None],  # (1, To) bool, True for the repeated first frame
     }
     if use_state:
         batch[OBS_STATE] = torch.from_numpy(state)[None]  # (1, To, Ds)
@@ -429,15 +439,17 @@ class PolicyServer:
                 {"observed": True, "history": len(session.history.frames), "server_timing": timing}
             )
 
-        images, state, _ = session.history.window()
-        batch = observation_batch(images, state, obs.prompt, self.spec.use_state)
+        images, state, n_pad = session.history.window()
+        batch = observation_batch(images, state, n_pad, obs.prompt, self.spec.use_state)
         t_wait = time.perf_counter()
         async with self._lock:
             t_start = time.perf_counter()
             must_reset = session.new_episode or self._served_session is not session
+            if session.new_episode and self.config.seed is not None:
+                session.generator = self._new_generator()
             self._served_session = session
             session.new_episode = False
-            trajectory = await asyncio.to_thread(self._predict, batch, must_reset)
+            trajectory = await asyncio.to_thread(self._predict, batch, must_reset, session.generator)
             t_end = time.perf_counter()
         self.stats["inferences"] += 1
         actions = self._check_trajectory(trajectory)[self.spec.actions_start_index :]  # (H - To + 1, Da)
@@ -448,13 +460,22 @@ class PolicyServer:
         )
         return wire.packb({"actions": actions, "server_timing": timing})
 
-    def _predict(self, batch: dict, must_reset: bool) -> Any:
+    def _predict(self, batch: dict, must_reset: bool, generator: Any) -> Any:
         import torch
 
         with torch.inference_mode():
             if must_reset:
                 self.policy.reset()
-            return self.policy.predict_trajectory(batch)
+            return self.policy.predict_trajectory(batch, generator=generator)
+
+    def _new_generator(self) -> Any:
+        """A generator on the policy's device seeded with `config.seed` (one per episode)."""
+        import torch
+
+        device = getattr(self.policy, "device", None)
+        if device is None and isinstance(self.policy, torch.nn.Module):
+            device = next((t.device for t in (*self.policy.parameters(), *self.policy.buffers())), None)
+        return torch.Generator(device=device or "cpu").manual_seed(self.config.seed)
 
     def _check_trajectory(self, trajectory: Any) -> np.ndarray:
         want = (1, self.spec.horizon, self.spec.action_dim)
@@ -503,6 +524,7 @@ class _Session:
     def __init__(self, n_obs_steps: int) -> None:
         self.history = History(n_obs_steps)
         self.new_episode = True
+        self.generator: Any = None  # per-episode sampling noise when ServerConfig.seed is set
 
 
 def _bound_port(server: Server) -> int:
@@ -617,6 +639,7 @@ def _run_cli(args: argparse.Namespace) -> int:
     config = ServerConfig(
         max_message_bytes=int(args.max_message_mb * 2**20),
         hard_max_message_bytes=int(max(args.max_message_mb * 4, 64) * 2**20),
+        seed=args.seed,
     )
     serve_policy(policy, args.host, args.port, config)
     return 0
@@ -676,6 +699,13 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         type=float,
         default=None,
         help="--dummy-policy added cost per call, ms (default 0)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed the policy's sampling noise at every episode start (reproducible replies); "
+        "default: torch's global RNG",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="log every rejected request")
     p.set_defaults(func=_run_cli)
