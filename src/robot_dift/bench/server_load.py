@@ -190,6 +190,7 @@ def run_level(config: ServerLoadConfig, port: int, n_clients: int, progress: Any
 def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[str, Any]:
     from tqdm import tqdm
 
+    load_before = os.getloadavg()[0]
     ctx = mp.get_context("spawn")
     receive, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_server_process, args=(config, send), daemon=True)
@@ -227,6 +228,9 @@ def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[
             "websockets": websockets.__version__,
             "msgpack": ".".join(map(str, msgpack.version)),
             "transport": f"loopback {HOST}, server in its own process, clients as threads of one process",
+            # other work on the machine inflates latency: record the 1-minute load average around the run
+            "loadavg_1min_before": load_before,
+            "loadavg_1min_after": os.getloadavg()[0],
         },
         "results": results,
     }
@@ -240,6 +244,8 @@ def format_table(report: dict[str, Any]) -> str:
         f"{c['requests_per_client']} requests per client"
     )
     cols = f"{'clients':>7} {'req/s':>8} {'bound':>7} {'eff':>5} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'queue p50':>9} {'overhead p50':>12}"
+    m = report["machine"]
+    head += f"\n{m['cpu_count']} CPUs, 1-min load average {m['loadavg_1min_before']:.1f} -> {m['loadavg_1min_after']:.1f}"
     lines = [head, cols, "-" * len(cols)]
     for r in report["results"]:
         lat = r["latency_ms"]

@@ -503,6 +503,7 @@ class PolicyServer:
             port,
             process_request=self.process_request,
             max_size=c.hard_max_message_bytes,
+            max_queue=4,  # request/reply: a client has one message in flight; bounds buffered bytes
             compression=None,
             ping_interval=c.ping_interval_s,
             ping_timeout=c.ping_timeout_s,
