@@ -131,6 +131,11 @@ def test_precomputed_stats_and_subset(dataset):
     assert sub.precomputed_stats() is None  # stats.json covers all episodes, not this subset
     np.testing.assert_array_equal(sub.read_actions(1), eps[1].actions)
     assert sub.fingerprint != r.fingerprint
+    flipped = LeRobotV3Reader(root, flip="rotate180")
+    np.testing.assert_array_equal(
+        flipped.read_images(2, "front", [1]), r.read_images(2, "front", [1])[:, ::-1, ::-1]
+    )
+    assert flipped.fingerprint != r.fingerprint
     with pytest.raises(ValueError, match=r"episodes \[9\] not in"):
         LeRobotV3Reader(root, episodes=[9])
 

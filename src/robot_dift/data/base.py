@@ -21,8 +21,12 @@ import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+
+FlipMode = Literal["none", "vertical", "rotate180"]
+FLIP_MODES: tuple[str, ...] = ("none", "vertical", "rotate180")
 
 
 class DatasetFormatError(ValueError):
@@ -43,6 +47,17 @@ def hash_json(obj: object, length: int = 16) -> str:
     """Short stable hash of a JSON-serialisable object (keys sorted)."""
     blob = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:length]
+
+
+def apply_flip(frames: np.ndarray, flip: str) -> np.ndarray:
+    """Flip (n, h, w, 3) frames: "none", "vertical" (rows) or "rotate180" (rows and columns)."""
+    if flip == "none":
+        return frames
+    if flip == "vertical":
+        return np.ascontiguousarray(frames[:, ::-1])
+    if flip == "rotate180":
+        return np.ascontiguousarray(frames[:, ::-1, ::-1])
+    raise ValueError(f"flip={flip!r}; expected one of {FLIP_MODES}")
 
 
 def as_frame_indices(frame_indices: Sequence[int] | np.ndarray | None, length: int, where: str) -> np.ndarray:

@@ -32,16 +32,17 @@ from typing import Literal
 import numpy as np
 
 from robot_dift.data.base import (
+    FLIP_MODES,
     DatasetFormatError,
     Episode,
     EpisodeReader,
+    FlipMode,
+    apply_flip,
     as_frame_indices,
     file_fingerprint,
     hash_json,
 )
 
-FlipMode = Literal["none", "vertical", "rotate180"]
-FLIP_MODES: tuple[str, ...] = ("none", "vertical", "rotate180")
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
 _IMAGE_SUFFIXES = ("_image", "_rgb")
 DEFAULT_STATE_KEY = "robot0_proprio"  # what our demo writer stores: (T, 4) hand xyz + gripper
@@ -66,17 +67,6 @@ def _json_attr(attrs, name: str, where: str) -> dict | None:
     if not isinstance(value, dict):
         raise DatasetFormatError(f"{where}.attrs[{name!r}] must be a JSON object, got {type(value).__name__}")
     return value
-
-
-def apply_flip(frames: np.ndarray, flip: str) -> np.ndarray:
-    """Flip (n, h, w, 3) frames; returns a contiguous array."""
-    if flip == "none":
-        return frames
-    if flip == "vertical":
-        return np.ascontiguousarray(frames[:, ::-1])
-    if flip == "rotate180":
-        return np.ascontiguousarray(frames[:, ::-1, ::-1])
-    raise ValueError(f"flip={flip!r}; expected one of {FLIP_MODES}")
 
 
 class RobomimicHDF5Reader(EpisodeReader):

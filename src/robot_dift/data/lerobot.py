@@ -38,9 +38,12 @@ from typing import Literal
 import numpy as np
 
 from robot_dift.data.base import (
+    FLIP_MODES,
     DatasetFormatError,
     Episode,
     EpisodeReader,
+    FlipMode,
+    apply_flip,
     as_frame_indices,
     file_fingerprint,
     hash_json,
@@ -143,6 +146,8 @@ class LeRobotV3Reader(EpisodeReader):
         state_key: the state feature; "auto" = "observation.state" when present; None = no state.
         episodes: episode_index values to read (e.g. a subset of DROID); None = all.
         instruction: override the instruction of every episode.
+        flip: "none", "vertical" or "rotate180", applied to every decoded frame (to match the
+            orientation the policy sees in closed loop; see `robot_dift.data.hdf5` on LIBERO).
         tolerance_s: how far a decoded frame's timestamp may be from the requested one (LeRobot's
             default is 1e-4 s).
     """
@@ -155,11 +160,15 @@ class LeRobotV3Reader(EpisodeReader):
         state_key: str | Literal["auto"] | None = "auto",
         episodes: Sequence[int] | None = None,
         instruction: str | None = None,
+        flip: FlipMode = "none",
         tolerance_s: float = 1e-4,
     ) -> None:
         self._root = Path(root)
         if tolerance_s <= 0:
             raise ValueError(f"tolerance_s must be > 0, got {tolerance_s}")
+        if flip not in FLIP_MODES:
+            raise ValueError(f"flip={flip!r}; expected one of {FLIP_MODES}")
+        self._flip = flip
         self._tolerance_s = float(tolerance_s)
         self._instruction_override = instruction
         self._tables: dict[Path, object] = {}
@@ -231,6 +240,7 @@ class LeRobotV3Reader(EpisodeReader):
                 "action": action_key,
                 "state": state_key,
                 "instruction": instruction,
+                "flip": flip,
             }
         )
 
@@ -533,7 +543,7 @@ class LeRobotV3Reader(EpisodeReader):
             where = f"{self._data_file(i)}:{key}"
         if frames.shape[1:] != (h, w, 3):
             raise DatasetFormatError(f"{where}: frames are {frames.shape[1:]}, info.json says {(h, w, 3)}")
-        return frames
+        return apply_flip(frames, self._flip)
 
     def _decode_image_column(self, i: int, key: str, idx: np.ndarray) -> np.ndarray:
         import io
