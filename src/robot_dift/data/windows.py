@@ -103,8 +103,9 @@ def resize_frames(frames: np.ndarray, size: tuple[int, int] | None) -> torch.Ten
     y = F.interpolate(
         x.float(), size=size, mode="bilinear", antialias=True, align_corners=False
     )  # (n, 3, H, W)
-    # out-of-place round: in-place round_ on this channels-last layout is ~1000x slower on CPU (torch 2.13)
-    return torch.round(y).clamp_(0, 255).to(torch.uint8).contiguous()
+    # +0.5 then truncate = round half up (values are >= 0). Not torch.round: on this CPU with busy
+    # cores its multi-threaded kernel took ~10-20 ms for a (2, 3, 32, 32) tensor (0.2 ms single-threaded).
+    return y.add_(0.5).clamp_(0, 255).to(torch.uint8).contiguous()
 
 
 class WindowedDataset(Dataset):
