@@ -265,3 +265,25 @@ def test_policy_batch_layout(server, policy):
     assert images.dtype == torch.uint8 and tuple(images.shape) == (1, 2, 2, 3, SIZE, SIZE)
     chw = torch.from_numpy(obs["images"]["gripperPOV"]).permute(2, 0, 1)
     assert torch.equal(images[0, 1, 1], chw)  # view order = camera_names, HWC -> CHW
+
+
+def test_client_accepts_a_uri_and_names_a_missing_server(server):
+    with PolicyClient(server.url) as client:
+        assert client.uri == server.url and client.get_server_metadata()["policy_name"] == "dummy"
+    with pytest.raises(ConnectionError, match="no policy server at ws://127.0.0.1:1 "):
+        PolicyClient("127.0.0.1", 1, connect_timeout_s=2)
+
+
+def test_broker_plays_chunks_and_rejects_a_horizon_longer_than_the_chunk(server, policy):
+    from robot_dift.serve.client import ActionChunkBroker
+
+    with PolicyClient(port=server.port) as client:
+        with pytest.raises(ValueError, match=r"action_horizon must be in 1\.\.15"):
+            ActionChunkBroker(client, action_horizon=16)
+        broker = ActionChunkBroker(client, action_horizon=3)
+        broker.reset()
+        steps = [broker.infer(make_obs(10 * i, state=STATE))["actions"] for i in range(7)]
+    assert broker.n_plans == 3  # steps 0, 3, 6
+    want = expected_dummy_actions(policy.config, 0.0, float(STATE.mean()))[1:4].numpy()
+    np.testing.assert_allclose(np.stack(steps[:3]), want, atol=1e-6)
+    assert policy.last_obs[OBS_IMAGES][0, :, 0, 0, 0, 0].tolist() == [50, 60]  # frame 5 sent as observe-only

@@ -46,11 +46,12 @@ class PolicyClient:
         timeout_s: float | None = 120.0,
         wait_for_server_s: float = 0.0,
     ) -> None:
-        """`timeout_s` bounds each reply (None waits forever); `wait_for_server_s` retries the
+        """`host` is a host name or a full "ws://host:port" URI (then `port` is unused);
+        `timeout_s` bounds each reply (None waits forever); `wait_for_server_s` retries the
         connection that long (e.g. while a server process is still loading its checkpoint)."""
         if wait_for_server_s < 0:
             raise ValueError(f"wait_for_server_s must be >= 0, got {wait_for_server_s=}")
-        self.uri = host if host.startswith("ws") else f"ws://{host}:{port}"
+        self.uri = host if host.startswith(("ws://", "wss://")) else f"ws://{host}:{port}"
         self.timeout_s = timeout_s
         deadline = time.monotonic() + wait_for_server_s
         while True:
