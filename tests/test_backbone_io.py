@@ -244,3 +244,22 @@ def test_cached_latents_give_the_same_actions_as_images():
     a = policy.predict_trajectory(obs, torch.Generator().manual_seed(3))
     b = policy.predict_trajectory({OBS_LATENTS: latents, TASK: obs[TASK]}, torch.Generator().manual_seed(3))
     assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_dp_resnet_reference_policy_roundtrip(tmp_path):
+    policy = _policy(encoder="dp_resnet", resnet_width=16).eval()
+    assert policy.fpn is None and policy.backbone.map_channels() == {"res4": 128}
+    obs = _obs()
+    a = policy.predict_action_chunk(obs, torch.Generator().manual_seed(2))
+    policy.train()
+    loss, _ = policy.compute_loss({**obs, ACTION: torch.randn(2, 16, 4)})
+    loss.backward()
+    assert policy.backbone.stem[0].weight.grad is not None  # trained from scratch
+    policy.eval().save_pretrained(tmp_path / "dp")
+    assert not (tmp_path / "dp" / "backbone").exists()
+    from robot_dift.policy import load_policy
+
+    b = load_policy(tmp_path / "dp").predict_action_chunk(obs, torch.Generator().manual_seed(2))
+    assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="encoder"):
+        PolicyConfig(encoder="resnet50")

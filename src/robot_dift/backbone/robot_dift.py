@@ -24,6 +24,7 @@ from robot_dift.backbone.student import StudentUNet
 from robot_dift.backbone.text import CachedTextEncoder
 from robot_dift.backbone.unet_maps import validate_map_names
 from robot_dift.constants import DEFAULT_FPN_MAPS
+from robot_dift.io_utils import atomic_dir
 
 BACKBONE_CONFIG = "robot_dift_backbone.json"
 BACKBONE_WEIGHTS = "robot_dift_backbone.safetensors"
@@ -112,17 +113,18 @@ class RobotDiftBackbone(FeatureBackbone):
     def save_pretrained(
         self, path: str | os.PathLike, fpn: torch.nn.Module | None = None, fpn_config: dict | None = None
     ) -> Path:
+        """Write the deployable backbone folder atomically (Student, VAE, text encoder, optional S2-FPN)."""
         path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
-        SDComponents(
-            self.student.unet, self.latents.vae, self.text.text_model, self.text.tokenizer, self.scheduler
-        ).save_pretrained(path)
-        tensors = {"student.timestep": self.student.timestep.detach().float().reshape(1).contiguous()}
-        if fpn is not None:
-            tensors.update({f"s2fpn.{k}": v.detach().contiguous() for k, v in fpn.state_dict().items()})
-        save_file(tensors, str(path / BACKBONE_WEIGHTS))
-        meta = {"kind": "robot_dift", "config": asdict(self.config), "fpn": fpn_config}
-        (path / BACKBONE_CONFIG).write_text(json.dumps(meta, indent=2))
+        with atomic_dir(path) as tmp:
+            SDComponents(
+                self.student.unet, self.latents.vae, self.text.text_model, self.text.tokenizer, self.scheduler
+            ).save_pretrained(tmp)
+            tensors = {"student.timestep": self.student.timestep.detach().float().reshape(1).contiguous()}
+            if fpn is not None:
+                tensors.update({f"s2fpn.{k}": v.detach().contiguous() for k, v in fpn.state_dict().items()})
+            save_file(tensors, str(tmp / BACKBONE_WEIGHTS))
+            meta = {"kind": "robot_dift", "config": asdict(self.config), "fpn": fpn_config}
+            (tmp / BACKBONE_CONFIG).write_text(json.dumps(meta, indent=2))
         return path
 
     @classmethod

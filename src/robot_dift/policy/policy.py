@@ -17,7 +17,7 @@ import os
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -30,6 +30,8 @@ from robot_dift.backbone.robot_dift import RobotDiftBackbone, RobotDiftBackboneC
 from robot_dift.backbone.sd import load_clip_text
 from robot_dift.backbone.text import CachedTextEncoder
 from robot_dift.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_LATENTS, OBS_STATE, TASK
+from robot_dift.io_utils import atomic_dir
+from robot_dift.policy.dp_encoder import ResNetGN, SpatialSoftmaxReadout
 from robot_dift.policy.head import DiffusionActionHead, HeadConfig
 from robot_dift.readout.language import LanguageReadout, ReadoutConfig
 from robot_dift.readout.s2fpn import S2FPN, FPNConfig
@@ -41,6 +43,8 @@ POLICY_WEIGHTS = "policy.safetensors"
 @dataclass
 class PolicyConfig:
     preset: str = "tiny"
+    encoder: Literal["robot_dift", "dp_resnet"] = "robot_dift"  # dp_resnet: Diffusion Policy's ResNet-18-GN
+    resnet_width: int = 64  # dp_resnet only: 64 = ResNet-18; smaller = a narrower ResNet of the same design
     sd_source: str | None = None  # overrides the preset's diffusion components (hub id or folder)
     backbone_dir: str | None = None  # an exported Robot-DIFT backbone (Stage II); wins over sd_source
     clip_text_source: str | None = None  # overrides the preset's readout text tower
@@ -67,6 +71,8 @@ class PolicyConfig:
         self.fpn = self.fpn or FPNConfig(**asdict(preset.fpn))
         self.readout = self.readout or ReadoutConfig(**asdict(preset.readout))
         self.head = self.head or HeadConfig(**asdict(preset.head))
+        if self.encoder not in ("robot_dift", "dp_resnet"):
+            raise ValueError(f"{self.encoder=}; allowed: 'robot_dift', 'dp_resnet'")
         if not self.camera_names:
             raise ValueError("camera_names is empty; give at least one camera")
         if self.n_obs_steps < 1 or self.n_action_steps < 1:
@@ -138,7 +144,9 @@ class RobotDiftPolicy(nn.Module):
 
         self.config = config
         preset = get_preset(config.preset)
-        if backbone is None:
+        if backbone is None and config.encoder == "dp_resnet":
+            backbone = ResNetGN(config.resnet_width)
+        elif backbone is None:
             if config.backbone_dir:
                 backbone, _, fpn_state = RobotDiftBackbone.from_pretrained(config.backbone_dir)
             else:
@@ -153,10 +161,19 @@ class RobotDiftPolicy(nn.Module):
                 *load_clip_text(config.clip_text_source or resolve_clip_text_source(preset))
             )
         self.readout_text = readout_text
-        self.fpn = S2FPN(config.fpn, backbone.map_channels())
-        if fpn_state:
-            self.fpn.load_state_dict(fpn_state)
-        self.readout = LanguageReadout(config.readout, self.fpn.out_channels, readout_text.dim)
+        if config.encoder == "dp_resnet":
+            self.fpn = None  # Diffusion Policy's encoder pools each view with a spatial softmax instead
+            self.readout = SpatialSoftmaxReadout(
+                backbone.map_channels()["res4"],
+                len(config.camera_names),
+                readout_text.dim,
+                out_dim=config.readout.out_dim,
+            )
+        else:
+            self.fpn = S2FPN(config.fpn, backbone.map_channels())
+            if fpn_state:
+                self.fpn.load_state_dict(fpn_state)
+            self.readout = LanguageReadout(config.readout, self.fpn.out_channels, readout_text.dim)
         cond_dim = config.n_obs_steps * (self.readout.out_dim + (config.state_dim if config.use_state else 0))
         self.head = DiffusionActionHead(config.head, config.action_dim, config.horizon, cond_dim)
         self.register_buffer("action_min", -torch.ones(config.action_dim))
@@ -249,7 +266,7 @@ class RobotDiftPolicy(nn.Module):
         n, v = frames.shape[:2]
         device = self.action_min.device
         texts = [task for task in tasks for _ in range(v)]  # caption per image
-        maps = tuple(dict.fromkeys((*self.fpn.config.maps, *extra_maps)))
+        maps = tuple(dict.fromkeys((*(self.fpn.config.maps if self.fpn else ()), *extra_maps)))
         features: dict[str, Any] = {}
         if isinstance(self.backbone, RobotDiftBackbone):
             if latents:
@@ -267,7 +284,10 @@ class RobotDiftPolicy(nn.Module):
             flat = preprocess_images(frames.to(device), self.image_size).flatten(0, 1)  # (N V, 3, S, S)
             backbone_maps = self.backbone(flat, texts)
         features["maps"] = backbone_maps
-        fused = rearrange(self.fpn(backbone_maps), "(n v) c h w -> n v c h w", v=v)  # M_v per view
+        visual = (
+            self.fpn(backbone_maps) if self.fpn is not None else backbone_maps["res4"]
+        )  # M_v (N V, C, H, W)
+        fused = rearrange(visual, "(n v) c h w -> n v c h w", v=v)
         text_tokens = self.readout_text(list(tasks)).to(fused.dtype)  # (N, N_l, C_l), cached per instruction
         return self.readout(fused, text_tokens), features  # (N, E)
 
@@ -334,24 +354,29 @@ class RobotDiftPolicy(nn.Module):
 
     # -- persistence ------------------------------------------------------------------------------
     def _own_state(self) -> dict[str, torch.Tensor]:
-        skip = ("backbone.", "readout_text.")
+        # a Robot-DIFT backbone is saved as its own diffusers folder; any other backbone goes in here
+        skip = (
+            ("backbone.", "readout_text.")
+            if isinstance(self.backbone, RobotDiftBackbone)
+            else ("readout_text.",)
+        )
         return {k: v.detach().contiguous() for k, v in self.state_dict().items() if not k.startswith(skip)}
 
     def save_pretrained(self, path: str | os.PathLike) -> Path:
-        """Whole policy: policy_config.json, policy.safetensors, backbone/ (deployable), readout_text/."""
+        """Whole policy, written atomically: policy_config.json, policy.safetensors, readout_text/,
+        and for Robot-DIFT backbone/ (the deployable backbone folder)."""
         path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
-        if not isinstance(self.backbone, RobotDiftBackbone):
-            raise TypeError(
-                f"save_pretrained supports the Robot-DIFT backbone; got {type(self.backbone).__name__}"
-            )
-        self.backbone.save_pretrained(path / "backbone")
-        self.readout_text.text_model.save_pretrained(path / "readout_text" / "text_encoder")
-        self.readout_text.tokenizer.save_pretrained(path / "readout_text" / "tokenizer")
-        save_file(self._own_state(), str(path / POLICY_WEIGHTS))
-        config = self.config.to_dict()
-        config.update(backbone_dir=None, sd_source=None, clip_text_source=None)  # resolved to the subfolders
-        (path / POLICY_CONFIG).write_text(json.dumps(config, indent=2))
+        with atomic_dir(path) as tmp:
+            if isinstance(self.backbone, RobotDiftBackbone):
+                self.backbone.save_pretrained(tmp / "backbone")
+            self.readout_text.text_model.save_pretrained(tmp / "readout_text" / "text_encoder")
+            self.readout_text.tokenizer.save_pretrained(tmp / "readout_text" / "tokenizer")
+            save_file(self._own_state(), str(tmp / POLICY_WEIGHTS))
+            config = self.config.to_dict()
+            config.update(
+                backbone_dir=None, sd_source=None, clip_text_source=None
+            )  # resolved to the subfolders
+            (tmp / POLICY_CONFIG).write_text(json.dumps(config, indent=2))
         return path
 
     def save_backbone(self, path: str | os.PathLike) -> Path:
@@ -361,17 +386,25 @@ class RobotDiftPolicy(nn.Module):
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, **config_overrides) -> RobotDiftPolicy:
         path = Path(path)
-        for name in (POLICY_CONFIG, POLICY_WEIGHTS, "backbone", "readout_text"):
+        for name in (POLICY_CONFIG, POLICY_WEIGHTS, "readout_text"):
             if not (path / name).exists():
                 raise FileNotFoundError(f"{str(path)!r} is not a saved Robot-DIFT policy: missing {name}")
         data = json.loads((path / POLICY_CONFIG).read_text())
         data.update(config_overrides)
         config = PolicyConfig.from_dict(data)
-        backbone, _, _ = RobotDiftBackbone.from_pretrained(path / "backbone")
+        if config.encoder == "robot_dift":
+            if not (path / "backbone").is_dir():
+                raise FileNotFoundError(f"{str(path)!r} is not a saved Robot-DIFT policy: missing backbone/")
+            backbone, _, _ = RobotDiftBackbone.from_pretrained(path / "backbone")
+        else:
+            backbone = None  # built from the config; its weights are in policy.safetensors
         readout_text = CachedTextEncoder(*load_clip_text(path / "readout_text"))
         policy = cls(config, backbone=backbone, readout_text=readout_text)
         missing, unexpected = policy.load_state_dict(load_file(str(path / POLICY_WEIGHTS)), strict=False)
-        missing = [k for k in missing if not k.startswith(("backbone.", "readout_text."))]
+        frozen_parts = (
+            ("backbone.", "readout_text.") if config.encoder == "robot_dift" else ("readout_text.",)
+        )
+        missing = [k for k in missing if not k.startswith(frozen_parts)]
         if missing or unexpected:
             raise ValueError(
                 f"{path / POLICY_WEIGHTS}: missing tensors {missing[:5]}, unexpected {unexpected[:5]}"
