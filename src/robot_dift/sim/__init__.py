@@ -1,0 +1,13 @@
+"""Simulators behind one observation contract, task suites, and scripted demonstrations.
+
+    base.py           EnvConfig, make_env (dispatch by task name), SimulatorUnavailableError
+    metaworld_env.py  MetaWorld v3 gymnasium adapter (fast oriented rendering, scripted experts)
+    libero_env.py     LIBERO adapter (needs libero + assets), robocasa_env.py: RoboCasa adapter
+    suites.py         MW-24 (the paper's seven categories), its contact-sensitive subset, mw-cpu,
+                      mw-50, robocasa-24, libero-10; task-name validation
+    layouts.py        seeded layouts, training and evaluation seeds disjoint by construction
+    render.py         the fast MuJoCo camera renderer and the camera model (project_points)
+    demos.py          `robot-dift demos`: scripted-expert demonstrations -> robomimic HDF5
+
+Nothing heavy is imported here: importing a submodule pulls in only what it needs.
+"""

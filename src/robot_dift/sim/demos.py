@@ -481,7 +481,7 @@ def register_cli(subparsers) -> None:
         "--max-attempts",
         type=int,
         default=None,
-        help="attempts per task before giving up (default 2 x episodes + 10)",
+        help="attempts per task before giving up (default 2 x episodes + 10); exit code 1 if a task falls short",
     )
     p.add_argument(
         "--compression",
