@@ -53,7 +53,8 @@ def test_teacher_frozen_and_untouched_by_student_training(tiny_components):
     assert all(p.requires_grad for p in student.parameters())
     opt = torch.optim.Adam(params, lr=1e-2)
     z0, text = _latents()
-    loss, terms, tau = distill(z0, text, student(z0, text, MAPS))
+    loss, logs, tau = distill(z0, text, student(z0, text, MAPS))
+    terms = {k.split("/")[1] for k in logs if k.startswith("align/")}
     loss.backward()
     assert all(p.grad is None for p in teacher.parameters())  # no gradient reaches the Teacher
     assert student.timestep.grad is not None and student.timestep.grad.abs() > 0

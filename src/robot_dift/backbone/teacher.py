@@ -30,10 +30,17 @@ def sample_tau(
 
 
 def noise_latents(
-    scheduler: DDPMScheduler, z0: torch.Tensor, tau: torch.Tensor, generator: torch.Generator | None = None
+    scheduler: DDPMScheduler,
+    z0: torch.Tensor,
+    tau: torch.Tensor,
+    generator: torch.Generator | None = None,
+    noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """z_tau = sqrt(abar_tau) z0 + sqrt(1 - abar_tau) eps, eps ~ N(0, I) (paper Eq. 1 / S5.2)."""
-    eps = torch.randn(z0.shape, generator=generator, device=z0.device, dtype=z0.dtype)
+    if noise is not None:
+        eps = noise.to(z0)
+    else:
+        eps = torch.randn(z0.shape, generator=generator, device=z0.device, dtype=z0.dtype)
     return scheduler.add_noise(z0, eps, tau.to(z0.device))
 
 
@@ -66,9 +73,10 @@ class TeacherUNet(nn.Module):
         maps: Sequence[str],
         tau: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """Teacher maps f^(k)_tau at z_tau built from z0 (N, c, h, w); returns (maps, tau (N,))."""
         if tau is None:
             tau = sample_tau(z0.shape[0], self.tau_low, self.tau_high, z0.device, generator)
-        z_tau = noise_latents(self.scheduler, z0, tau, generator)  # (N, c, h, w)
+        z_tau = noise_latents(self.scheduler, z0, tau, generator, noise)  # (N, c, h, w)
         return self.extractor(z_tau, tau, text_emb.to(z0.dtype), maps), tau

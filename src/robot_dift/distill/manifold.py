@@ -20,7 +20,7 @@ from torch import nn
 from robot_dift.backbone.teacher import TeacherUNet
 from robot_dift.backbone.unet_maps import validate_map_names
 from robot_dift.constants import UNET_MAP_NAMES
-from robot_dift.distill.alignment import LambdaMode, alignment_loss
+from robot_dift.distill.alignment import LambdaMode, alignment_loss, cosine_alignment_terms
 from robot_dift.distill.heads import ProjectionHeads
 
 
@@ -79,15 +79,26 @@ class ManifoldDistillation(nn.Module):
         student_maps: Mapping[str, torch.Tensor],
         tau: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
+        raw_cos_maps: tuple[str, ...] = ("us3", "us6", "us8"),
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
         """z0 (N, c, h, w) with views flattened into N; student_maps {k: (N, C_k, H_k, W_k)}.
 
-        Returns (L_align, {k: 1 - cos term}, tau (N,)).
+        `tau` (N,) and the noise eps (N, c, h, w) of z_tau may be given (keyed per sample by the
+        training loop); else drawn here. Returns (L_align, logs, tau): logs hold each map's
+        (1 - cos) term as "align/<k>" and the raw Student-Teacher cosine (no head) as "raw_cos/<k>".
         """
         missing = [k for k in self.config.maps if k not in student_maps]
         if missing:
             raise KeyError(f"student maps lack {missing} needed for alignment")
-        teacher_maps, tau = self.teacher(z0, text_emb, self.config.maps, tau=tau, generator=generator)
+        teacher_maps, tau = self.teacher(
+            z0, text_emb, self.config.maps, tau=tau, generator=generator, noise=noise
+        )
         projected = self.heads({k: student_maps[k] for k in self.config.maps}, tau)
         loss, terms = alignment_loss(projected, teacher_maps, self.config.map_weights)
-        return loss, terms, tau
+        logs = {f"align/{k}": t.detach() for k, t in terms.items()}
+        with torch.no_grad():
+            for k in raw_cos_maps:
+                if k in teacher_maps:
+                    logs[f"raw_cos/{k}"] = 1.0 - cosine_alignment_terms({k: student_maps[k]}, teacher_maps)[k]
+        return loss, logs, tau

@@ -75,24 +75,41 @@ class DiffusionActionHead(nn.Module):
         actions: torch.Tensor,
         action_is_pad: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
+        timesteps: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """global_cond (B, G), normalised actions (B, H, Da) -> scalar epsilon-MSE."""
+        """global_cond (B, G), normalised actions (B, H, Da) -> scalar epsilon-MSE.
+
+        With `noise_samples_per_obs` = k each observation encoding serves k noise draws. `noise`
+        (B k, H, Da) and `timesteps` (B k,) may be given (e.g. keyed per sample so that the loss does
+        not depend on how a global batch is split over processes); else they are drawn here.
+        """
         k = self.config.noise_samples_per_obs
         if k > 1:
-            global_cond = global_cond.repeat_interleave(k, 0)  # (Bk, G): one encoding, k noise draws
+            global_cond = global_cond.repeat_interleave(k, 0)  # (B k, G): one encoding, k noise draws
             actions = actions.repeat_interleave(k, 0)
             action_is_pad = action_is_pad.repeat_interleave(k, 0) if action_is_pad is not None else None
-        noise = torch.randn(actions.shape, device=actions.device, dtype=actions.dtype, generator=generator)
-        t = torch.randint(
-            0,
-            self.config.num_train_timesteps,
-            (actions.shape[0],),
-            device=actions.device,
-            generator=generator,
-        )
-        noisy = self.scheduler.add_noise(actions, noise, t)  # (B, H, Da)
-        pred = self.unet(noisy, t, global_cond)
-        err = F.mse_loss(pred.float(), noise.float(), reduction="none")  # (B, H, Da)
+        if noise is None:
+            noise = torch.randn(
+                actions.shape, device=actions.device, dtype=actions.dtype, generator=generator
+            )
+        if timesteps is None:
+            timesteps = torch.randint(
+                0,
+                self.config.num_train_timesteps,
+                (actions.shape[0],),
+                device=actions.device,
+                generator=generator,
+            )
+        if noise.shape != actions.shape or timesteps.shape != actions.shape[:1]:
+            raise ValueError(
+                f"noise {tuple(noise.shape)} / timesteps {tuple(timesteps.shape)} must match actions "
+                f"{tuple(actions.shape)} (noise_samples_per_obs={k})"
+            )
+        noise, timesteps = noise.to(actions), timesteps.to(actions.device)
+        noisy = self.scheduler.add_noise(actions, noise, timesteps)  # (B k, H, Da)
+        pred = self.unet(noisy, timesteps, global_cond)
+        err = F.mse_loss(pred.float(), noise.float(), reduction="none")  # (B k, H, Da)
         if self.config.mask_padding_loss and action_is_pad is not None:
             keep = (~action_is_pad)[..., None].float()
             return (err * keep).sum() / (keep.sum() * self.action_dim).clamp_min(1.0)
