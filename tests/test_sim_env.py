@@ -44,6 +44,14 @@ def test_reset_step_shapes_and_dtypes(env):
         env.step(np.array([np.nan, 0, 0, 0]))
 
 
+def test_gymnasium_env_checker_passes():
+    from gymnasium.utils.env_checker import check_env
+
+    e = make_env(EnvConfig("reach-v3", image_size=32))
+    check_env(e)
+    e.close()
+
+
 def test_orient_image_rotates_180():
     img = np.arange(6).reshape(2, 3)
     np.testing.assert_array_equal(orient_image(img, True), [[5, 4, 3], [2, 1, 0]])

@@ -79,7 +79,11 @@ class MetaWorldEnv(gym.Env):
                 "images": gym.spaces.Dict(
                     {cam: gym.spaces.Box(0, 255, (s, s, 3), np.uint8) for cam in self.camera_names}
                 ),
-                "state": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
+                # MetaWorld clips its observation to these bounds (hand limits, gripper in [-1, 1])
+                "state": gym.spaces.Box(
+                    env.sawyer_observation_space.low[:STATE_DIM].astype(np.float32),
+                    env.sawyer_observation_space.high[:STATE_DIM].astype(np.float32),
+                ),
                 "instruction": gym.spaces.Text(max_length=256, min_length=1, charset=_INSTRUCTION_CHARSET),
             }
         )
@@ -116,6 +120,7 @@ class MetaWorldEnv(gym.Env):
             self.episode = episode
             self.layout_seed = layout_seed(self.task, self.config.split, episode, self.config.seed)
             self._next_episode = episode + 1
+        super().reset(seed=self.layout_seed)  # gymnasium's own np_random, seeded like the layout
         self._env.seed(self.layout_seed)
         full_obs, _ = self._env.reset()
         self._full_obs = full_obs
