@@ -5,8 +5,9 @@
 
 Measures, for MetaWorld with two camera views (corner + gripperPOV):
   * environment steps per second (physics + both renders + observation dict) at each --sizes,
-    with each --workers count of processes stepping at once (aggregate over the common window,
-    all workers released together by a barrier), plus physics-only steps/s as the floor;
+    with each --workers count of single-threaded processes stepping at once (aggregate over the
+    common window, all released together by a barrier), plus physics-only steps/s; CPU ms per
+    step is recorded too, a figure that other load on the machine does not inflate;
   * demonstration generation (scripted experts, `generate_demos`) in episodes per minute;
   * closed-loop evaluation (`evaluate`) in episodes per minute for --eval-policy: a saved policy
     directory, or "scripted-expert" (the default: the loop's own cost with a free policy).
@@ -44,14 +45,14 @@ def _step_loop(task: str, size: int, steps: int, render: bool, barrier=None, see
         env.step(rng.uniform(-1, 1, 4).astype(np.float32))
     if barrier is not None:
         barrier.wait()
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for _ in range(steps):
         _, _, _, truncated, _ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
         if truncated:
             env.reset()
-    end = time.perf_counter()
+    end, cpu = time.perf_counter(), time.process_time() - cpu
     env.close()
-    return {"start": start, "end": end, "steps": steps}
+    return {"start": start, "end": end, "steps": steps, "cpu": cpu}
 
 
 _BARRIER = None
@@ -71,15 +72,11 @@ def _pool_job(args) -> dict:
 def measure_env_steps(
     size: int, workers: int, steps: int, render: bool = True, task: str = BENCH_TASK
 ) -> dict:
-    """Aggregate env steps/s of `workers` processes stepping at once (workers=1: in-process)."""
-    if workers == 1:
-        r = _step_loop(task, size, steps, render)
-        seconds = r["end"] - r["start"]
-        return {
-            "steps_per_s": steps / seconds,
-            "per_worker_steps_per_s": [steps / seconds],
-            "ms_per_step": 1e3 * seconds / steps,
-        }
+    """Aggregate env steps/s of `workers` single-threaded worker processes stepping at once.
+
+    One worker runs in a spawned process too, so that 1 vs N compares like with like (the
+    in-process default lets Mesa's llvmpipe use every core for rendering).
+    """
     ctx = _workers.mp_context("spawn")
     barrier = ctx.Barrier(workers)
     with (
@@ -92,6 +89,7 @@ def measure_env_steps(
         "steps_per_s": workers * steps / window,
         "per_worker_steps_per_s": [r["steps"] / (r["end"] - r["start"]) for r in results],
         "ms_per_step": 1e3 * window / steps,
+        "cpu_ms_per_step": [1e3 * r["cpu"] / r["steps"] for r in results],
     }
 
 
@@ -218,11 +216,16 @@ def format_table(result: dict) -> str:
     lines = [f"MetaWorld {result['task']}, cameras {'+'.join(result['cameras'])}", ""]
     lines.append(f"{'measure':<34}{'workers':>8}{'value':>12}  unit")
     lines.append("-" * 66)
+
+    def cpu(r: dict) -> str:
+        return f" ({np.mean(r['cpu_ms_per_step']):.1f} CPU ms/step per worker)"
+
     p = result["physics_only"]
-    lines.append(f"{'env steps, physics only':<34}{1:>8}{p['steps_per_s']:>12.1f}  steps/s")
+    lines.append(f"{'env steps, physics only':<34}{1:>8}{p['steps_per_s']:>12.1f}  steps/s" + cpu(p))
     for r in result["env_steps"]:
         lines.append(
             f"{'env steps, 2 views @ ' + str(r['size']) + ' px':<34}{r['workers']:>8}{r['steps_per_s']:>12.1f}  steps/s"
+            + cpu(r)
         )
     for r in result["demos"]:
         lines.append(
