@@ -164,7 +164,7 @@ def run_episode(
     to = int(policy.n_obs_steps)
     n_exec = int(config.n_action_steps or policy.n_action_steps)
     needs_env_state = getattr(policy, "use_env_state", False)
-    if needs_env_state and not hasattr(env, "full_observation"):
+    if needs_env_state and not hasattr(type(env), "full_observation"):
         raise ValueError(
             f"{type(policy).__name__} needs privileged state, which {type(env).__name__} does not expose"
         )
