@@ -149,3 +149,39 @@ def test_two_workers_record_the_same_episodes(tmp_path):
     assert sorted(map(key, read_records(tmp_path / "one"))) == sorted(
         map(key, read_records(tmp_path / "two"))
     )
+
+
+@pytest.mark.slow
+def test_torchrun_two_ranks_share_and_merge(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    torchrun = Path(sys.executable).with_name("torchrun")
+    argv = [
+        str(torchrun),
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "robot_dift.cli",
+        "eval",
+        "--policy",
+        "scripted-expert",
+        "--tasks",
+        TASK_NAME,
+        "--episodes",
+        "3",
+        "--size",
+        "32",
+        "--max-steps",
+        "80",
+        "--out",
+        str(tmp_path),
+    ]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    ranks = [len((tmp_path / f"episodes.rank{r}.jsonl").read_text().splitlines()) for r in (0, 1)]
+    assert ranks == [2, 1]  # round-robin over the 3 episodes
+    merged = [json.loads(x)["episode"] for x in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(merged) == [0, 1, 2]
+    assert json.loads((tmp_path / "results.json").read_text())["run"]["world_size"] == 2

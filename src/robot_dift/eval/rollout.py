@@ -19,9 +19,11 @@ Outputs in `--out DIR`:
     eval_config.json the settings a resume must match
 
 Parallelism: `workers` processes (spawn), each loading the policy once through the picklable
-`policy_factory`. On several GPUs launch under accelerate, e.g.
+`policy_factory`. On several GPUs launch under accelerate (or torchrun; on CPU-only machines
+torchrun forms a gloo group), e.g.
 
     accelerate launch --num_processes 8 -m robot_dift.cli eval --policy runs/policy --suite mw-24 --out runs/eval
+    torchrun --nproc_per_node 2 -m robot_dift.cli eval --policy scripted-expert --suite mw-cpu --out runs/eval
 
 each rank takes episodes i with i % world_size == rank (of the full task x episode list), puts the
 policy on its device, appends to `episodes.rank<r>.jsonl`; after a barrier rank 0 merges the
@@ -410,11 +412,19 @@ def _check_config(out_dir: Path, config: EvalConfig, write: bool) -> None:
 # ---------------------------------------------------------------------------- distribution
 def _distributed():
     """(rank, world size, device, barrier) under `accelerate launch`; (0, 1, None, no-op) otherwise."""
-    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
         return 0, 1, None, lambda: None
+    import torch
     from accelerate import PartialState
 
-    state = PartialState()
+    # Without CUDA, accelerate only forms a multi-process (gloo) group when asked for CPU.
+    state = PartialState(cpu=not torch.cuda.is_available())
+    if state.num_processes != world:
+        raise RuntimeError(
+            f"WORLD_SIZE={world} but accelerate formed {state.num_processes} process(es) "
+            f"({state.distributed_type}); launch with `accelerate launch` or `torchrun`"
+        )
     return state.process_index, state.num_processes, str(state.device), state.wait_for_everyone
 
 
