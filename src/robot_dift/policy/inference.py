@@ -1,0 +1,284 @@
+"""The fast inference path: cast once, SDPA attention, optional torch.compile / CUDA graphs, and a
+per-episode session that embeds every observed frame once.
+
+    policy = prepare_for_inference(load_policy(path), dtype="bf16")   # in place; returns the policy
+    session = InferenceSession(policy, generator=torch.Generator().manual_seed(0))
+    session.reset()
+    for step in range(max_steps):
+        session.observe(obs["images"], instruction, obs.get("state"))   # {camera: (h, w, 3) uint8}
+        if step % policy.n_action_steps == 0:
+            chunk = session.action_chunk()                              # (Ta, Da) raw actions
+
+What each piece buys (FACTS.md section 6, this CPU): the Student stopped after us8 instead of the
+full U-Net (~30%), bf16 weights cast once instead of `torch.autocast` per call (autocast re-casts
+every weight on every call on CPU: ~0.6 s per SD2.1 U-Net call), text embeddings cached per
+instruction, and observation-history frames embedded once (`InferenceSession`). torch.compile and
+channels_last were slower on this CPU, so compile is a flag, off by default.
+
+Precision: the backbone (VAE, Student, text encoders), S2-FPN and readout run in `dtype`; the
+observation embedding leaves the readout in fp32, so the action head - its DDIM arithmetic and
+the clipping of x0 to [-1, 1] - and the action/state normalisation stay fp32 (the head is <1% of
+the cost at batch 1 and bf16 buys it nothing here). The 2D RoPE frequencies stay fp32 (angles of
+a 16-wide grid lose ~0.1 rad in bf16).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+DType = Literal["fp32", "bf16", "fp16"]
+DTYPES: dict[str, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+_HOOKS_ATTR = "_inference_hooks"
+
+
+def resolve_dtype(dtype: str, device: torch.device | str) -> torch.dtype:
+    """ "fp32" | "bf16" | "fp16" -> torch dtype; fp16 only on CUDA (CPU fp16 kernels are slow or missing)."""
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype={dtype!r}; allowed: {', '.join(DTYPES)}")
+    if dtype == "fp16" and torch.device(device).type != "cuda":
+        raise ValueError(f"dtype='fp16' needs a CUDA device (got {str(device)!r}); use 'bf16' on CPU")
+    return DTYPES[dtype]
+
+
+def use_sdpa_attention(module: nn.Module) -> nn.Module:
+    """Set torch SDPA attention explicitly on every diffusers and transformers model inside `module`."""
+    from diffusers.models.attention_processor import AttnProcessor2_0
+    from transformers import PreTrainedModel
+
+    for m in module.modules():
+        if hasattr(m, "set_attn_processor") and hasattr(m, "attn_processors"):  # diffusers AttentionMixin
+            if any(not isinstance(p, AttnProcessor2_0) for p in m.attn_processors.values()):
+                m.set_attn_processor(AttnProcessor2_0())
+        elif isinstance(m, PreTrainedModel) and m.config._attn_implementation != "sdpa":
+            m.set_attn_implementation("sdpa")
+    return module
+
+
+def cast_module(module: nn.Module, dtype: torch.dtype) -> nn.Module:
+    """Cast parameters and floating buffers once; RoPE frequencies stay fp32."""
+    from robot_dift.readout.rope2d import RoPE2D
+
+    module.to(dtype)
+    for m in module.modules():
+        if isinstance(m, RoPE2D):
+            m.inv_freq = m.inv_freq.float()
+    return module
+
+
+def _fp32_output(_module, _inputs, output):
+    return output.float()
+
+
+def _compile_blocks(policy: nn.Module, mode: str) -> None:
+    """Compile the policy's blocks in place (`nn.Module.compile`, state-dict keys unchanged).
+
+    The Student's decoder taps carry the early-stop hooks of `UNetFeatureExtractor`, so the U-Net is
+    compiled at its resnet / transformer-block granularity, skipping the tap modules themselves.
+    """
+    from diffusers.models.attention import BasicTransformerBlock
+    from diffusers.models.resnet import ResnetBlock2D
+
+    from robot_dift.backbone.unet_maps import unet_tap_modules
+
+    backbone = policy.backbone
+    unet = getattr(getattr(backbone, "student", None), "unet", None)
+    if unet is not None:
+        taps = {id(m) for m in unet_tap_modules(unet).values()}
+        for m in unet.modules():
+            if isinstance(m, (ResnetBlock2D, BasicTransformerBlock)) and id(m) not in taps:
+                m.compile(mode=mode)
+    else:
+        backbone.compile(mode=mode)
+    latents = getattr(backbone, "latents", None)
+    if latents is not None:
+        latents.vae.encoder.compile(mode=mode)
+    policy.fpn.compile(mode=mode)
+    policy.readout.compile(mode=mode)
+    policy.head.unet.compile(mode=mode)
+
+
+def prepare_for_inference(
+    policy: nn.Module,
+    dtype: DType = "fp32",
+    compile: bool = False,
+    cuda_graphs: bool = False,
+    device: torch.device | str | None = None,
+) -> nn.Module:
+    """Ready a RobotDiftPolicy for deployment, in place (returns it).
+
+    - eval mode, no gradients (frozen by construction: `requires_grad_(False)`);
+    - `device`: move it first (None: stay where it is);
+    - `dtype`: cast the backbone, readout text tower, S2-FPN and readout ONCE (no per-call
+      autocast); the head, the action/state normalisation buffers and the Student's learned
+      timestep stay fp32, and the readout's embedding is returned as fp32;
+    - torch SDPA attention set explicitly on every diffusers / transformers model;
+    - `compile`: torch.compile the blocks (off by default: slower on the project's CPU);
+    - `cuda_graphs`: compile with mode="reduce-overhead" (CUDA graphs); CUDA only, needs compile.
+
+    Calling it again re-prepares (e.g. bf16 -> fp32): casts are applied to the current weights, so
+    going bf16 -> fp32 does not restore the lost mantissa bits; reload for exact fp32.
+    """
+    if device is not None:
+        policy.to(device)
+    device = policy.action_min.device
+    target = resolve_dtype(dtype, device)
+    if cuda_graphs and device.type != "cuda":
+        raise ValueError(f"cuda_graphs=True needs the policy on a CUDA device; it is on {str(device)!r}")
+    if cuda_graphs and not compile:
+        raise ValueError(
+            "cuda_graphs=True captures CUDA graphs through torch.compile(mode='reduce-overhead'); pass compile=True"
+        )
+    policy.eval().requires_grad_(False)
+    for handle in getattr(policy, _HOOKS_ATTR, []):
+        handle.remove()
+    hooks = []
+    for name in ("backbone", "readout_text", "fpn", "readout"):
+        cast_module(getattr(policy, name), target)
+    policy.head.float()
+    student = getattr(policy.backbone, "student", None)
+    if student is not None:
+        student.timestep.data = student.timestep.data.float()  # 261 is not representable in bf16 (-> 260)
+    if target != torch.float32:
+        hooks.append(policy.readout.register_forward_hook(_fp32_output))  # embedding -> head in fp32
+    setattr(policy, _HOOKS_ATTR, hooks)
+    use_sdpa_attention(policy)
+    if compile:
+        _compile_blocks(policy, "reduce-overhead" if cuda_graphs else "default")
+    policy.inference_dtype = dtype
+    return policy
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-episode session
+
+
+@dataclass(eq=False)
+class _Frame:
+    images: torch.Tensor  # (V, 3, h, w) uint8, the policy's camera order
+    state: torch.Tensor | None  # (Ds,) float32
+    task: str
+    embedding: dict[str, torch.Tensor] = field(default_factory=dict)  # instruction -> (E,)
+
+
+def frames_from_cameras(images: Mapping[str, Any], camera_names: tuple[str, ...]) -> torch.Tensor:
+    """{camera: (h, w, 3) uint8 array or tensor} -> (V, 3, h, w) uint8 tensor in `camera_names` order."""
+    if not isinstance(images, Mapping):
+        raise TypeError(
+            f"images must be a mapping camera_name -> (h, w, 3) uint8; got {type(images).__name__}"
+        )
+    missing = [c for c in camera_names if c not in images]
+    extra = [c for c in images if c not in camera_names]
+    if missing or extra:
+        raise KeyError(
+            f"cameras {sorted(images)} do not match the policy's {list(camera_names)} (missing {missing}, unexpected {extra})"
+        )
+    views = []
+    for cam in camera_names:
+        img = images[cam]
+        img = (
+            torch.from_numpy(np.ascontiguousarray(img))
+            if isinstance(img, np.ndarray)
+            else torch.as_tensor(img)
+        )
+        if img.dtype != torch.uint8 or img.ndim != 3 or img.shape[-1] != 3:
+            raise ValueError(f"camera {cam!r}: expected (h, w, 3) uint8, got {tuple(img.shape)} {img.dtype}")
+        views.append(img.permute(2, 0, 1))  # (3, h, w)
+    shapes = {tuple(v.shape) for v in views}
+    if len(shapes) != 1:
+        raise ValueError(f"all cameras must have the same image shape; got {sorted(shapes)}")
+    return torch.stack(views).contiguous()  # (V, 3, h, w)
+
+
+class InferenceSession:
+    """One episode of closed-loop control: one `observe` per control step, `plan` when re-planning.
+
+    Keeps the last To observations; each frame's embedding (backbone + S2-FPN + readout,
+    `policy.encode_frames`) is computed once, when a plan first needs it, and reused by later
+    plans. The conditioning is built as `policy.encode_obs` builds it ([e_1..e_To, state_1..state_To])
+    and the head samples it, so `plan(generator)` equals `policy.predict_trajectory` on the
+    equivalent To-frame batch with the same generator. At the start of an episode the first frame
+    fills the whole history, as Diffusion Policy pads (embedded once).
+
+    Reuse pays when plans are closer together than To steps (re-planning every step, receding
+    horizon); with To=2, Ta=8 every plan needs two fresh frames and costs what a stateless
+    `predict_trajectory` costs, while frames that no plan reads are never embedded.
+    """
+
+    def __init__(self, policy: nn.Module, generator: torch.Generator | None = None):
+        self.policy = policy
+        self.generator = generator
+        self.backbone_calls = 0  # encode_frames calls
+        self.frames_embedded = 0  # frames (each V views) through the backbone
+        self._history: deque[_Frame] = deque(maxlen=int(policy.n_obs_steps))
+
+    @property
+    def history_length(self) -> int:
+        return len(self._history)
+
+    def reset(self) -> None:
+        self._history.clear()
+        self.backbone_calls = self.frames_embedded = 0
+        self.policy.reset()
+
+    def observe(self, images: Mapping[str, Any], task: str, state: Any = None) -> None:
+        """Add the newest observation: {camera: (h, w, 3) uint8}, the instruction, (Ds,) state if used."""
+        if not isinstance(task, str):
+            raise TypeError(f"task must be one instruction string; got {type(task).__name__}")
+        frames = frames_from_cameras(images, tuple(self.policy.camera_names))
+        state_t = None
+        if self.policy.use_state:
+            if state is None:
+                raise ValueError("this policy uses proprioception: observe(..., state=(Ds,) array)")
+            state_t = torch.as_tensor(np.asarray(state, dtype=np.float32))
+            ds = self.policy.config.state_dim
+            if state_t.shape != (ds,) or not torch.isfinite(state_t).all():
+                raise ValueError(
+                    f"state must be finite with shape ({ds},); got {tuple(state_t.shape)}: {state_t}"
+                )
+        frame = _Frame(frames, state_t, task)
+        if not self._history:
+            self._history.extend([frame] * self._history.maxlen)  # pad_before: repeat the first frame
+        else:
+            self._history.append(frame)
+
+    @torch.inference_mode()
+    def conditioning(self) -> torch.Tensor:
+        """(1, G) global conditioning of the current history; embeds only frames not embedded yet."""
+        if not self._history:
+            raise RuntimeError("no observation yet: call observe() before plan()")
+        policy = self.policy
+        window = list(self._history)  # To frames, oldest first
+        task = window[-1].task  # encode_obs conditions all To frames on the batch's instruction
+        todo = list({id(f): f for f in window if task not in f.embedding}.values())
+        if todo:
+            emb, _ = policy.encode_frames(torch.stack([f.images for f in todo]), [task] * len(todo))  # (M, E)
+            for f, e in zip(todo, emb, strict=True):
+                f.embedding[task] = e
+            self.backbone_calls += 1
+            self.frames_embedded += len(todo)
+        emb = torch.stack([f.embedding[task] for f in window])  # (To, E)
+        cond = [emb.reshape(1, -1)]  # (1, To E), as encode_obs: e_1 .. e_To
+        if policy.use_state:
+            device = policy.action_min.device
+            state = torch.stack([f.state for f in window]).to(device)  # (To, Ds)
+            cond.append(policy._to_unit(state, policy.state_min, policy.state_max).reshape(1, -1))
+        return torch.cat(cond, dim=-1).float()  # (1, G)
+
+    @torch.inference_mode()
+    def plan(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(H, Da) raw actions for the current history."""
+        cond = self.conditioning()
+        normalized = self.policy.head.sample(cond, generator or self.generator)  # (1, H, Da) in [-1, 1]
+        return self.policy.unnormalize_actions(normalized)[0]
+
+    def action_chunk(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(Ta, Da): the executed slice [To-1, To-1+Ta) of `plan`, as predict_action_chunk returns it."""
+        start = int(self.policy.n_obs_steps) - 1
+        return self.plan(generator)[start : start + int(self.policy.n_action_steps)]
