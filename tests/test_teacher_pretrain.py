@@ -1,0 +1,202 @@
+"""`robot-dift pretrain-teacher`: a 2-step run loads like SD2.1, scaling factor from data, resume, errors."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from robot_dift.data import Episode, open_dataset, write_robomimic_hdf5
+from robot_dift.data.windows import resize_frames
+from robot_dift.train.teacher_pretrain import (
+    REPORT_FILE,
+    SAMPLES_FILE,
+    SOURCE_FILE,
+    TeacherConfig,
+    latent_scaling_factor,
+    lr_factor,
+    pretrain_teacher,
+    vae_loss,
+)
+
+TINY = dict(
+    image_size=32,
+    vae_steps=2,
+    unet_steps=4,
+    vae_batch_size=4,
+    unet_batch_size=4,
+    eval_frames=8,
+    eval_timesteps=(10, 500),
+    num_samples=2,
+    sample_steps=2,
+    checkpoint_every_s=3600.0,
+)
+
+
+def _scene(T, seed):
+    """(T, 40, 40, 3) uint8 frames: a coloured square moving over a gradient (structure, not noise)."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[:40, :40]
+    base = np.stack([xx * 6, yy * 6, np.full_like(xx, 80)], -1).astype(np.uint8)
+    out = np.repeat(base[None], T, 0)
+    for t in range(T):
+        y, x = rng.integers(0, 30, size=2)
+        out[t, y : y + 10, x : x + 10] = rng.integers(0, 256, size=3, dtype=np.uint8)
+    return out
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("teacher_data") / "demos.hdf5"
+    eps = [
+        Episode(
+            actions=np.zeros((6, 4), np.float32),
+            images={"corner": _scene(6, i), "gripperPOV": _scene(6, 10 + i)},
+            instruction=["press the button down from above", "pull the drawer open by its handle"][i % 2],
+        )
+        for i in range(4)
+    ]
+    env_args = {"env_name": "multi", "type": "metaworld", "env_kwargs": {}}
+    write_robomimic_hdf5(path, eps, env_args=env_args)
+    return path
+
+
+@pytest.fixture(scope="module")
+def teacher(demos, tmp_path_factory):
+    return pretrain_teacher([demos], tmp_path_factory.mktemp("teacher") / "out", progress=False, **TINY)
+
+
+def test_folder_loads_like_sd21_and_gives_feature_maps(teacher):
+    from robot_dift.backbone.robot_dift import RobotDiftBackbone
+    from robot_dift.backbone.sd import load_clip_text, load_sd_components
+
+    comps = load_sd_components(teacher)
+    assert comps.unet.config.sample_size == 8 and comps.vae.config.sample_size == 32
+    assert (
+        comps.scheduler.config.beta_schedule == "scaled_linear"
+        and comps.scheduler.config.num_train_timesteps == 1000
+    )
+    source = json.loads((teacher / SOURCE_FILE).read_text())
+    assert source["kind"] == "tiny-teacher" and source["steps"] == {"vae": 2, "unet": 4}
+    tokenizer, text = load_clip_text(teacher / "clip_text")
+    assert text.config.hidden_size == 64 and tokenizer("hi").input_ids
+
+    backbone = RobotDiftBackbone.from_source(teacher)
+    images = torch.rand(3, 3, 32, 32)  # (N, 3, H, W) in [0, 1]
+    maps = backbone(images, ["press the button down from above"] * 3)
+    assert list(maps) == ["us3", "us6", "us8"]
+    assert maps["us8"].shape == (3, 64, 4, 4) and maps["us3"].shape == (3, 64, 2, 2)
+    assert all(torch.isfinite(m).all() for m in maps.values())
+
+    report = json.loads((teacher / REPORT_FILE).read_text())
+    held = report["held_out"]
+    assert np.isfinite(held["recon_mse"]) and held["frames"] == 8
+    d = held["denoise_loss"]
+    assert len(d["teacher"]) == len(d["random_unet"]) == 2 and all(np.isfinite(d["teacher"]))
+    assert report["vae"]["steps"] == 2 and len(report["vae"]["curve"]) == 2
+    assert set(report["wall_time_s"]) >= {"data", "vae", "latents", "unet", "eval", "total"}
+    assert (teacher / SAMPLES_FILE).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not teacher.with_name(teacher.name + ".partial").exists()  # finished: checkpoints removed
+
+
+def test_scaling_factor_is_one_over_std_of_training_latents(teacher, demos):
+    from robot_dift.backbone.sd import load_sd_components
+
+    vae = load_sd_components(teacher).vae
+    sf = vae.config.scaling_factor
+    assert sf != pytest.approx(0.18215)
+    source = json.loads((teacher / SOURCE_FILE).read_text())
+    assert sf == pytest.approx(source["scaling_factor"])
+    held = set(source["data"][0]["held_out_episodes"])
+    reader = open_dataset(demos)
+    frames = torch.cat(
+        [
+            resize_frames(reader.read_images(i, cam), (32, 32))
+            for i in range(reader.num_episodes)
+            if i not in held
+            for cam in reader.camera_keys
+        ]
+    )  # (N, 3, 32, 32) uint8
+    with torch.no_grad():
+        z = vae.encode(frames.float() / 127.5 - 1).latent_dist.mode()  # unscaled
+    assert float(z.std()) * sf == pytest.approx(1.0, rel=1e-3)
+
+
+def test_interrupted_run_resumes_and_continues_to_more_steps(demos, tmp_path, teacher, monkeypatch):
+    from safetensors.torch import load_file
+
+    import robot_dift.train.teacher_pretrain as tp
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tp, "save_samples_png", interrupt)  # dies after both stages, before the folder
+    with pytest.raises(KeyboardInterrupt):
+        pretrain_teacher([demos], tmp_path / "t", progress=False, **dict(TINY, unet_steps=2))
+    assert not (tmp_path / "t").exists() and (tmp_path / "t.partial" / "unet.pt").is_file()
+    monkeypatch.undo()
+
+    # the same command with more U-Net steps continues from the checkpoints instead of restarting
+    out = pretrain_teacher([demos], tmp_path / "t", progress=False, keep_checkpoints=True, **TINY)
+    report = json.loads((out / REPORT_FILE).read_text())
+    assert report["vae"]["resumed_from"] == 2 and report["vae"]["steps"] == 2  # the VAE was not retrained
+    assert report["unet"]["resumed_from"] == 2 and report["unet"]["steps"] == 4
+    assert len(report["unet"]["curve"]) == 4  # the loss log spans both runs
+    # ... and ends with exactly the weights of the uninterrupted 4-step run
+    wa = load_file(str(out / "unet" / "diffusion_pytorch_model.safetensors"))
+    wb = load_file(str(teacher / "unet" / "diffusion_pytorch_model.safetensors"))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wb)
+
+    # a resume with other content (here the seed) is refused, naming what differs
+    with pytest.raises(ValueError, match="differs in: content"):
+        pretrain_teacher([demos], out, progress=False, overwrite=True, **dict(TINY, seed=5))
+
+
+def test_bad_arguments_fail_clearly(demos, tmp_path, teacher):
+    with pytest.raises(ValueError, match="image_size=48"):
+        TeacherConfig(image_size=48)
+    with pytest.raises(ValueError, match="vae_precision='fp16'"):
+        TeacherConfig(vae_precision="fp16")
+    with pytest.raises(ValueError, match="did you mean|Did you mean"):
+        TeacherConfig(random_layout_frames=10, random_layout_tasks=("reach-v2",))
+    with pytest.raises(TypeError, match="did you mean 'unet_steps'"):
+        pretrain_teacher([demos], tmp_path / "x", unet_step=3)
+    with pytest.raises(FileNotFoundError, match="nope.hdf5"):
+        pretrain_teacher([tmp_path / "nope.hdf5"], tmp_path / "x")
+    with pytest.raises(TypeError, match="list of paths"):
+        pretrain_teacher(str(demos), tmp_path / "x")
+    with pytest.raises(FileExistsError, match="overwrite"):
+        pretrain_teacher([demos], teacher, **TINY)
+
+
+def test_cli_refuses_the_paper_preset_and_bad_values(demos, tmp_path, capsys):
+    from robot_dift.cli import main
+
+    assert (
+        main(["pretrain-teacher", "--data", str(demos), "--out", str(tmp_path / "o"), "--preset", "paper"])
+        == 2
+    )
+    assert "Stable Diffusion 2.1" in capsys.readouterr().err
+    assert main(["pretrain-teacher", "--data", str(demos), "--out", str(tmp_path / "o"), "--size", "50"]) == 2
+    assert "image_size=50" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["pretrain-teacher", "--help"])
+    assert "stand-in for Stable Diffusion 2.1" in capsys.readouterr().out
+
+
+def test_pure_functions_by_hand():
+    assert (
+        lr_factor(0, 4) == 0.25
+        and lr_factor(3, 4) == 1.0
+        and lr_factor(100, 4) == 1.0
+        and lr_factor(0, 0) == 1.0
+    )
+    x = torch.zeros(2, 3, 2, 2)
+    recon = torch.full_like(x, 0.5)
+    loss, mse, kl = vae_loss(recon, x, torch.tensor([12.0, 36.0]), kl_weight=0.5)
+    assert float(mse) == pytest.approx(0.25) and float(kl) == pytest.approx(24.0)
+    assert float(loss) == pytest.approx(0.25 + 0.5 * 24.0 / 12)  # KL over the 3*2*2 pixel elements
+    z = torch.tensor([1.0, -1.0, 3.0, -3.0])
+    assert latent_scaling_factor(z) == pytest.approx(1.0 / float(z.std()))
+    with pytest.raises(RuntimeError, match="std"):
+        latent_scaling_factor(torch.zeros(4))
