@@ -8,6 +8,8 @@ import torch  # noqa: E402
 
 
 def pytest_configure(config):
+    # tiny ops: one thread is as fast, and far faster when other processes load the 2 cores
+    torch.set_num_threads(1)
     # tiny random component folders are written once per session, away from the user's cache
     if "ROBOT_DIFT_CACHE" not in os.environ:
         import tempfile

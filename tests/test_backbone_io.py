@@ -263,3 +263,24 @@ def test_dp_resnet_reference_policy_roundtrip(tmp_path):
     assert torch.equal(a, b)
     with pytest.raises(ValueError, match="encoder"):
         PolicyConfig(encoder="resnet50")
+
+
+def test_cached_student_maps_give_the_same_actions_as_images():
+    from robot_dift.constants import OBS_FEATURES
+
+    policy = _policy(freeze_backbone=True).eval()
+    obs = _obs()
+    tasks_per_image = [t for t in obs[TASK] for _ in range(2 * 2)]
+    maps = policy.backbone(policy_images(policy, obs), tasks_per_image)
+    cached = {k: m.reshape(2, 2, 2, *m.shape[1:]) for k, m in maps.items()}  # (B, To, V, C, H, W)
+    a = policy.predict_trajectory(obs, torch.Generator().manual_seed(4))
+    b = policy.predict_trajectory({OBS_FEATURES: cached, TASK: obs[TASK]}, torch.Generator().manual_seed(4))
+    assert torch.allclose(a, b, atol=1e-5)
+    with pytest.raises(KeyError, match="us8"):
+        policy.predict_trajectory({OBS_FEATURES: {"us3": cached["us3"]}, TASK: obs[TASK]})
+
+
+def policy_images(policy, obs):
+    from robot_dift.policy.policy import preprocess_images
+
+    return preprocess_images(obs[OBS_IMAGES], policy.image_size).flatten(0, 2)  # (B To V, 3, S, S)

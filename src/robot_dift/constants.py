@@ -11,6 +11,7 @@ TASK = "task"  # list[str] of length B: the language instruction
 ACTION = "action"  # (B, H, Da) float32, raw (unnormalised) actions
 ACTION_IS_PAD = "action_is_pad"  # (B, H) bool, True where the window ran outside the episode (either end)
 OBS_IS_PAD = "observation_is_pad"  # (B, To) bool, True where the window ran before the episode
+OBS_FEATURES = "observation.features"  # {map: (B, To, V, C, H, W)} cached frozen-backbone maps (Stage II)
 OBS_LATENTS = "observation.latents"  # (B, To, V, c, h, w) float, cached VAE latents instead of images
 EPISODE_INDEX = "episode_index"  # (B,) int64, the window's episode (reader order)
 FRAME_INDEX = "frame_index"  # (B, To) int64, the observed frames (edge-clamped), for cache lookup

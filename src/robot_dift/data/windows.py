@@ -116,7 +116,8 @@ class WindowedDataset(Dataset):
         config: window geometry, cameras, resize, state, in-memory preloading.
         episodes: reader episode indices to use (e.g. a train split); None = all.
         feature_cache: a built `FrameFeatureCache` (e.g. VAE latents per frame) for this reader;
-            items then carry OBS_LATENTS instead of OBS_IMAGES.
+            items then carry its entries under `feature_key` (default OBS_LATENTS) instead of
+            OBS_IMAGES; dict-valued entries (several maps per frame) give {name: (To, V, ...)}.
         progress: show a progress bar while preloading.
 
     Actions (and state) of all episodes are loaded at construction (they are small); frames are
@@ -131,6 +132,7 @@ class WindowedDataset(Dataset):
         episodes: Sequence[int] | None = None,
         feature_cache=None,
         progress: bool = False,
+        feature_key: str = OBS_LATENTS,
     ) -> None:
         self.reader = reader
         self.config = config = config or WindowConfig()
@@ -147,6 +149,7 @@ class WindowedDataset(Dataset):
         if not self.episodes:
             raise ValueError("episodes is empty")
         self.feature_cache = feature_cache
+        self.feature_key = feature_key
         if feature_cache is not None:
             if feature_cache.dataset_fingerprint != reader.fingerprint:
                 raise ValueError(
@@ -228,11 +231,10 @@ class WindowedDataset(Dataset):
             item[OBS_STATE] = self._state[e][torch.from_numpy(obs_idx)]  # (To, Ds)
         if self.feature_cache is not None:
             views = [self.feature_cache.get(cam, e, obs_idx) for cam in self.cameras]
-            if not all(isinstance(v, torch.Tensor) for v in views):
-                raise TypeError(
-                    "windowed feature-cache items need tensor entries (e.g. latents), not dicts of maps"
-                )
-            item[OBS_LATENTS] = torch.stack(views, dim=1)  # (To, V, c, h', w')
+            if isinstance(views[0], dict):  # several maps per frame (e.g. frozen Student maps)
+                item[self.feature_key] = {k: torch.stack([v[k] for v in views], dim=1) for k in views[0]}
+            else:
+                item[self.feature_key] = torch.stack(views, dim=1)  # (To, V, c, h', w')
         elif self._frames is not None:
             item[OBS_IMAGES] = self._frames[e][torch.from_numpy(obs_idx)]  # (To, V, 3, h, w)
         else:
@@ -256,6 +258,8 @@ def collate_windows(items: Sequence[dict]) -> dict:
             batch[key] = list(values)
         elif isinstance(values[0], torch.Tensor):
             batch[key] = torch.stack(values)  # (B, ...)
+        elif isinstance(values[0], dict):
+            batch[key] = {k: torch.stack([v[k] for v in values]) for k in values[0]}  # {name: (B, ...)}
         else:
             raise TypeError(f"collate_windows: cannot batch key {key!r} of type {type(values[0]).__name__}")
     return batch

@@ -29,7 +29,7 @@ from robot_dift.backbone.base import FeatureBackbone
 from robot_dift.backbone.robot_dift import RobotDiftBackbone, RobotDiftBackboneConfig
 from robot_dift.backbone.sd import load_clip_text
 from robot_dift.backbone.text import CachedTextEncoder
-from robot_dift.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_LATENTS, OBS_STATE, TASK
+from robot_dift.constants import ACTION, ACTION_IS_PAD, OBS_FEATURES, OBS_IMAGES, OBS_LATENTS, OBS_STATE, TASK
 from robot_dift.io_utils import atomic_dir
 from robot_dift.policy.dp_encoder import ResNetGN, SpatialSoftmaxReadout
 from robot_dift.policy.head import DiffusionActionHead, HeadConfig
@@ -224,12 +224,19 @@ class RobotDiftPolicy(nn.Module):
 
     # -- observation encoding ---------------------------------------------------------------------
     def _check_obs(self, obs: Mapping[str, Any]) -> tuple[int, int, int]:
-        key = OBS_LATENTS if OBS_LATENTS in obs else OBS_IMAGES
-        if key not in obs:
+        key = next((k for k in (OBS_FEATURES, OBS_LATENTS, OBS_IMAGES) if k in obs), None)
+        if key is None:
             raise KeyError(
-                f"observation batch lacks {OBS_IMAGES!r} (or cached {OBS_LATENTS!r}); keys: {sorted(obs)}"
+                f"observation batch lacks {OBS_IMAGES!r} (or cached {OBS_LATENTS!r} / {OBS_FEATURES!r}); "
+                f"keys: {sorted(obs)}"
             )
         frames = obs[key]
+        if key == OBS_FEATURES:
+            needed = self.fpn.config.maps if self.fpn is not None else ()
+            missing = [m for m in needed if m not in frames] or ([] if needed else ["(this encoder has no S2-FPN)"])
+            if missing:
+                raise KeyError(f"{OBS_FEATURES} lacks the maps {missing} this policy's S2-FPN reads")
+            frames = frames[needed[0]]
         if frames.ndim != 6:
             raise ValueError(f"{key} must be (B, To, V, C, h, w); got {tuple(frames.shape)}")
         b, t, v = frames.shape[:3]
@@ -255,7 +262,11 @@ class RobotDiftPolicy(nn.Module):
         return z.reshape(*lead, *z.shape[1:])
 
     def encode_frames(
-        self, frames: torch.Tensor, tasks: list[str], latents: bool = False, extra_maps: tuple[str, ...] = ()
+        self,
+        frames: torch.Tensor | Mapping[str, torch.Tensor],
+        tasks: list[str],
+        latents: bool = False,
+        extra_maps: tuple[str, ...] = (),
     ) -> tuple[torch.Tensor, dict[str, Any]]:
         """Per-frame observation embedding: frames (N, V, 3, h, w) uint8 (or latents (N, V, c, h', w')
         with `latents=True`) and N instructions -> (e (N, E), backbone features).
@@ -263,12 +274,15 @@ class RobotDiftPolicy(nn.Module):
         All N*V images go through the backbone in one batched pass; the readout maxes over views.
         Features: {"maps": {name: (N V, C, H, W)}, and for Robot-DIFT "z0", "text_emb"}.
         """
-        n, v = frames.shape[:2]
+        precomputed = isinstance(frames, Mapping)  # cached frozen-backbone maps {name: (N, V, C, H, W)}
+        n, v = (next(iter(frames.values())) if precomputed else frames).shape[:2]
         device = self.action_min.device
         texts = [task for task in tasks for _ in range(v)]  # caption per image
         maps = tuple(dict.fromkeys((*(self.fpn.config.maps if self.fpn else ()), *extra_maps)))
         features: dict[str, Any] = {}
-        if isinstance(self.backbone, RobotDiftBackbone):
+        if precomputed:
+            backbone_maps = {k: frames[k].to(device).flatten(0, 1).float() for k in maps}  # (N V, C, H, W)
+        elif isinstance(self.backbone, RobotDiftBackbone):
             if latents:
                 z0 = frames.to(device).flatten(0, 1).float()  # (N V, c, h', w')
             else:
@@ -302,7 +316,10 @@ class RobotDiftPolicy(nn.Module):
         """
         b, t, v = self._check_obs(obs)
         cached = OBS_LATENTS in obs
-        frames = obs[OBS_LATENTS if cached else OBS_IMAGES].flatten(0, 1)  # (B To, V, ...)
+        if OBS_FEATURES in obs:
+            frames = {k: m.flatten(0, 1) for k, m in obs[OBS_FEATURES].items()}  # {name: (B To, V, C, H, W)}
+        else:
+            frames = obs[OBS_LATENTS if cached else OBS_IMAGES].flatten(0, 1)  # (B To, V, ...)
         tasks = [task for task in obs[TASK] for _ in range(t)]
         emb, features = self.encode_frames(frames, tasks, latents=cached, extra_maps=extra_maps)  # (B To, E)
         cond = [rearrange(emb, "(b t) e -> b (t e)", b=b)]
