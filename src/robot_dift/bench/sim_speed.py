@@ -25,9 +25,11 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-import numpy as np
+os.environ.setdefault("MUJOCO_GL", "egl")
 
-from robot_dift.sim import _workers
+import numpy as np  # noqa: E402
+
+from robot_dift.sim import _workers  # noqa: E402
 
 BENCH_TASK = "peg-insert-side-v3"
 CAMERAS = ("corner", "gripperPOV")
