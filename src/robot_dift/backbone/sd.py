@@ -217,22 +217,25 @@ SD_SCHEDULER_CONFIG = dict(
 def build_tiny_components(
     seed: int = 0, unet_config: dict | None = None, vae_config: dict | None = None, text_hidden: int = 64
 ) -> SDComponents:
-    """Random-weight components with SD2.1's block types at CPU widths (deterministic for a seed)."""
-    torch.manual_seed(seed)
+    """Random-weight components with SD2.1's block types at CPU widths (deterministic for a seed;
+    the caller's global RNG state is left untouched)."""
     unet_cfg = dict(TINY_UNET_CONFIG, **(unet_config or {}))
     unet_cfg["cross_attention_dim"] = text_hidden
-    return SDComponents(
-        unet=UNet2DConditionModel(**unet_cfg),
-        vae=AutoencoderKL(**dict(TINY_VAE_CONFIG, **(vae_config or {}))),
-        text_encoder=CLIPTextModel(tiny_text_config(text_hidden)),
-        tokenizer=byte_tokenizer(),
-        scheduler=DDPMScheduler(**SD_SCHEDULER_CONFIG),
-    )
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return SDComponents(
+            unet=UNet2DConditionModel(**unet_cfg),
+            vae=AutoencoderKL(**dict(TINY_VAE_CONFIG, **(vae_config or {}))),
+            text_encoder=CLIPTextModel(tiny_text_config(text_hidden)),
+            tokenizer=byte_tokenizer(),
+            scheduler=DDPMScheduler(**SD_SCHEDULER_CONFIG),
+        )
 
 
 def build_tiny_clip_text(seed: int = 1, hidden: int = 64) -> tuple[PreTrainedTokenizerBase, CLIPTextModel]:
-    torch.manual_seed(seed)
-    return byte_tokenizer(), CLIPTextModel(tiny_text_config(hidden))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return byte_tokenizer(), CLIPTextModel(tiny_text_config(hidden))
 
 
 def write_tiny_folder(path: str | os.PathLike, seed: int = 0) -> Path:

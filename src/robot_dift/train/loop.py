@@ -406,8 +406,6 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, acceler
             f"batch_size={cfg.batch_size} must be divisible by processes x grad_accum = "
             f"{world} x {cfg.grad_accum}"
         )
-    torch.manual_seed(cfg.seed)
-
     readers = [open_dataset(p) for p in cfg.data]
     cameras = cfg.cameras or readers[0].camera_keys
     action_dims = {r.action_dim for r in readers}
@@ -416,6 +414,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, acceler
             f"datasets disagree on the action dimension: {[(p, r.action_dim) for p, r in zip(cfg.data, readers, strict=True)]}"
         )
     state_dim = readers[0].state_dim or 0
+    torch.manual_seed(cfg.seed)  # randomly initialised parts (S2-FPN, readout, head, g_phi) depend on the seed only
     policy = _build_policy(cfg, tuple(cameras), action_dims.pop(), state_dim)
     policy.set_normalization(*_normalization(readers, cfg.use_state))
     distill = None
