@@ -143,7 +143,7 @@ def _run_cli(args, env=None, nproc=1):
             sys.executable,
             "-m",
             "accelerate.commands.launch",
-            "--cpu",
+            "--multi_gpu",  # torchrun launcher; the CPU-only loop then forms a gloo group
             "--num_processes",
             str(nproc),
             "--num_machines",

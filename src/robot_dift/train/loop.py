@@ -8,6 +8,8 @@ The stages differ only in what is frozen and which loss terms run.
 
 One process (CPU or GPU):
     robot-dift train stage1 --data demos.hdf5 --out runs/stage1
+Two CPU processes (gloo; e.g. to check a multi-process setup):
+    accelerate launch --multi_gpu --num_processes 2 -m robot_dift.cli train stage1 ...
 One node, 8 GPUs, global batch 256 (32 per GPU):
     accelerate launch --multi_gpu --num_processes 8 -m robot_dift.cli train stage1 --preset paper \\
         --data droid_lerobot/ --batch-size 256 --out runs/stage1
@@ -394,6 +396,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, acceler
     out = Path(cfg.out)
     if accelerator is None:
         accelerator = Accelerator(
+            cpu=not torch.cuda.is_available(),  # lets a CPU-only `accelerate launch` form a gloo group
             mixed_precision=cfg.mixed_precision,
             log_with=None if cfg.tracker == "none" else cfg.tracker,
             project_dir=str(out),
@@ -414,7 +417,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, acceler
             f"datasets disagree on the action dimension: {[(p, r.action_dim) for p, r in zip(cfg.data, readers, strict=True)]}"
         )
     state_dim = readers[0].state_dim or 0
-    torch.manual_seed(cfg.seed)  # randomly initialised parts (S2-FPN, readout, head, g_phi) depend on the seed only
+    torch.manual_seed(
+        cfg.seed
+    )  # randomly initialised parts (S2-FPN, readout, head, g_phi) depend on the seed only
     policy = _build_policy(cfg, tuple(cameras), action_dims.pop(), state_dim)
     policy.set_normalization(*_normalization(readers, cfg.use_state))
     distill = None
@@ -499,7 +504,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, acceler
         if step % cfg.log_every == 0 or step == cfg.steps:
             logs_acc.update(grad_norm=grad_norm, lr=lr_schedule.get_last_lr()[0], skipped_steps=skipped)
             logs_acc = {
-                k: float(accelerator.reduce(torch.tensor(v, device=accelerator.device), "mean"))
+                k: float(accelerator.reduce(torch.tensor(float(v), device=accelerator.device), "mean"))
                 for k, v in logs_acc.items()
             }
             bar.set_postfix(loss=f"{logs_acc['loss/total']:.4f}")
