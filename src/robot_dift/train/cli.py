@@ -63,6 +63,7 @@ def _config_from_args(args: argparse.Namespace):
         noise_samples_per_obs=args.noise_samples,
         distill=distill,
         tracker=args.tracker,
+        num_threads=args.threads,
     )
 
 
@@ -145,6 +146,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--cache-dir", help="feature cache folder (default <out>/cache)")
     p.add_argument("--time-budget", type=float, help="stop after this many seconds (checkpoint + export)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--threads", type=int, help="torch intra-op threads (1 is fastest when jobs share the cores)"
+    )
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--save-every", type=int, default=500, help="checkpoint every N steps")
     p.add_argument("--tracker", default="tensorboard", choices=["tensorboard", "none"])

@@ -83,6 +83,7 @@ class TrainConfig:
     noise_samples_per_obs: int = 1
     distill: DistillConfig = field(default_factory=DistillConfig)
     tracker: Literal["tensorboard", "none"] = "tensorboard"
+    num_threads: int | None = None  # torch intra-op threads; None: torch's default
 
     def __post_init__(self):
         self.data = tuple(
@@ -394,6 +395,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, acceler
 
     t_start = time.perf_counter()
     out = Path(cfg.out)
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
     if accelerator is None:
         accelerator = Accelerator(
             cpu=not torch.cuda.is_available(),  # lets a CPU-only `accelerate launch` form a gloo group
