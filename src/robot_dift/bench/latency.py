@@ -1,0 +1,939 @@
+"""Backbone and policy latency, side by side with the paper's baselines -> JSON + a table.
+
+    robot-dift bench latency --preset tiny --out runs/bench/latency_tiny.json
+    robot-dift bench latency --preset paper --repeats 5 --out runs/bench/latency_paper.json
+    robot-dift bench latency --preset paper --dtype bf16 --views 2 --models robot_dift,dinov2_b14 --out l.json
+
+Measured in one run on one machine, each (family, dtype) in a fresh spawned process (so peak
+memory is that model's own), with warm-up calls, `--repeats` timed calls under
+`torch.inference_mode`, and medians / p90:
+
+  robot_dift               VAE + Student stopped after us8 + S2-FPN + readout (text cached)
+  robot_dift_maps          VAE + truncated Student only: the encoder the ViT rows compare with
+  robot_dift_full_unet     robot_dift without truncation (whole U-Net)
+  robot_dift_no_text_cache robot_dift with both text encoders run every call
+  robot_dift_autocast      robot_dift with fp32 weights under torch.autocast per call (bf16 only)
+  robot_dift_naive         no truncation + autocast per call (bf16) + no text cache
+  dift_n1, dift_n8         raw DIFT: VAE + U-Net (stopped after us8) on the latent noised at
+                           t = 261, one noise draw / the DIFT paper's ensemble of 8 (batched)
+  dinov2_b14, siglip_b16, clip_b16   transformers encoders at 224 px (paper preset)
+  head_ddim                the action head alone: DDIM over a 16-step chunk (steps as configured)
+  policy_chunk             full policy per chunk, stateless: predict_trajectory on To frames
+  policy_chunk_session     full policy per chunk with history reuse (InferenceSession): one new
+                           frame embedded, the previous one cached
+
+Images: 256 px (paper) / the preset's size (tiny) for the SD-based rows, 224 px (paper) for ViTs;
+"views" images go through the backbone in one batched call. `ratio_to_dinov2` divides by
+dinov2_b14 at the same views and dtype (the paper's Robot-DIFT / DINOv2 = 68 / 30 = 2.27 ms is
+the anchor); `ratio_to_naive` divides the Robot-DIFT rows by robot_dift_naive.
+
+At --preset paper, SD2.1 / CLIP / DINOv2 / SigLIP weights are used when present locally (a folder
+via --sd-source, or the hub cache), else the same architectures are built from their configs with
+random weights: cost does not depend on the weights (`--weights` chooses; the JSON records which).
+Peak memory: the process's resident-set high-water mark during the measurement minus its size
+before the model was built (Linux /proc; the mark is reset per measurement), or
+torch.cuda.max_memory_allocated on GPU. On a shared CPU the figures are only as quiet as the
+machine: the 1-minute load average is recorded with every row. Resumable: finished (family,
+dtype) jobs are kept in OUT.partial.json and skipped when the same command is run again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import multiprocessing as mp
+import os
+import platform
+import statistics
+import sys
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+CAMERAS = ("corner", "gripperPOV")
+TASK_TEXT = "insert the peg into the hole"
+TINY_VIT_SIZE = 64  # tiny ViT stand-ins: 8 px patches -> 8 x 8 grid, as the tiny U-Net's us6/us8
+PAPER_VIT_SIZE = 224
+
+# model -> (job family, description); the order is the table's order
+MODELS: dict[str, tuple[str, str]] = {
+    "robot_dift": ("robot_dift", "VAE + Student to us8 + S2-FPN + readout"),
+    "robot_dift_maps": ("robot_dift", "VAE + Student to us8 (maps only)"),
+    "robot_dift_full_unet": ("robot_dift", "robot_dift, whole U-Net"),
+    "robot_dift_no_text_cache": ("robot_dift", "robot_dift, text encoders every call"),
+    "robot_dift_autocast": ("naive", "robot_dift, fp32 weights + autocast per call"),
+    "robot_dift_naive": ("naive", "whole U-Net + autocast per call + no text cache"),
+    "dift_n1": ("dift", "raw DIFT t=261, 1 noise draw (VAE + U-Net to us8)"),
+    "dift_n8": ("dift", "raw DIFT t=261, ensemble of 8 draws"),
+    "dinov2_b14": ("dinov2", "DINOv2 ViT-B/14, maps L2/L5/L8/L11"),
+    "siglip_b16": ("siglip", "SigLIP B/16 vision, patch grid"),
+    "clip_b16": ("clip", "CLIP ViT-B/16 vision, patch grid"),
+    "head_ddim": ("robot_dift", "action head: DDIM over a 16-step chunk"),
+    "policy_chunk": ("robot_dift", "full policy per chunk, To frames (stateless)"),
+    "policy_chunk_session": ("robot_dift", "full policy per chunk, 1 new frame (history reuse)"),
+}
+FAMILIES = tuple(dict.fromkeys(family for family, _ in MODELS.values()))
+DEFAULT_REPEATS = {"tiny": 30, "paper": 5}
+DEFAULT_WARMUP = {"tiny": 3, "paper": 1}
+WeightsMode = Literal["auto", "random", "pretrained"]
+
+
+@dataclass
+class LatencyConfig:
+    preset: Literal["tiny", "paper"] = "tiny"
+    dtypes: tuple[str, ...] = ("fp32", "bf16")
+    views: tuple[int, ...] = (1, 2)
+    repeats: int | None = None  # None: 30 (tiny) / 5 (paper)
+    warmup: int | None = None  # None: 3 (tiny) / 1 (paper)
+    models: tuple[str, ...] = tuple(MODELS)
+    device: str = "auto"  # auto: cuda when available, else cpu
+    threads: int | None = None  # torch intra-op threads in each worker; None: torch's default
+    weights: WeightsMode = "auto"
+    sd_source: str | None = None  # SD2.1 folder / hub id (paper preset); None: the preset's
+    seed: int = 0
+
+    def __post_init__(self):
+        self.dtypes, self.views, self.models = tuple(self.dtypes), tuple(self.views), tuple(self.models)
+        if self.preset not in DEFAULT_REPEATS:
+            raise ValueError(f"{self.preset=}; allowed: {', '.join(DEFAULT_REPEATS)}")
+        bad = [d for d in self.dtypes if d not in ("fp32", "bf16", "fp16")]
+        if bad or not self.dtypes:
+            raise ValueError(f"dtypes {self.dtypes} invalid ({bad}); allowed: fp32, bf16, fp16 (CUDA only)")
+        if not self.views or any(v not in (1, 2) for v in self.views):
+            raise ValueError(f"{self.views=}; allowed: 1 and/or 2 camera views")
+        unknown = [m for m in self.models if m not in MODELS]
+        if unknown or not self.models:
+            raise ValueError(f"unknown model(s) {unknown}; choose from {', '.join(MODELS)}")
+        self.repeats = DEFAULT_REPEATS[self.preset] if self.repeats is None else self.repeats
+        self.warmup = DEFAULT_WARMUP[self.preset] if self.warmup is None else self.warmup
+        if self.repeats < 1 or self.warmup < 0:
+            raise ValueError(f"need repeats >= 1 and warmup >= 0; got {self.repeats=}, {self.warmup=}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"{self.threads=} must be >= 1")
+        if self.weights not in ("auto", "random", "pretrained"):
+            raise ValueError(f"{self.weights=}; allowed: auto, random, pretrained")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"{self.device=}; allowed: auto, cpu, cuda")
+
+    def jobs(self) -> list[tuple[str, str]]:
+        """(family, dtype) pairs to run, each in its own process."""
+        wanted = {MODELS[m][0] for m in self.models}
+        return [(f, d) for d in self.dtypes for f in FAMILIES if f in wanted]
+
+
+# ---------------------------------------------------------------------------------------------
+# Worker side (runs in a fresh spawned process per (family, dtype))
+
+
+def _status_kb(field_name: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field_name + ":"):
+                return int(line.split()[1])
+    raise RuntimeError(f"{field_name} not in /proc/self/status")
+
+
+class _Memory:
+    """Peak memory of one measurement, relative to the process before any model was built."""
+
+    def __init__(self, device):
+        self.cuda = device.type == "cuda"
+        self.proc = os.path.exists("/proc/self/clear_refs")
+        self.method = (
+            "torch.cuda.max_memory_allocated"
+            if self.cuda
+            else "VmHWM - VmRSS before build (clear_refs reset)"
+            if self.proc
+            else "ru_maxrss - VmRSS before build (monotone: an upper bound)"
+        )
+        self.base_kb = 0 if self.cuda else self._rss_kb()
+
+    def _rss_kb(self) -> int:
+        if self.proc:
+            return _status_kb("VmRSS")
+        import resource
+
+        scale = 1 if sys.platform.startswith("linux") else 1 / 1024  # macOS reports bytes
+        return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * scale)
+
+    def reset(self) -> None:
+        import torch
+
+        if self.cuda:
+            torch.cuda.reset_peak_memory_stats()
+        elif self.proc:
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")  # resets VmHWM to the current RSS
+
+    def peak_mb(self) -> float:
+        import torch
+
+        if self.cuda:
+            return torch.cuda.max_memory_allocated() / 2**20
+        peak = _status_kb("VmHWM") if self.proc else self._rss_kb()
+        return (peak - self.base_kb) / 1024
+
+
+def _module_mb(*modules) -> float:
+    seen, total = set(), 0
+    for m in modules:
+        for t in (*m.parameters(), *m.buffers()):
+            if t.data_ptr() not in seen:
+                seen.add(t.data_ptr())
+                total += t.numel() * t.element_size()
+    return total / 2**20
+
+
+def _local_weights(source: str | None, mode: WeightsMode, what: str) -> str | None:
+    """A local folder for `source` (a path, or a hub id in the local cache), None for random weights."""
+    if mode == "random" or source is None:
+        return None
+    if os.path.isdir(os.path.expanduser(source)):
+        return os.path.expanduser(source)
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import LocalEntryNotFoundError
+
+    try:
+        return snapshot_download(source, local_files_only=True)
+    except LocalEntryNotFoundError:
+        if mode == "pretrained":
+            raise FileNotFoundError(
+                f"--weights pretrained: {what} weights {source!r} are neither a local folder nor in the "
+                f"hub cache (huggingface-cli download {source}); use --weights auto or random"
+            ) from None
+        return None
+
+
+@dataclass
+class _Measure:
+    model: str
+    views: int | None
+    fn: Callable[[], Any]
+    modules: tuple = ()
+    images_per_call: int = 0
+    image_size: int = 0
+    setup: Callable[[], Any] | None = None
+    teardown: Callable[[], Any] | None = None
+
+
+def _robot_dift_parts(config: LatencyConfig, dtype, device, weights_note: list[str]):
+    """Backbone (Robot-DIFT, Student = copy of the U-Net) and readout text tower for the preset."""
+    import torch
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    from robot_dift.backbone.baselines import build_random_sd_components, default_dtype
+    from robot_dift.backbone.robot_dift import RobotDiftBackbone
+    from robot_dift.backbone.sd import byte_tokenizer, load_clip_text
+    from robot_dift.backbone.text import CachedTextEncoder
+    from robot_dift.presets import get_preset, resolve_clip_text_source, resolve_sd_source
+
+    preset = get_preset(config.preset)
+    torch.manual_seed(config.seed)
+    if config.preset == "tiny":
+        source = resolve_sd_source(preset)
+        weights_note.append(f"tiny random-weight folder {source}")
+        backbone = RobotDiftBackbone.from_source(source)
+        return backbone, CachedTextEncoder(*load_clip_text(resolve_clip_text_source(preset)))
+    sd = _local_weights(config.sd_source or preset.sd_source, config.weights, "SD2.1")
+    if sd:
+        weights_note.append(f"SD components from {sd}")
+        backbone = RobotDiftBackbone.from_source(sd, torch_dtype=dtype)
+    else:
+        weights_note.append("SD2.1 architecture from configs, random weights (byte tokenizer)")
+        backbone = RobotDiftBackbone(build_random_sd_components(torch_dtype=dtype), copy_student=False)
+    clip = _local_weights(preset.clip_text_source, config.weights, "CLIP text")
+    if clip:
+        weights_note.append(f"readout text tower from {clip}")
+        readout_text = CachedTextEncoder(*load_clip_text(clip, torch_dtype=dtype))
+    else:
+        weights_note.append("readout text: CLIP ViT-B/32 text architecture, random weights")
+        with default_dtype(dtype):
+            readout_text = CachedTextEncoder(byte_tokenizer(), CLIPTextModel(CLIPTextConfig()))
+    return backbone, readout_text
+
+
+def _policies(config, backbone, readout_text, dtype_name, device) -> dict:
+    import torch
+
+    from robot_dift.policy.inference import prepare_for_inference
+    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
+
+    out = {}
+    for v in config.views:
+        torch.manual_seed(config.seed)
+        policy = RobotDiftPolicy(
+            PolicyConfig(preset=config.preset, camera_names=CAMERAS[:v]),
+            backbone=backbone,
+            readout_text=readout_text,
+        )
+        out[v] = prepare_for_inference(policy, dtype_name, device=device)
+    return out
+
+
+def _clear_text(policy) -> None:
+    policy.backbone.text.clear_cache()
+    policy.readout_text.clear_cache()
+
+
+def _warm_text(policy, views: int) -> None:
+    """Encode the benchmark caption into both text caches (outside the timed call)."""
+    policy.backbone.text_embeddings([TASK_TEXT] * views, views)
+    policy.readout_text([TASK_TEXT])
+
+
+def _frames(n_frames: int, views: int, size: int, device):
+    import torch
+
+    g = torch.Generator().manual_seed(n_frames * 10 + views)
+    return torch.randint(0, 256, (n_frames, views, 3, size, size), generator=g, dtype=torch.uint8).to(device)
+
+
+def _unit_images(n: int, size: int, device):
+    import torch
+
+    return torch.rand(n, 3, size, size, generator=torch.Generator().manual_seed(n)).to(device)
+
+
+def _measures_robot_dift(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+    import torch
+
+    from robot_dift.constants import OBS_IMAGES, TASK
+    from robot_dift.policy.inference import InferenceSession
+
+    backbone, readout_text = _robot_dift_parts(config, dtype, device, notes)
+    policies = _policies(config, backbone, readout_text, dtype_name, device)
+    any_policy = next(iter(policies.values()))
+    size = any_policy.image_size
+    to = any_policy.n_obs_steps
+    extractor = backbone.student.extractor
+    measures = []
+    for v, policy in policies.items():
+        frames = _frames(1, v, size, device)  # (1, V, 3, S, S) uint8
+        images = _unit_images(v, size, device)  # (V, 3, S, S) in [0, 1]
+        every = (backbone, readout_text, policy.fpn, policy.readout)
+        measures += [
+            _Measure(
+                "robot_dift", v, lambda p=policy, f=frames: p.encode_frames(f, [TASK_TEXT]), every, v, size
+            ),
+            _Measure(
+                "robot_dift_maps", v, lambda x=images, v=v: backbone(x, [TASK_TEXT] * v), (backbone,), v, size
+            ),
+            _Measure(
+                "robot_dift_full_unet",
+                v,
+                lambda p=policy, f=frames: p.encode_frames(f, [TASK_TEXT]),
+                every,
+                v,
+                size,
+                setup=lambda: setattr(extractor, "early_stop", False),
+                teardown=lambda: setattr(extractor, "early_stop", True),
+            ),
+        ]
+
+        measures.append(
+            _Measure(
+                "robot_dift_no_text_cache",
+                v,
+                lambda p=policy, f=frames: p.encode_frames(f, [TASK_TEXT]),
+                every,
+                v,
+                size,
+                setup=lambda p=policy: _clear_text(p),
+                teardown=lambda p=policy, v=v: _warm_text(p, v),  # the other rows find the cache warm
+            )
+        )
+        generator = torch.Generator(device=device)
+        obs = {OBS_IMAGES: _frames(to, v, size, device)[None].cpu(), TASK: [TASK_TEXT]}  # (1, To, V, 3, S, S)
+        measures.append(
+            _Measure(
+                "policy_chunk",
+                v,
+                lambda p=policy, o=obs, g=generator: p.predict_trajectory(o, g.manual_seed(0)),
+                (*every, policy.head),
+                to * v,
+                size,
+            )
+        )
+        session = InferenceSession(policy, torch.Generator(device=device).manual_seed(0))
+        camera_frames = [
+            {cam: f[i].permute(1, 2, 0).cpu().numpy() for i, cam in enumerate(CAMERAS[:v])}
+            for f in _frames(4, v, size, "cpu")
+        ]
+        session.observe(camera_frames[0], TASK_TEXT)
+
+        upcoming = itertools.cycle(camera_frames)
+
+        def session_chunk(s=session, frames=upcoming):
+            s.observe(next(frames), TASK_TEXT)  # a new frame: embedded once
+            return s.plan()  # the previous frame's embedding is reused
+
+        measures.append(_Measure("policy_chunk_session", v, session_chunk, (*every, policy.head), v, size))
+    cond_dim = to * any_policy.readout.out_dim
+    cond = torch.randn(1, cond_dim, device=device)
+    head_gen = torch.Generator(device=device)
+    measures.append(
+        _Measure(
+            "head_ddim",
+            None,
+            lambda: any_policy.head.sample(cond, head_gen.manual_seed(0)),
+            (any_policy.head,),
+        )
+    )
+    notes.append(
+        f"DDIM steps {any_policy.head.config.num_inference_steps}, horizon {any_policy.horizon}, "
+        f"To {to}, head down_dims {list(any_policy.head.config.down_dims)}"
+    )
+    return measures
+
+
+def _measures_naive(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+    import contextlib
+
+    import torch
+
+    fp32_backbone, readout_text = _robot_dift_parts(config, torch.float32, device, notes)
+    policies = _policies(config, fp32_backbone, readout_text, "fp32", device)  # weights stay fp32
+    extractor = fp32_backbone.student.extractor
+    size = next(iter(policies.values())).image_size
+
+    def autocast():
+        if dtype == torch.float32:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=device.type, dtype=dtype)
+
+    measures = []
+    for v, policy in policies.items():
+        frames = _frames(1, v, size, device)
+        every = (fp32_backbone, readout_text, policy.fpn, policy.readout)
+
+        def call(p=policy, f=frames):
+            with autocast():
+                return p.encode_frames(f, [TASK_TEXT])
+
+        def naive_setup(p=policy):
+            _clear_text(p)
+            extractor.early_stop = False
+
+        def naive_teardown(p=policy, v=v):
+            extractor.early_stop = True
+            with autocast():
+                _warm_text(p, v)
+
+        measures.append(
+            _Measure("robot_dift_naive", v, call, every, v, size, setup=naive_setup, teardown=naive_teardown)
+        )
+        if dtype != torch.float32:  # at fp32 autocast is a no-op: the row would repeat robot_dift
+            measures.append(_Measure("robot_dift_autocast", v, call, every, v, size))
+    return measures
+
+
+def _measures_dift(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+    import torch
+
+    from robot_dift.backbone.baselines import DiftBackbone, DiftConfig, build_random_sd_components
+    from robot_dift.backbone.sd import load_sd_components
+    from robot_dift.policy.inference import cast_module, use_sdpa_attention
+    from robot_dift.presets import get_preset, resolve_sd_source
+
+    preset = get_preset(config.preset)
+    torch.manual_seed(config.seed)
+    if config.preset == "tiny":
+        components = load_sd_components(resolve_sd_source(preset))
+        notes.append("tiny random-weight SD components")
+    else:
+        sd = _local_weights(config.sd_source or preset.sd_source, config.weights, "SD2.1")
+        notes.append(f"SD components from {sd}" if sd else "SD2.1 architecture from configs, random weights")
+        components = load_sd_components(sd, dtype) if sd else build_random_sd_components(torch_dtype=dtype)
+    models = {n: DiftBackbone(components, DiftConfig(ensemble_size=n)) for n in (1, 8)}
+    for m in models.values():
+        cast_module(use_sdpa_attention(m.to(device).eval().requires_grad_(False)), dtype)
+    size = preset.image_size
+    measures = []
+    for v in config.views:
+        images = _unit_images(v, size, device)
+        for n, model in models.items():
+            gen = torch.Generator(device=device)
+            measures.append(
+                _Measure(
+                    f"dift_n{n}",
+                    v,
+                    lambda m=model, x=images, g=gen, v=v: m(x, [TASK_TEXT] * v, generator=g.manual_seed(0)),
+                    (model,),
+                    v * n,
+                    size,
+                )
+            )
+    return measures
+
+
+def _measures_vit(family: str):
+    def build(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+        import torch
+
+        from robot_dift.backbone import baselines as B
+        from robot_dift.policy.inference import cast_module, use_sdpa_attention
+
+        cls, tiny_cfg, name = {
+            "dinov2": (B.DinoV2Backbone, B.TINY_DINOV2_CONFIG, "dinov2_b14"),
+            "siglip": (B.SiglipVisionBackbone, B.TINY_VIT_CONFIG, "siglip_b16"),
+            "clip": (B.ClipVisionBackbone, B.TINY_VIT_CONFIG, "clip_b16"),
+        }[family]
+        torch.manual_seed(config.seed)
+        if config.preset == "tiny":
+            size = TINY_VIT_SIZE
+            model = cls.from_config(tiny_cfg, image_size=size)
+            notes.append(f"tiny {cls.__name__} config, random weights")
+        else:
+            size = PAPER_VIT_SIZE
+            local = _local_weights(cls.default_source, config.weights, cls.__name__)
+            if local:
+                notes.append(f"{cls.__name__} weights from {local}")
+                model = cls.from_pretrained(local, image_size=size, torch_dtype=dtype)
+            else:
+                notes.append(f"{cls.__name__} B-size config, random weights")
+                model = cls.from_config(None, image_size=size, torch_dtype=dtype)
+        cast_module(use_sdpa_attention(model.to(device).eval().requires_grad_(False)), dtype)
+        inputs = {v: _unit_images(v, size, device) for v in config.views}  # (V, 3, S, S) in [0, 1]
+        return [_Measure(name, v, lambda x=inputs[v]: model(x), (model,), v, size) for v in config.views]
+
+    return build
+
+
+_BUILDERS = {
+    "robot_dift": _measures_robot_dift,
+    "naive": _measures_naive,
+    "dift": _measures_dift,
+    "dinov2": _measures_vit("dinov2"),
+    "siglip": _measures_vit("siglip"),
+    "clip": _measures_vit("clip"),
+}
+
+
+def _percentile(values: Sequence[float], q: float) -> float:
+    xs = sorted(values)
+    k = (len(xs) - 1) * q
+    lo, hi = math.floor(k), math.ceil(k)
+    return xs[lo] + (xs[hi] - xs[lo]) * (k - lo)
+
+
+def _time_interleaved(measures: list[_Measure], warmup: int, repeats: int, sync, memory: _Memory, desc: str):
+    """Time every measure round-robin (one call of each per round), so the rows of a job share the
+    machine's load; per call: setup, reset the memory mark, timed call, teardown."""
+    from tqdm import tqdm
+
+    wall = {id(m): [] for m in measures}
+    cpu = {id(m): [] for m in measures}
+    peak = dict.fromkeys(wall, 0.0)
+    loads = {id(m): [] for m in measures}
+    with tqdm(total=(warmup + repeats) * len(measures), desc=desc, leave=False, file=sys.stderr) as bar:
+        for i in range(warmup + repeats):
+            for m in measures:
+                if m.setup:
+                    m.setup()
+                try:
+                    memory.reset()
+                    sync()
+                    start, start_cpu = time.perf_counter(), time.process_time()
+                    m.fn()
+                    sync()
+                    elapsed, elapsed_cpu = time.perf_counter() - start, time.process_time() - start_cpu
+                    peak[id(m)] = max(peak[id(m)], memory.peak_mb())
+                finally:
+                    if m.teardown:
+                        m.teardown()
+                if i >= warmup:
+                    wall[id(m)].append(elapsed * 1000.0)
+                    cpu[id(m)].append(elapsed_cpu * 1000.0)
+                    loads[id(m)].append(os.getloadavg()[0])
+                bar.update()
+    stats = []
+    for m in measures:
+        samples = wall[id(m)]
+        stats.append(
+            {
+                "median_ms": statistics.median(samples),
+                "p90_ms": _percentile(samples, 0.9),
+                "mean_ms": statistics.fmean(samples),
+                "min_ms": min(samples),
+                "max_ms": max(samples),
+                "cpu_median_ms": statistics.median(cpu[id(m)]),  # process CPU time: less load-sensitive
+                "samples_ms": [round(x, 3) for x in samples],
+                "peak_mem_mb": round(peak[id(m)], 1),
+                "loadavg_1min": [round(min(loads[id(m)]), 2), round(max(loads[id(m)]), 2)],
+            }
+        )
+    return stats
+
+
+def _worker(config_dict: dict, family: str, dtype_name: str, conn) -> None:
+    """One (family, dtype) job in a fresh process: build, measure, send the records back."""
+    try:
+        os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        import torch
+
+        import robot_dift.backbone.baselines  # noqa: F401  (imports counted in the memory base)
+        import robot_dift.policy.policy  # noqa: F401
+        from robot_dift.policy.inference import resolve_dtype
+
+        config = LatencyConfig(**config_dict)
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        device = torch.device("cuda" if config.device == "cuda" else "cpu")
+        dtype = resolve_dtype(dtype_name, device)
+        memory = _Memory(device)
+        notes: list[str] = []
+        build_start = time.perf_counter()
+        measures = [
+            m for m in _BUILDERS[family](config, dtype_name, dtype, device, notes) if m.model in config.models
+        ]
+        build_s = time.perf_counter() - build_start
+        sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+        records = []
+        with torch.inference_mode():
+            all_stats = _time_interleaved(
+                measures, config.warmup, config.repeats, sync, memory, f"{family} {dtype_name}"
+            )
+            for m, stats in zip(measures, all_stats, strict=True):
+                records.append(
+                    {
+                        "model": m.model,
+                        "views": m.views,
+                        "dtype": dtype_name,
+                        **{k: round(v, 3) if isinstance(v, float) else v for k, v in stats.items()},
+                        "weights_mb": round(_module_mb(*m.modules), 1),
+                        "images_per_call": m.images_per_call,
+                        "image_size": m.image_size,
+                        "description": MODELS[m.model][1],
+                        "repeats": config.repeats,
+                        "warmup": config.warmup,
+                    }
+                )
+        conn.send(
+            {
+                "records": records,
+                "job": {
+                    "family": family,
+                    "dtype": dtype_name,
+                    "build_s": round(build_s, 1),
+                    "notes": notes,
+                    "threads": torch.get_num_threads(),
+                    "memory_method": memory.method,
+                },
+            }
+        )
+    except BaseException:  # report any failure (incl. KeyboardInterrupt) to the parent, then exit non-zero
+        conn.send({"error": traceback.format_exc()})
+        raise
+    finally:
+        conn.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Parent side
+
+
+def _run_job(config: LatencyConfig, family: str, dtype: str) -> dict:
+    ctx = mp.get_context("spawn")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_worker, args=(asdict(config), family, dtype, send), daemon=True)
+    proc.start()
+    send.close()
+    try:
+        result = recv.recv()
+    except EOFError:
+        result = None
+    proc.join()
+    if result is None:
+        raise RuntimeError(
+            f"latency worker {family}/{dtype} died with exit code {proc.exitcode} before reporting "
+            "(killed for memory? the paper preset needs ~6 GB per fp32 job)"
+        )
+    if "error" in result:
+        raise RuntimeError(f"latency worker {family}/{dtype} failed:\n{result['error']}")
+    return result
+
+
+def _environment(config: LatencyConfig) -> dict:
+    import torch
+
+    env = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "device": config.device,
+        "loadavg_at_start": [round(x, 2) for x in os.getloadavg()],
+    }
+    if config.device == "cuda":
+        env["gpu"] = torch.cuda.get_device_name(0)
+    else:
+        env["cpu"] = platform.processor() or _cpu_model()
+    return env
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
+def add_ratios(records: list[dict]) -> None:
+    """ratio_to_dinov2 (same views, dtype) for every backbone row; ratio_to_naive for Robot-DIFT rows."""
+    index = {(r["model"], r["views"], r["dtype"]): r for r in records}
+    for r in records:
+        key = (r["views"], r["dtype"])
+        dino = index.get(("dinov2_b14", *key))
+        naive = index.get(("robot_dift_naive", *key))
+        backbone_row = r["model"] not in ("head_ddim", "policy_chunk", "policy_chunk_session")
+        for suffix, stat in (("", "median_ms"), ("_cpu", "cpu_median_ms")):
+            r["ratio_to_dinov2" + suffix] = round(r[stat] / dino[stat], 3) if dino and backbone_row else None
+            robot = r["model"].startswith("robot_dift")
+            r["ratio_to_naive" + suffix] = round(r[stat] / naive[stat], 3) if naive and robot else None
+
+
+def optimisation_summary(records: list[dict]) -> list[dict]:
+    """What each optimisation bought: (what, views, dtype, without_ms, with_ms, speedup)."""
+    index = {(r["model"], r["views"], r["dtype"]): r for r in records}
+    pairs = [
+        ("truncation after us8", "robot_dift_full_unet", "robot_dift"),
+        ("text embeddings cached", "robot_dift_no_text_cache", "robot_dift"),
+        ("cast once instead of autocast per call", "robot_dift_autocast", "robot_dift"),
+        ("all three (naive -> fast path)", "robot_dift_naive", "robot_dift"),
+        ("history reuse (1 of To frames embedded)", "policy_chunk", "policy_chunk_session"),
+    ]
+    views = sorted({r["views"] for r in records if r["views"] is not None})
+    dtypes = list(dict.fromkeys(r["dtype"] for r in records))
+    combos = [(what, (slow, v, d), (fast, v, d)) for what, slow, fast in pairs for d in dtypes for v in views]
+    combos += [("bf16 instead of fp32", ("robot_dift", v, "fp32"), ("robot_dift", v, "bf16")) for v in views]
+    out = []
+    for what, slow_key, fast_key in combos:
+        a, b = index.get(slow_key), index.get(fast_key)
+        if a and b:
+            out.append(
+                {
+                    "what": what,
+                    "views": fast_key[1],
+                    "dtype": fast_key[2],
+                    "without_ms": a["median_ms"],
+                    "with_ms": b["median_ms"],
+                    "speedup": round(a["median_ms"] / b["median_ms"], 2),
+                    "speedup_cpu": round(a["cpu_median_ms"] / b["cpu_median_ms"], 2),
+                }
+            )
+    return out
+
+
+def format_table(report: dict) -> str:
+    cfg, env = report["config"], report["environment"]
+    where = env.get("gpu") or env.get("cpu")
+    lines = [
+        f"latency, preset {cfg['preset']}, {where}, torch {env['torch']}, "
+        f"{report['jobs'][0]['threads'] if report['jobs'] else '?'} threads, "
+        f"{cfg['repeats']} repeats after {cfg['warmup']} warm-up",
+        "",
+        f"{'model':<26}{'views':>6}{'dtype':>6}{'median ms':>11}{'p90 ms':>10}{'CPU ms':>9}{'peak MB':>9}"
+        f"{'x DINOv2':>9}{'x naive':>8}{'load':>11}  description",
+        "-" * 139,
+    ]
+
+    def num(x, fmt):
+        return format(x, fmt) if x is not None else "-"
+
+    for r in report["records"]:
+        load = "/".join(f"{x:.1f}" for x in r["loadavg_1min"])
+        lines.append(
+            f"{r['model']:<26}{num(r['views'], 'd'):>6}{r['dtype']:>6}{r['median_ms']:>11.1f}{r['p90_ms']:>10.1f}"
+            f"{r['cpu_median_ms']:>9.1f}"
+            f"{r['peak_mem_mb']:>9.0f}{num(r['ratio_to_dinov2'], '.2f'):>9}{num(r['ratio_to_naive'], '.2f'):>8}"
+            f"{load:>11}  {r['description']}"
+        )
+    if report["summary"]:
+        lines += ["", "what each optimisation bought (median ms without -> with):"]
+        for s in report["summary"]:
+            lines.append(
+                f"  {s['what']:<42} {s['views']} view(s) {s['dtype']}: {s['without_ms']:.1f} -> {s['with_ms']:.1f} "
+                f"({s['speedup']:.2f}x; CPU time {s['speedup_cpu']:.2f}x)"
+            )
+    lines += ["", "weights / notes:"]
+    for job in report["jobs"]:
+        lines.append(
+            f"  {job['family']}/{job['dtype']}: built in {job['build_s']} s; " + "; ".join(job["notes"])
+        )
+    lines.append(f"  peak memory: {report['jobs'][0]['memory_method'] if report['jobs'] else '-'}")
+    lines.append(
+        "  paper (Table 1, GPU): Robot-DIFT 68 ms, DINOv2 30, CLIP 19, SigLIP 59, DIFT 66 -> 68/30 = 2.27x DINOv2"
+    )
+    return "\n".join(lines)
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def run_benchmark(config: LatencyConfig, out: Path | None = None, resume: bool = True) -> dict:
+    """Run every (family, dtype) job (each in a fresh process); returns the report."""
+    import torch
+    from tqdm import tqdm
+
+    if config.device == "auto":
+        config.device = "cuda" if torch.cuda.is_available() else "cpu"
+    if config.device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available")
+    fingerprint = asdict(config)
+    partial = out.with_name(out.name + ".partial.json") if out else None
+    done: dict[str, dict] = {}
+    if resume and partial and partial.is_file():
+        saved = json.loads(partial.read_text())
+        if saved.get("config") == fingerprint:
+            done = saved["done"]
+            print(f"resuming: {len(done)} job(s) already measured in {partial}", file=sys.stderr)
+    environment = _environment(config)
+    load = os.getloadavg()[0]
+    if config.device == "cpu" and load > 0.5 * (os.cpu_count() or 1):
+        print(
+            f"note: 1-min load average {load:.1f} on {os.cpu_count()} CPUs: timings will be noisy; "
+            "with --threads 1 the CPU-time column is the steadier figure",
+            file=sys.stderr,
+        )
+    jobs = config.jobs()
+    for family, dtype in tqdm(jobs, desc="latency jobs", file=sys.stderr):
+        key = f"{family}/{dtype}"
+        if key in done:
+            continue
+        done[key] = _run_job(config, family, dtype)
+        if partial:
+            _write_json_atomic(partial, {"config": fingerprint, "done": done})
+    records = [r for family, dtype in jobs for r in done[f"{family}/{dtype}"]["records"]]
+    order = {m: i for i, m in enumerate(MODELS)}
+    records.sort(key=lambda r: (r["dtype"] != "fp32", r["views"] or 0, order[r["model"]]))
+    add_ratios(records)
+    environment["loadavg_at_end"] = [round(x, 2) for x in os.getloadavg()]
+    report = {
+        "config": fingerprint,
+        "environment": environment,
+        "records": records,
+        "summary": optimisation_summary(records),
+        "jobs": [done[f"{f}/{d}"]["job"] for f, d in jobs],
+        "paper_reference_ms": {"robot_dift": 68, "dinov2": 30, "clip": 19, "siglip": 59, "dift": 66},
+    }
+    return report
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+
+
+def _csv(kind: Callable[[str], Any], allowed: Sequence | None = None):
+    def parse(text: str):
+        try:
+            values = tuple(kind(x) for x in text.split(",") if x)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}") from None
+        bad = [v for v in values if allowed is not None and v not in allowed]
+        if bad or not values:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: {bad or 'empty'} not allowed; choose from {', '.join(map(str, allowed))}"
+            )
+        return values
+
+    return parse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, type=Path, help="JSON file for the results (written atomically)")
+    p.add_argument("--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (default tiny)")
+    p.add_argument(
+        "--dtype",
+        type=_csv(str, ("fp32", "bf16", "fp16")),
+        default=("fp32", "bf16"),
+        help="precision(s), comma-separated: fp32, bf16, fp16 (CUDA only); default fp32,bf16",
+    )
+    p.add_argument(
+        "--views", type=_csv(int, (1, 2)), default=(1, 2), help="camera views per call (default 1,2)"
+    )
+    p.add_argument("--repeats", type=int, default=None, help="timed calls per row (default 30 tiny, 5 paper)")
+    p.add_argument(
+        "--warmup", type=int, default=None, help="untimed calls before them (default 3 tiny, 1 paper)"
+    )
+    p.add_argument(
+        "--models",
+        type=_csv(str, tuple(MODELS)),
+        default=tuple(MODELS),
+        help="subset of rows, comma-separated (default all): " + ", ".join(MODELS),
+    )
+    p.add_argument(
+        "--device", choices=("auto", "cpu", "cuda"), default="auto", help="default: cuda when available"
+    )
+    p.add_argument(
+        "--threads", type=int, default=None, help="torch threads per worker (default: torch's choice)"
+    )
+    p.add_argument(
+        "--weights",
+        choices=("auto", "random", "pretrained"),
+        default="auto",
+        help="paper preset: real weights when found locally (auto), always random from configs, or "
+        "require real weights (default auto; latency does not depend on the weights)",
+    )
+    p.add_argument("--sd-source", default=None, help="SD2.1 diffusers folder or hub id (paper preset)")
+    p.add_argument("--no-resume", action="store_true", help="ignore OUT.partial.json from an interrupted run")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = LatencyConfig(
+        preset=args.preset,
+        dtypes=args.dtype,
+        views=args.views,
+        repeats=args.repeats,
+        warmup=args.warmup,
+        models=args.models,
+        device=args.device,
+        threads=args.threads,
+        weights=args.weights,
+        sd_source=args.sd_source,
+    )
+    report = run_benchmark(config, args.out, resume=not args.no_resume)
+    _write_json_atomic(args.out, report)
+    partial = args.out.with_name(args.out.name + ".partial.json")
+    partial.unlink(missing_ok=True)
+    print(format_table(report))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def register_cli(subparsers: argparse._SubParsersAction) -> None:
+    """Adds `latency` to the bench command's subparsers (`robot-dift bench latency`)."""
+    p = subparsers.add_parser(
+        "latency",
+        help="backbone / policy latency vs DINOv2, SigLIP, CLIP, raw DIFT",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m robot_dift.bench.latency",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
