@@ -78,7 +78,8 @@ class TrainConfig:
     keep_checkpoints: int = 2
     feature_cache: bool = True  # cache frozen parts per frame: VAE latents (stage1), Student maps (stage2)
     cache_dir: str | None = None  # default: <out>/cache
-    time_budget_s: float | None = None  # stop (checkpoint + export) after this wall time
+    time_budget_s: float | None = None  # stop (checkpoint + export) after this much training-loop time
+    # (one-time data preparation such as building the feature caches is not counted; it is reported)
     num_inference_steps: int | None = None
     noise_samples_per_obs: int = 1
     distill: DistillConfig = field(default_factory=DistillConfig)
@@ -504,7 +505,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, acceler
         step += 1
         steps_run += 1
         bar.update(1)
-        if step % cfg.log_every == 0 or step == cfg.steps:
+        budget_hit = cfg.time_budget_s is not None and time.perf_counter() - t_loop > cfg.time_budget_s
+        budget_hit = bool(
+            accelerator.reduce(torch.tensor(float(budget_hit), device=accelerator.device), "max")
+        )
+        if step % cfg.log_every == 0 or step == cfg.steps or budget_hit:
             logs_acc.update(grad_norm=grad_norm, lr=lr_schedule.get_last_lr()[0], skipped_steps=skipped)
             logs_acc = {
                 k: float(accelerator.reduce(torch.tensor(float(v), device=accelerator.device), "mean"))
@@ -518,10 +523,6 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, acceler
                     f.write(
                         json.dumps({"step": step, "wall_s": time.perf_counter() - t_start, **logs_acc}) + "\n"
                     )
-        budget_hit = cfg.time_budget_s is not None and time.perf_counter() - t_start > cfg.time_budget_s
-        budget_hit = bool(
-            accelerator.reduce(torch.tensor(float(budget_hit), device=accelerator.device), "max")
-        )
         if step % cfg.save_every == 0 or step == cfg.steps or budget_hit:
             _save_checkpoint(accelerator, out, step, {"step": step, "skipped_steps": skipped}, cfg)
         if budget_hit and step < cfg.steps:
