@@ -189,6 +189,15 @@ class RobotDiftPolicy(nn.Module):
     camera_names = property(lambda self: self.config.camera_names)
     image_size = property(lambda self: self.config.image_size)
     use_state = property(lambda self: self.config.use_state)
+    state_dim = property(lambda self: self.config.state_dim if self.config.use_state else 0)
+
+    @property
+    def name(self) -> str:
+        return (
+            "Robot-DIFT"
+            if self.config.encoder == "robot_dift"
+            else f"DP ResNet-GN (width {self.config.resnet_width})"
+        )
 
     def reset(self) -> None:
         """No per-episode state: the observation history is passed in each batch."""
@@ -233,7 +242,9 @@ class RobotDiftPolicy(nn.Module):
         frames = obs[key]
         if key == OBS_FEATURES:
             needed = self.fpn.config.maps if self.fpn is not None else ()
-            missing = [m for m in needed if m not in frames] or ([] if needed else ["(this encoder has no S2-FPN)"])
+            missing = [m for m in needed if m not in frames] or (
+                [] if needed else ["(this encoder has no S2-FPN)"]
+            )
             if missing:
                 raise KeyError(f"{OBS_FEATURES} lacks the maps {missing} this policy's S2-FPN reads")
             frames = frames[needed[0]]

@@ -1,0 +1,58 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from robot_dift.quickstart import QuickstartConfig, plan, run_quickstart
+
+
+def test_plan_and_dry_run(capsys, tmp_path):
+    cfg = QuickstartConfig(out=str(tmp_path / "qs"))
+    steps = plan(cfg)
+    assert [s[0] for s in steps] == ["demos", "teacher", "stage1", "stage2 + reference", "eval"]
+    assert sum(s[2] for s in steps) < 30 * 60  # the default plan fits the 30-minute CPU budget
+    assert run_quickstart(cfg, dry_run=True) is None
+    out = capsys.readouterr().out
+    assert "total" in out and "button-press-topdown-v3" not in out  # plan lines, nothing run
+    assert not (tmp_path / "qs").exists()
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="disjoint"):
+        QuickstartConfig(pretrain_tasks=("button-press-topdown-v3",))
+    with pytest.raises(ValueError, match="sd-source"):
+        QuickstartConfig(preset="paper")
+    with pytest.raises(ValueError, match="did you mean|Did you mean"):
+        QuickstartConfig(target_tasks=("peg-insert-sid-v3",))
+    res = subprocess.run(
+        [sys.executable, "-m", "robot_dift.cli", "quickstart", "--target-tasks", "nope-v3", "--dry-run"],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 2 and "nope-v3" in res.stderr and "Traceback" not in res.stderr
+
+
+@pytest.mark.slow
+def test_quickstart_end_to_end_small(tmp_path):
+    """The whole pipeline at the smallest settings (minutes): every step runs and the report has its keys."""
+    cfg = QuickstartConfig(
+        out=str(tmp_path / "qs"),
+        pretrain_tasks=("drawer-open-v3",),
+        pretrain_episodes=2,
+        target_episodes=2,
+        eval_episodes=1,
+        teacher_budget_s=20,
+        teacher_random_frames=40,
+        stage1_budget_s=10,
+        stage2_budget_s=10,
+        eval_max_steps=40,
+    )
+    report = run_quickstart(cfg)
+    assert {"rows", "wall_time_s"} <= set(report)
+    assert {r["policy"] for r in report["rows"]} == {"Robot-DIFT", "DP ResNet-18-GN/2 (width 32)"}
+    assert all(0.0 <= r["success"] <= 1.0 and r["episodes"] == 1 for r in report["rows"])
+    assert json.loads((tmp_path / "qs" / "results.json").read_text())["rows"] == report["rows"]
+    assert (tmp_path / "qs" / "training_curves.png").stat().st_size > 0
+    again = run_quickstart(cfg)  # resumes: every step is found done
+    assert again["rows"] == report["rows"]
