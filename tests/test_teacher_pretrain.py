@@ -93,6 +93,7 @@ def test_folder_loads_like_sd21_and_gives_feature_maps(teacher):
     assert np.isfinite(held["recon_mse"]) and held["frames"] == 8
     d = held["denoise_loss"]
     assert len(d["teacher"]) == len(d["random_unet"]) == 2 and all(np.isfinite(d["teacher"]))
+    assert d["shipped"] in ("ema", "raw") and d["teacher"] == d[f"teacher_{d['shipped']}"]
     assert report["vae"]["steps"] == 2 and len(report["vae"]["curve"]) == 2
     assert set(report["wall_time_s"]) >= {"data", "vae", "latents", "unet", "eval", "total"}
     assert (teacher / SAMPLES_FILE).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -119,7 +120,7 @@ def test_scaling_factor_is_one_over_std_of_training_latents(teacher, demos):
     )  # (N, 3, 32, 32) uint8
     with torch.no_grad():
         z = vae.encode(frames.float() / 127.5 - 1).latent_dist.mode()  # unscaled
-    assert float(z.std()) * sf == pytest.approx(1.0, rel=1e-3)
+    assert float(z.std()) * sf == pytest.approx(1.0, rel=1e-2)  # training encoded them in bf16
 
 
 def test_interrupted_run_resumes_and_continues_to_more_steps(demos, tmp_path, teacher, monkeypatch):

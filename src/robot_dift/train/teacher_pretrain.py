@@ -30,7 +30,9 @@ path as SD2.1. The pipeline:
    t, c) ||^2 (Ho et al. 2020, Eq. 14), t uniform in [0, 999], c = the caption's token embeddings from
    the tiny CLIP text encoder (frozen, as SD's is), the empty prompt for `caption_dropout` of the
    batch (SD's 10 %, which makes classifier-free guidance possible). An EMA of the U-Net (diffusers
-   `EMAModel`, warmup power 0.75) is what ships.
+   `EMAModel`, warmup power 0.75) is tracked; the folder gets the EMA or the raw weights, whichever
+   has the lower held-out denoising loss (`ship="auto"`: in runs of a few hundred steps the EMA
+   still lags behind), or the ones `ship` names.
 3. `out_dir`: a complete diffusers folder (unet/ vae/ text_encoder/ tokenizer/ scheduler/), the
    readout's tiny CLIP text tower under clip_text/, `robot_dift_source.json` ({"kind":
    "tiny-teacher", ...}), `teacher_report.json` (loss curves, held-out reconstruction MSE,
@@ -70,6 +72,8 @@ import torch.nn.functional as F
 
 Precision = Literal["fp32", "bf16"]
 PRECISIONS: tuple[str, ...] = ("fp32", "bf16")
+ShipWeights = Literal["auto", "ema", "raw"]
+SHIP_WEIGHTS: tuple[str, ...] = ("auto", "ema", "raw")
 SOURCE_FILE = "robot_dift_source.json"
 REPORT_FILE = "teacher_report.json"
 SAMPLES_FILE = "samples.png"
@@ -109,13 +113,13 @@ class TeacherConfig:
     vae_batch_size: int = 32
     unet_batch_size: int = 64
     vae_lr: float = 1e-3
-    unet_lr: float = 5e-4
+    unet_lr: float = 1e-3
     warmup_steps: int = 20  # linear LR warmup of both stages
     weight_decay: float = 0.0
     kl_weight: float = 1e-6
     caption_dropout: float = 0.1  # fraction of U-Net samples conditioned on the empty prompt
     grad_clip: float = 1.0
-    ema: bool = True
+    ship: ShipWeights = "auto"  # U-Net weights written out: EMA, raw, or the better on held-out frames
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
     vae_precision: Precision = "bf16"  # FACTS.md 7: bf16 autocast was faster for the VAE here
@@ -129,10 +133,10 @@ class TeacherConfig:
     time_budget_s: float | None = None  # whole run; each stage stops gracefully at its share
     vae_time_fraction: float = 0.25  # share of the training time (after data) given to the VAE
     checkpoint_every_s: float = 60.0
-    eval_frames: int = 128  # held-out frames used for the report's metrics
+    eval_frames: int = 64  # held-out frames used for the report's metrics
     eval_timesteps: tuple[int, ...] = (20, 261, 500, 800)
     num_samples: int = 8  # columns of samples.png
-    sample_steps: int = 50  # DDIM steps of the samples
+    sample_steps: int = 30  # DDIM steps of the samples
     guidance_scale: float = 2.0  # classifier-free guidance of the samples (1 = conditional only)
     keep_checkpoints: bool = False  # keep <out>.partial/ after success (to train on later)
 
@@ -176,6 +180,8 @@ class TeacherConfig:
             raise ValueError(
                 f"need 0 < ema_max_decay < 1 and ema_power > 0, got {self.ema_max_decay=}, {self.ema_power=}"
             )
+        if self.ship not in SHIP_WEIGHTS:
+            raise ValueError(f"ship={self.ship!r}; allowed: {SHIP_WEIGHTS}")
         for name in ("vae_precision", "unet_precision"):
             if getattr(self, name) not in PRECISIONS:
                 raise ValueError(f"{name}={getattr(self, name)!r}; allowed: {PRECISIONS}")
@@ -560,11 +566,14 @@ def _train_loop(
     progress: bool,
     ema=None,
     extra_state: dict | None = None,
+    reserve_steps: float = 0.0,
 ) -> StageResult:
     """The one training loop of both stages: AdamW, warmup, grad clip, non-finite skip, checkpoints.
 
     `loss_fn(generator) -> (loss, dict of logged terms)` draws its own batch from `generator`, whose
     state is checkpointed with the model, optimizer and EMA, so a resume continues the same stream.
+    The stage stops before `deadline` with time left for `reserve_steps` more steps' worth of work
+    (at this call's measured speed), which is what the evaluation after it costs.
     """
     from tqdm import tqdm
 
@@ -613,7 +622,9 @@ def _train_loop(
     model.train()
     bar = tqdm(total=steps, initial=min(step, steps), desc=name, disable=not progress, dynamic_ncols=True)
     while step < steps:
-        if deadline is not None and time.monotonic() >= deadline:
+        now = time.monotonic()
+        step_s = (now - t0) / (step - resumed_from) if step > resumed_from else 0.0
+        if deadline is not None and now + reserve_steps * step_s >= deadline:
             stopped_by = "time_budget"
             break
         for group in opt.param_groups:
@@ -674,15 +685,21 @@ def train_vae(
 
 
 @torch.no_grad()
-def encode_latents(vae, frames: torch.Tensor, batch_size: int = 256, progress: bool = True) -> torch.Tensor:
-    """Unscaled posterior modes (N, 4, S/4, S/4) float32 of uint8 frames (N, 3, S, S), in fp32."""
+def encode_latents(
+    vae, frames: torch.Tensor, precision: str = "fp32", batch_size: int = 256, progress: bool = True
+) -> torch.Tensor:
+    """Unscaled posterior modes (N, 4, S/4, S/4) float32 of uint8 frames (N, 3, S, S).
+
+    `precision` "bf16" autocasts the encoder (2x faster here; latents within ~1 % of fp32, FACTS.md 6).
+    """
     from tqdm import tqdm
 
     vae.eval()
     out = []
     for i in tqdm(range(0, len(frames), batch_size), desc="latents", disable=not progress, leave=False):
         x = frames[i : i + batch_size].float().div(127.5).sub(1.0)  # (b, 3, S, S)
-        out.append(vae.encode(x).latent_dist.mode().float())  # (b, 4, s, s)
+        with _autocast(precision):
+            out.append(vae.encode(x).latent_dist.mode().float())  # (b, 4, s, s)
     return torch.cat(out)
 
 
@@ -708,6 +725,7 @@ def train_unet(
     progress: bool,
     ema,
     extra_state: dict,
+    reserve_steps: float = 0.0,
 ) -> StageResult:
     """Stage 2: epsilon-prediction latent DDPM on scaled latents z0 (N, 4, s, s), text-conditioned."""
     n = len(latents)
@@ -729,7 +747,7 @@ def train_unet(
 
     return _train_loop(
         "unet", unet, loss_fn, config.unet_steps, config.unet_lr, config, ckpt_path, deadline, progress,
-        ema=ema, extra_state=extra_state,
+        ema=ema, extra_state=extra_state, reserve_steps=reserve_steps,
     )  # fmt: skip
 
 
@@ -959,7 +977,7 @@ def pretrain_teacher(
     # time budget: the VAE gets vae_time_fraction of what is left after data and a final reserve
     vae_deadline = unet_deadline = None
     if config.time_budget_s is not None:
-        reserve = max(10.0, 0.05 * config.time_budget_s)  # latents, evaluation, samples, export
+        reserve = max(5.0, 0.02 * config.time_budget_s)  # export; the U-Net also reserves its evaluation
         end = t_start + config.time_budget_s - reserve
         vae_deadline = time.monotonic() + config.vae_time_fraction * max(0.0, end - time.monotonic())
         unet_deadline = end
@@ -985,7 +1003,9 @@ def pretrain_teacher(
     if cached is not None and int(cached["vae_step"]) == vae_result.steps:
         raw_latents = cached["latents"]
     else:
-        raw_latents = encode_latents(vae, frame_set.frames, progress=progress)  # (N, 4, s, s) unscaled
+        raw_latents = encode_latents(
+            vae, frame_set.frames, config.vae_precision, progress=progress
+        )  # (N, 4, s, s) unscaled
         _save_atomic({"latents": raw_latents, "vae_step": torch.tensor(vae_result.steps)}, latents_path)
     train_mask = ~frame_set.is_val
     scaling_factor = latent_scaling_factor(raw_latents[train_mask])
@@ -1006,19 +1026,21 @@ def pretrain_teacher(
             file=sys.stderr,
         )
         unet_ckpt.unlink()
-    ema = None
-    if config.ema:
-        ema = EMAModel(
-            unet.parameters(), decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power
-        )
+    ema = EMAModel(unet.parameters(), decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
+    # the evaluation's U-Net forwards (4 models x timesteps x frames, CFG sampling), in training steps
+    # (a forward costs ~1/3 of a training step; 1/2 leaves a margin)
+    eval_forwards = (
+        4 * len(config.eval_timesteps) * config.eval_frames + 2 * config.num_samples * config.sample_steps
+    )
     unet_result = train_unet(
         unet, scheduler, latents[train_mask], train_caps, text_emb, empty_emb, config, unet_ckpt,
         unet_deadline, progress, ema, {"vae_step": vae_result.steps},
+        reserve_steps=eval_forwards / (2 * config.unet_batch_size),
     )  # fmt: skip
-    unet_raw_state = {k: v.clone() for k, v in unet.state_dict().items()} if ema is not None else None
-    if ema is not None:
-        ema.copy_to(unet.parameters())  # the EMA weights are the teacher that ships
     unet.requires_grad_(False).eval()
+    ema_unet = UNet2DConditionModel.from_config(unet.config).requires_grad_(False).eval()
+    ema_unet.load_state_dict(unet.state_dict())
+    ema.copy_to(ema_unet.parameters())
     wall["unet"] = time.monotonic() - t
 
     # 3. evaluation on held-out frames ---------------------------------------------------------
@@ -1045,20 +1067,24 @@ def pretrain_teacher(
     ).unet  # the random weights the teacher started from
     denoise = {
         "timesteps": list(ts),
-        "teacher": denoising_loss(unet, scheduler, ev_latents, cond, ts, config.seed),
+        "teacher_ema": denoising_loss(ema_unet, scheduler, ev_latents, cond, ts, config.seed),
+        "teacher_raw": denoising_loss(unet, scheduler, ev_latents, cond, ts, config.seed),
         "random_unet": denoising_loss(random_unet, scheduler, ev_latents, cond, ts, config.seed),
-        "teacher_shuffled_captions": denoising_loss(unet, scheduler, ev_latents, shuffled, ts, config.seed),
-        "teacher_empty_caption": denoising_loss(
-            unet, scheduler, ev_latents, empty_emb.expand_as(cond), ts, config.seed
-        ),
-        "zero_prediction": 1.0,  # E||eps||^2 per element: predicting eps = 0
     }
-    if unet_raw_state is not None:
-        raw = UNet2DConditionModel.from_config(unet.config)
-        raw.load_state_dict(unet_raw_state)
-        denoise["teacher_no_ema"] = denoising_loss(raw, scheduler, ev_latents, cond, ts, config.seed)
-        del raw
     del random_unet
+    # which weights ship: as configured, or ("auto") the lower mean held-out denoising loss; the EMA
+    # lags far behind the raw weights in runs of a few hundred steps
+    shipped = config.ship
+    if shipped == "auto":
+        shipped = "ema" if np.mean(denoise["teacher_ema"]) <= np.mean(denoise["teacher_raw"]) else "raw"
+    if shipped == "ema":
+        unet = ema_unet
+    denoise["shipped"] = shipped
+    denoise["teacher"] = denoise[f"teacher_{shipped}"]
+    denoise["teacher_shuffled_captions"] = denoising_loss(
+        unet, scheduler, ev_latents, shuffled, ts, config.seed
+    )
+    denoise["zero_prediction"] = 1.0  # E||eps||^2 per element: the loss of predicting eps = 0
 
     # samples: held-out frames covering the captions, and DDIM samples from those captions
     k = config.num_samples
@@ -1093,7 +1119,7 @@ def pretrain_teacher(
         "latent_shape": list(latents.shape[1:]),
         "scaling_factor": scaling_factor,
         "steps": {"vae": vae_result.steps, "unet": unet_result.steps},
-        "ema": config.ema,
+        "unet_weights": shipped,
         "data": frame_set.sources,
         "captions": frame_set.captions,
         "config": json.loads(json.dumps(dataclasses.asdict(config))),
@@ -1127,7 +1153,7 @@ def pretrain_teacher(
             "params": n_params(unet),
             "batch_size": config.unet_batch_size,
             "precision": config.unet_precision,
-            "ema": config.ema,
+            "shipped_weights": shipped,
         },
         "held_out": {
             "frames": len(ev_frames),
@@ -1186,9 +1212,11 @@ def format_report(report: dict) -> str:
         f"held-out reconstruction MSE on [-1, 1]: {h['recon_mse']:.5f} (mean-frame baseline {h['mean_frame_mse']:.5f}); "
         f"scaling_factor {report['latents']['scaling_factor']:.4f}"
     )
-    lines.append(f"held-out denoising loss (eps MSE) over {h['frames']} frames:")
-    rows = [("teacher", "teacher"), ("teacher_no_ema", "no EMA"), ("teacher_shuffled_captions", "wrong caption"),
-            ("teacher_empty_caption", "empty caption"), ("random_unet", "random U-Net")]  # fmt: skip
+    lines.append(
+        f"held-out denoising loss (eps MSE) over {h['frames']} frames; shipped: {d['shipped']} weights"
+    )
+    rows = [("teacher_ema", "teacher (EMA)"), ("teacher_raw", "teacher (raw)"),
+            ("teacher_shuffled_captions", "wrong caption"), ("random_unet", "random U-Net")]  # fmt: skip
     lines.append(f"  {'t':<16}" + "".join(f"{t:>9}" for t in d["timesteps"]))
     for key, label in rows:
         if key in d:
@@ -1258,7 +1286,12 @@ def register_cli(subparsers) -> None:
     p.add_argument(
         "--unet-precision", choices=PRECISIONS, default=defaults.unet_precision, help="U-Net autocast"
     )
-    p.add_argument("--no-ema", action="store_true", help="ship the raw U-Net weights instead of their EMA")
+    p.add_argument(
+        "--ship",
+        choices=SHIP_WEIGHTS,
+        default=defaults.ship,
+        help="U-Net weights to write: EMA, raw, or auto (lower held-out denoising loss)",
+    )
     p.add_argument(
         "--time-budget",
         type=float,
@@ -1309,7 +1342,7 @@ def _main(args: argparse.Namespace) -> int:
             unet_batch_size=args.batch_size, vae_batch_size=args.vae_batch_size, vae_lr=args.vae_lr,
             unet_lr=args.unet_lr, random_layout_frames=args.random_frames, random_layout_tasks=tasks,
             frame_stride=args.frame_stride, val_fraction=args.val_fraction, vae_precision=args.vae_precision,
-            unet_precision=args.unet_precision, ema=not args.no_ema, time_budget_s=args.time_budget,
+            unet_precision=args.unet_precision, ship=args.ship, time_budget_s=args.time_budget,
             seed=args.seed, keep_checkpoints=args.keep_checkpoints,
         )  # fmt: skip
     except (ValueError, KeyError, FileNotFoundError, FileExistsError, DatasetFormatError) as err:
