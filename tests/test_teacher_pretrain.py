@@ -201,3 +201,26 @@ def test_pure_functions_by_hand():
     assert latent_scaling_factor(z) == pytest.approx(1.0 / float(z.std()))
     with pytest.raises(RuntimeError, match="std"):
         latent_scaling_factor(torch.zeros(4))
+
+
+def test_frames_from_hdf5_and_lerobot_together(demos, tmp_path):
+    from robot_dift.data import episodes_from_reader, write_lerobot_v3
+    from robot_dift.train.teacher_pretrain import _manifest, build_frame_set
+
+    lerobot = tmp_path / "lerobot"
+    write_lerobot_v3(lerobot, episodes_from_reader(open_dataset(demos)), fps=10)
+    config = TeacherConfig(image_size=32, frame_stride=2)
+    fs = build_frame_set([demos, lerobot], config, progress=False)
+    # 2 sources x 4 episodes x 2 cameras x 3 frames (stride 2 of 6), resized to 32 px
+    assert fs.frames.shape == (48, 3, 32, 32) and fs.frames.dtype == torch.uint8
+    assert [s["kind"] for s in fs.sources] == ["dataset", "dataset"]
+    assert fs.captions == ["press the button down from above", "pull the drawer open by its handle"]
+    assert 0 < int(fs.is_val.sum()) < 48 and fs.is_val.sum() == sum(s["held_out_frames"] for s in fs.sources)
+    # the same frames through both formats (MP4 is lossy: close, not equal)
+    half = len(fs.frames) // 2
+    err = (fs.frames[:half].float() - fs.frames[half:].float()).abs().mean()
+    assert float(err) < 12.0
+    # the resume manifest changes when a dataset is rewritten
+    before = _manifest(config, [demos, lerobot])
+    (lerobot / "meta" / "info.json").write_text((lerobot / "meta" / "info.json").read_text() + " ")
+    assert _manifest(config, [demos, lerobot])["datasets"] != before["datasets"]

@@ -1249,8 +1249,14 @@ def register_cli(subparsers) -> None:
         required=True,
         metavar="PATH",
         help="robomimic HDF5 file or LeRobot v3.0 directory (repeat for several)",
+        default=argparse.SUPPRESS,
     )
-    p.add_argument("--out", required=True, help="output folder (diffusers layout + clip_text/ + report)")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="output folder (diffusers layout + clip_text/ + report)",
+        default=argparse.SUPPRESS,
+    )
     p.add_argument(
         "--preset",
         default="tiny",
@@ -1306,7 +1312,7 @@ def register_cli(subparsers) -> None:
         "--threads",
         type=int,
         default=None,
-        help="torch CPU threads (default: torch's own choice; 1 is faster on a busy machine)",
+        help="torch CPU threads; unset = torch's own choice (1 is much faster on a busy machine)",
     )
     p.add_argument(
         "--no-resume", action="store_true", help="discard checkpoints in OUT.partial/ and start over"
