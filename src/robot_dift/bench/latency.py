@@ -40,6 +40,7 @@ dtype) jobs are kept in OUT.partial.json and skipped when the same command is ru
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import math
@@ -95,6 +96,8 @@ class LatencyConfig:
     threads: int | None = None  # torch intra-op threads in each worker; None: torch's default
     weights: WeightsMode = "auto"
     sd_source: str | None = None  # SD2.1 folder / hub id (paper preset); None: the preset's
+    compile: bool = False  # torch.compile the fast path (prepare_for_inference(compile=True))
+    cuda_graphs: bool = False  # ... with mode="reduce-overhead" (CUDA graphs; CUDA only)
     seed: int = 0
 
     def __post_init__(self):
@@ -119,6 +122,8 @@ class LatencyConfig:
             raise ValueError(f"{self.weights=}; allowed: auto, random, pretrained")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"{self.device=}; allowed: auto, cpu, cuda")
+        if self.cuda_graphs and not self.compile:
+            raise ValueError("cuda_graphs=True needs compile=True (CUDA graphs come from torch.compile)")
 
     def jobs(self) -> list[tuple[str, str]]:
         """(family, dtype) pairs to run, each in its own process."""
@@ -271,7 +276,9 @@ def _policies(config, backbone, readout_text, dtype_name, device) -> dict:
             backbone=backbone,
             readout_text=readout_text,
         )
-        out[v] = prepare_for_inference(policy, dtype_name, device=device)
+        out[v] = prepare_for_inference(
+            policy, dtype_name, compile=config.compile, cuda_graphs=config.cuda_graphs, device=device
+        )
     return out
 
 
@@ -386,7 +393,8 @@ def _measures_robot_dift(config, dtype_name, dtype, device, notes) -> list[_Meas
     )
     notes.append(
         f"DDIM steps {any_policy.head.config.num_inference_steps}, horizon {any_policy.horizon}, "
-        f"To {to}, head down_dims {list(any_policy.head.config.down_dims)}"
+        f"To {to}, head down_dims {list(any_policy.head.config.down_dims)}, "
+        + ("torch.compile" + (" + CUDA graphs" if config.cuda_graphs else "") if config.compile else "eager")
     )
     return measures
 
@@ -397,7 +405,8 @@ def _measures_naive(config, dtype_name, dtype, device, notes) -> list[_Measure]:
     import torch
 
     fp32_backbone, readout_text = _robot_dift_parts(config, torch.float32, device, notes)
-    policies = _policies(config, fp32_backbone, readout_text, "fp32", device)  # weights stay fp32
+    naive_config = dataclasses.replace(config, compile=False, cuda_graphs=False)
+    policies = _policies(naive_config, fp32_backbone, readout_text, "fp32", device)  # weights stay fp32
     extractor = fp32_backbone.student.extractor
     size = next(iter(policies.values())).image_size
 
@@ -792,7 +801,7 @@ def run_benchmark(config: LatencyConfig, out: Path | None = None, resume: bool =
         config.device = "cuda" if torch.cuda.is_available() else "cpu"
     if config.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda: no CUDA device is available")
-    fingerprint = asdict(config)
+    fingerprint = json.loads(json.dumps(asdict(config)))  # as it reads back from the partial file
     partial = out.with_name(out.name + ".partial.json") if out else None
     done: dict[str, dict] = {}
     if resume and partial and partial.is_file():
@@ -888,6 +897,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "require real weights (default auto; latency does not depend on the weights)",
     )
     p.add_argument("--sd-source", default=None, help="SD2.1 diffusers folder or hub id (paper preset)")
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile the Robot-DIFT fast path (compiles during warm-up: use --warmup 3; slower on CPU here)",
+    )
+    p.add_argument(
+        "--cuda-graphs", action="store_true", help="with --compile: CUDA graphs (reduce-overhead), CUDA only"
+    )
     p.add_argument("--no-resume", action="store_true", help="ignore OUT.partial.json from an interrupted run")
 
 
@@ -903,6 +920,8 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         weights=args.weights,
         sd_source=args.sd_source,
+        compile=args.compile,
+        cuda_graphs=args.cuda_graphs,
     )
     report = run_benchmark(config, args.out, resume=not args.no_resume)
     _write_json_atomic(args.out, report)
