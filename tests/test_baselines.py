@@ -196,3 +196,20 @@ def test_dift_feeds_the_s2fpn_and_validates_config(tmp_path):
         FileNotFoundError, match="missing: unet/config.json, unet/<weights>.*vae/ \\(missing folder\\)"
     ):
         DiftBackbone.from_pretrained(tmp_path / "sd")
+
+
+@pytest.mark.parametrize("name", ["dinov2", "dift"])
+def test_baselines_drive_the_policy_unchanged(name):
+    from robot_dift.constants import OBS_IMAGES, TASK
+    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
+
+    if name == "dinov2":
+        backbone = DinoV2Backbone.from_config(TINY_DINOV2_CONFIG, image_size=64)
+    else:
+        backbone = _tiny_dift()
+    fpn = FPNConfig(maps=backbone.maps, width=32, groups=8)  # L2/L5/L8/L11 (equal sizes) or us3/us6/us8
+    policy = RobotDiftPolicy(PolicyConfig(preset="tiny", fpn=fpn), backbone=backbone.freeze()).eval()
+    obs = {OBS_IMAGES: torch.randint(0, 256, (1, 2, 2, 3, 64, 64), dtype=torch.uint8), TASK: ["push"]}
+    with torch.no_grad():
+        actions = policy.predict_action_chunk(obs, torch.Generator().manual_seed(0))
+    assert actions.shape == (1, 8, 4) and torch.isfinite(actions).all()
