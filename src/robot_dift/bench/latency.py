@@ -372,6 +372,7 @@ def _measures_robot_dift(config, dtype_name, dtype, device, notes) -> list[_Meas
             for f in _frames(4, v, size, "cpu")
         ]
         session.observe(camera_frames[0], TASK_TEXT)
+        session.conditioning()  # the first frame is embedded before timing: each timed call embeds one
 
         upcoming = itertools.cycle(camera_frames)
 
