@@ -234,69 +234,66 @@ def step_teacher(cfg: QuickstartConfig, paths: dict) -> str:
     return str(paths["teacher"])
 
 
-def step_stage1(cfg: QuickstartConfig, paths: dict, teacher: str) -> None:
-    out = paths["stage1"]
-    if _done(out / "backbone_ema"):
-        _log("stage1: exported backbone exists, skipped")
-        return
+def _stage1_cmd(cfg: QuickstartConfig, paths: dict, teacher: str) -> list[str]:
     cmd = _train_cmd(
         cfg,
         "stage1",
         paths["pretrain_demos"],
-        out,
+        paths["stage1"],
         cfg.stage1_steps,
         cfg.stage1_batch,
         cfg.stage1_budget_s,
-        threads=2,
+        threads=1,
         extra=["--sd-source", teacher],
     )
     for extra in cfg.extra_data:
         cmd += ["--data", str(extra)]
-    _wait(_run(cmd, out.with_suffix(".log"), 2), out.with_suffix(".log"), "stage1")
+    return cmd
 
 
-def step_stage2_and_reference(cfg: QuickstartConfig, paths: dict) -> None:
-    """Robot-DIFT Stage II and the ResNet reference side by side, one thread each, same budget."""
-    jobs = []
-    if not _done(paths["stage2"] / "policy"):
-        jobs.append(
-            (
-                "stage2",
-                _train_cmd(
-                    cfg,
-                    "stage2",
-                    paths["target_demos"],
-                    paths["stage2"],
-                    cfg.stage2_steps,
-                    cfg.stage2_batch,
-                    cfg.stage2_budget_s,
-                    1,
-                    ["--backbone", str(paths["stage1"] / "backbone_ema")],
-                ),
-            )
-        )
-    if not _done(paths["reference"] / "policy"):
-        jobs.append(
-            (
-                "reference",
-                _train_cmd(
-                    cfg,
-                    "stage2",
-                    paths["target_demos"],
-                    paths["reference"],
-                    cfg.stage2_steps,
-                    cfg.stage2_batch,
-                    cfg.stage2_budget_s,
-                    1,
-                    ["--encoder", "dp_resnet", "--resnet-width", str(cfg.reference_width)],
-                ),
-            )
-        )
-    procs = [(name, _run(cmd, paths[name].with_suffix(".log"), 1)) for name, cmd in jobs]
-    for name, proc in procs:
-        _wait(proc, paths[name].with_suffix(".log"), name)
-    if not jobs:
-        _log("stage2 + reference: both policies exist, skipped")
+def _stage2_cmd(cfg: QuickstartConfig, paths: dict) -> list[str]:
+    return _train_cmd(
+        cfg,
+        "stage2",
+        paths["target_demos"],
+        paths["stage2"],
+        cfg.stage2_steps,
+        cfg.stage2_batch,
+        cfg.stage2_budget_s,
+        1,
+        ["--backbone", str(paths["stage1"] / "backbone_ema")],
+    )
+
+
+def _reference_cmd(cfg: QuickstartConfig, paths: dict) -> list[str]:
+    return _train_cmd(
+        cfg,
+        "stage2",
+        paths["target_demos"],
+        paths["reference"],
+        cfg.stage2_steps,
+        cfg.stage2_batch,
+        cfg.stage2_budget_s,
+        1,
+        ["--encoder", "dp_resnet", "--resnet-width", str(cfg.reference_width)],
+    )
+
+
+class _Job:
+    """A training subprocess (one torch thread: two of them share the two cores without contention)."""
+
+    def __init__(self, name: str, cmd: list[str], paths: dict, wall: dict):
+        self.name, self.log, self.wall = name, paths[name].with_suffix(".log"), wall
+        self.done = (paths[name] / ("backbone_ema" if name == "stage1" else "policy")).exists()
+        self.t0 = time.perf_counter()
+        self.proc = None if self.done else _run(cmd, self.log, 1)
+        _log(f"{name}: {'exists, skipped' if self.done else f'started (log {self.log})'}")
+
+    def wait(self) -> None:
+        if self.proc is not None:
+            _wait(self.proc, self.log, self.name)
+            self.wall[self.name] = self.wall.get(self.name, 0.0) + time.perf_counter() - self.t0
+            _log(f"{self.name} done in {time.perf_counter() - self.t0:.0f} s")
 
 
 def policy_names(cfg: QuickstartConfig) -> dict[str, str]:
@@ -308,25 +305,23 @@ def policy_names(cfg: QuickstartConfig) -> dict[str, str]:
     return {"stage2": "Robot-DIFT", "reference": f"DP {width}"}
 
 
-def step_eval(cfg: QuickstartConfig, paths: dict) -> dict[str, dict]:
+def step_eval(cfg: QuickstartConfig, paths: dict, key: str, workers: int) -> dict:
     import functools
 
     from robot_dift.eval.rollout import evaluate
     from robot_dift.policy import load_policy
 
-    results = {}
-    for key, name in policy_names(cfg).items():
-        results[name] = evaluate(
-            functools.partial(load_policy, str(paths[key] / "policy")),
-            cfg.target_tasks,
-            episodes=cfg.eval_episodes,
-            seed=cfg.seed,
-            out_dir=paths["eval"] / key,
-            workers=cfg.workers,
-            max_steps=cfg.eval_max_steps,
-            policy_name=name,
-        )
-    return results
+    return evaluate(
+        functools.partial(load_policy, str(paths[key] / "policy")),
+        cfg.target_tasks,
+        episodes=cfg.eval_episodes,
+        seed=cfg.seed,
+        out_dir=paths["eval"] / key,
+        workers=workers,
+        max_steps=cfg.eval_max_steps,
+        policy_name=policy_names(cfg)[key],
+        progress=True,
+    )
 
 
 def _success_rows(results: dict[str, dict]) -> list[dict]:
@@ -425,12 +420,19 @@ def _plot_curves(paths: dict, names: dict, out: Path) -> None:
 # -- plan / run ------------------------------------------------------------------------------------------
 
 # Per-step costs measured on the 2-core reference machine (see the README), for the dry-run estimate.
-_EST = {"demo_episode_s": 2.5, "eval_episode_s": 6.0}
+_EST = {
+    "demo_episode_s": 2.5,
+    "eval_episode_s": 6.0,
+    "teacher_data_s": 90.0,
+    "stage1_cache_s": 40.0,
+    "stage2_cache_s": 120.0,
+}
 
 
 def plan(cfg: QuickstartConfig) -> list[tuple[str, str, float]]:
+    """(step, what, estimated seconds on the critical path) - lane B (reference) runs beside lane A."""
     demos = len(cfg.pretrain_tasks) * cfg.pretrain_episodes + len(cfg.target_tasks) * cfg.target_episodes
-    evals = 2 * len(cfg.target_tasks) * cfg.eval_episodes
+    evals = len(cfg.target_tasks) * cfg.eval_episodes
     return [
         (
             "demos",
@@ -441,21 +443,23 @@ def plan(cfg: QuickstartConfig) -> list[tuple[str, str, float]]:
         (
             "teacher",
             "tiny LDM (VAE + U-Net) on pretraining frames" if not cfg.sd_source else f"use {cfg.sd_source}",
-            0.0 if cfg.sd_source else cfg.teacher_budget_s + 30,
+            0.0 if cfg.sd_source else cfg.teacher_budget_s + _EST["teacher_data_s"],
         ),
         (
             "stage1",
             f"<= {cfg.stage1_steps} steps x batch {cfg.stage1_batch}, lambda 0.1 -> 0.001",
-            cfg.stage1_budget_s + 30,
+            cfg.stage1_budget_s + _EST["stage1_cache_s"],
         ),
         (
-            "stage2 + reference",
-            f"<= {cfg.stage2_steps} steps x batch {cfg.stage2_batch} each, side by side",
-            cfg.stage2_budget_s + 40,
+            "stage2",
+            f"<= {cfg.stage2_steps} steps x batch {cfg.stage2_batch}; beside it the reference "
+            f"(same budget) and its evaluation",
+            cfg.stage2_budget_s + _EST["stage2_cache_s"],
         ),
         (
             "eval",
-            f"2 policies x {len(cfg.target_tasks)} tasks x {cfg.eval_episodes} held-out layouts",
+            f"Robot-DIFT on {len(cfg.target_tasks)} tasks x {cfg.eval_episodes} held-out layouts, "
+            f"{cfg.workers} workers",
             evals * _EST["eval_episode_s"] / cfg.workers,
         ),
     ]
@@ -475,6 +479,7 @@ def run_quickstart(cfg: QuickstartConfig, dry_run: bool = False) -> dict | None:
     write_json_atomic(Path(cfg.out) / "quickstart_config.json", asdict(cfg))
     wall_file = Path(cfg.out) / "wall_time_s.json"
     wall = json.loads(wall_file.read_text()) if wall_file.is_file() else {}
+    t_total = time.perf_counter()
 
     def timed(name, fn, *args):
         t = time.perf_counter()
@@ -485,12 +490,26 @@ def run_quickstart(cfg: QuickstartConfig, dry_run: bool = False) -> dict | None:
         _log(f"{name} done in {time.perf_counter() - t:.0f} s")
         return result
 
+    import torch
+
+    torch.set_num_threads(1)  # every lane runs one thread: two lanes share the two cores without contention
     timed("demos", step_demos, cfg, paths)
+    # lane A: teacher -> Stage I -> Stage II -> eval;  lane B: reference training -> reference eval
+    reference = _Job("reference", _reference_cmd(cfg, paths), paths, wall)
     teacher = timed("teacher", step_teacher, cfg, paths)
-    timed("stage1", step_stage1, cfg, paths, teacher)
-    timed("stage2+reference", step_stage2_and_reference, cfg, paths)
-    results = timed("eval", step_eval, cfg, paths)
-    return step_report(cfg, paths, results, wall)
+    stage1 = _Job("stage1", _stage1_cmd(cfg, paths, teacher), paths, wall)
+    stage1.wait()
+    stage2 = _Job("stage2", _stage2_cmd(cfg, paths), paths, wall)
+    reference.wait()
+    names = policy_names(cfg)
+    results = {names["reference"]: timed("eval_reference", step_eval, cfg, paths, "reference", 1)}
+    stage2.wait()
+    results[names["stage2"]] = timed("eval_robot_dift", step_eval, cfg, paths, "stage2", cfg.workers)
+    wall["total"] = time.perf_counter() - t_total
+    write_json_atomic(wall_file, wall)
+    return step_report(
+        cfg, paths, dict(sorted(results.items(), key=lambda kv: kv[0] != names["stage2"])), wall
+    )
 
 
 def run(args: argparse.Namespace) -> int:
