@@ -407,7 +407,7 @@ def _plot_curves(paths: dict, names: dict, out: Path) -> None:
         if r:
             axes[2].plot([x["wall_s"] for x in r], [x["loss/policy"] for x in r], label=names[key])
     axes[2].set_title("Stage II vs reference (target set)")
-    axes[2].set_xlabel("wall time (s)")
+    axes[2].set_xlabel("wall time since the stage started (s), feature caching included")
     axes[2].set_ylabel("policy loss")
     axes[2].set_yscale("log")
     axes[2].legend()
