@@ -45,8 +45,9 @@ class QuickstartConfig:
     image_size: int = 64
     cameras: tuple[str, ...] = ("corner", "gripperPOV")
     use_state: bool = False  # proprioception: off for both policies (the paper's preset)
-    teacher_budget_s: float = 240.0
-    teacher_random_frames: int = 1000
+    teacher_budget_s: float = 420.0  # includes rendering the random-layout frames and encoding latents
+    teacher_random_frames: int = 600
+    teacher_frame_stride: int = 2  # every 2nd demo frame: neighbouring frames are near-duplicates
     stage1_steps: int = 150
     stage1_batch: int = 16
     stage1_budget_s: float = 240.0
@@ -423,7 +424,7 @@ def _plot_curves(paths: dict, names: dict, out: Path) -> None:
 _EST = {
     "demo_episode_s": 2.5,
     "eval_episode_s": 6.0,
-    "teacher_data_s": 90.0,
+    "teacher_data_s": 30.0,
     "stage1_cache_s": 40.0,
     "stage2_cache_s": 120.0,
 }
