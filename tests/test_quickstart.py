@@ -10,7 +10,7 @@ from robot_dift.quickstart import QuickstartConfig, plan, run_quickstart
 def test_plan_and_dry_run(capsys, tmp_path):
     cfg = QuickstartConfig(out=str(tmp_path / "qs"))
     steps = plan(cfg)
-    assert [s[0] for s in steps] == ["demos", "teacher", "stage1", "stage2 + reference", "eval"]
+    assert [s[0] for s in steps] == ["demos", "teacher", "stage1", "stage2", "eval"]
     assert sum(s[2] for s in steps) < 30 * 60  # the default plan fits the 30-minute CPU budget
     assert run_quickstart(cfg, dry_run=True) is None
     out = capsys.readouterr().out
