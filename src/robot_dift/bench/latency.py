@@ -814,8 +814,9 @@ def run_benchmark(config: LatencyConfig, out: Path | None = None, resume: bool =
     load = os.getloadavg()[0]
     if config.device == "cpu" and load > 0.5 * (os.cpu_count() or 1):
         print(
-            f"note: 1-min load average {load:.1f} on {os.cpu_count()} CPUs: timings will be noisy; "
-            "with --threads 1 the CPU-time column is the steadier figure",
+            f"note: 1-min load average {load:.1f} on {os.cpu_count()} CPUs: timings will be noisy. Use --threads 1: "
+            "multi-threaded torch on a busy CPU collapses (measured here: DINOv2-B 2 views 2609 ms with 2 "
+            "threads vs 732 ms with 1), and with one thread the CPU-time column is the steadier figure",
             file=sys.stderr,
         )
     jobs = config.jobs()
