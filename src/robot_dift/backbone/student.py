@@ -44,5 +44,6 @@ class StudentUNet(nn.Module):
         self, z0: torch.Tensor, text_emb: torch.Tensor, maps: Sequence[str]
     ) -> dict[str, torch.Tensor]:
         """z0 (N, c, h, w) clean latent, text_emb (N, L, D) -> {map: s^(k) (N, C_k, H_k, W_k)}."""
-        timestep = self.timestep.to(z0.dtype).expand(z0.shape[0])  # (N,) one learned value
+        # fp32 on purpose: in bf16, 261 rounds to 260; diffusers builds the time embedding in fp32 itself
+        timestep = self.timestep.float().expand(z0.shape[0])  # (N,) one learned value
         return self.extractor(z0, timestep, text_emb.to(z0.dtype), maps)

@@ -263,13 +263,11 @@ class InferenceSession:
                 f.embedding[task] = e
             self.backbone_calls += 1
             self.frames_embedded += len(todo)
-        emb = torch.stack([f.embedding[task] for f in window])  # (To, E)
-        cond = [emb.reshape(1, -1)]  # (1, To E), as encode_obs: e_1 .. e_To
+        emb = torch.stack([f.embedding[task] for f in window])[None]  # (1, To, E)
+        state = None
         if policy.use_state:
-            device = policy.action_min.device
-            state = torch.stack([f.state for f in window]).to(device)  # (To, Ds)
-            cond.append(policy._to_unit(state, policy.state_min, policy.state_max).reshape(1, -1))
-        return torch.cat(cond, dim=-1).float()  # (1, G)
+            state = torch.stack([f.state for f in window])[None].to(policy.action_min.device)  # (1, To, Ds)
+        return policy.conditioning(emb, state)  # (1, G), exactly as encode_obs builds it
 
     @torch.inference_mode()
     def plan(self, generator: torch.Generator | None = None) -> torch.Tensor:

@@ -333,16 +333,27 @@ class RobotDiftPolicy(nn.Module):
             frames = obs[OBS_LATENTS if cached else OBS_IMAGES].flatten(0, 1)  # (B To, V, ...)
         tasks = [task for task in obs[TASK] for _ in range(t)]
         emb, features = self.encode_frames(frames, tasks, latents=cached, extra_maps=extra_maps)  # (B To, E)
-        cond = [rearrange(emb, "(b t) e -> b (t e)", b=b)]
+        state = None
         if self.use_state:
             state = obs[OBS_STATE].to(emb.device).float()  # (B, To, Ds)
             if state.shape != (b, t, self.config.state_dim) or not torch.isfinite(state).all():
                 raise ValueError(
                     f"{OBS_STATE} must be finite (B={b}, To={t}, Ds={self.config.state_dim}); got {tuple(state.shape)}"
                 )
-            cond.append(self._to_unit(state, self.state_min, self.state_max).flatten(1))
-        cond = torch.cat(cond, dim=-1)
+        cond = self.conditioning(rearrange(emb, "(b t) e -> b t e", b=b), state)
         return (cond, features) if return_features else cond
+
+    def conditioning(self, emb: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """Per-frame embeddings (B, To, E) (+ raw state (B, To, Ds)) -> the head's global conditioning
+        (B, To E (+ To Ds)) in fp32: [e_1 .. e_To, normalised s_1 .. s_To]."""
+        cond = [emb.flatten(1).float()]
+        if self.use_state:
+            if state is None:
+                raise ValueError(
+                    f"this policy uses proprioception: pass the state (B, To, {self.config.state_dim})"
+                )
+            cond.append(self._to_unit(state.float(), self.state_min, self.state_max).flatten(1))
+        return torch.cat(cond, dim=-1)
 
     # -- training / inference ---------------------------------------------------------------------
     def compute_loss(
