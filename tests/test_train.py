@@ -193,3 +193,35 @@ def test_two_processes_match_one_with_the_same_global_batch(demo_file, tmp_path)
     assert differing < 1e-4 * sum(v.numel() for v in a.values())
     summary = json.loads((tmp_path / "two" / "train_summary.json").read_text())
     assert summary["num_processes"] == 2
+
+
+def test_non_finite_steps_are_skipped_and_counted(demo_file, tmp_path, monkeypatch):
+    from robot_dift.train import loop
+
+    real_forward = loop.TrainModule.forward
+
+    def forward(self, batch, step, sample_ids):
+        loss, logs = real_forward(self, batch, step, sample_ids)
+        return (loss * float("nan") if step == 1 else loss), logs
+
+    monkeypatch.setattr(loop.TrainModule, "forward", forward)
+    cfg = _cfg(
+        demo_file,
+        tmp_path / "nan",
+        stage="stage2",
+        encoder="dp_resnet",
+        resnet_width=8,
+        steps=3,
+        save_every=1,
+        keep_checkpoints=3,
+    )
+    summary = train(cfg, progress=False)
+    assert summary["steps"] == 3 and summary["skipped_steps"] == 1
+    states = [
+        load_file(str(p / "model.safetensors"))
+        for p in sorted((tmp_path / "nan" / "checkpoints").glob("step_*"))
+    ]
+    step1, step2, step3 = states
+    assert all(torch.equal(step1[k], step2[k]) for k in step1)  # the NaN step changed nothing
+    assert all(torch.isfinite(v).all() for v in step3.values())
+    assert any(not torch.equal(step2[k], step3[k]) for k in step2)  # the next finite step trained
