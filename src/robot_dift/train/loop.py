@@ -343,12 +343,6 @@ def _normalization(readers, use_state: bool):
     return a_min, a_max, None, None
 
 
-def _collate(items):
-    from robot_dift.data.windows import collate_windows
-
-    return collate_windows(items)
-
-
 # -- checkpoints -----------------------------------------------------------------------------------------
 
 
@@ -392,6 +386,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, acceler
     from tqdm.auto import tqdm
 
     from robot_dift.data import open_dataset
+    from robot_dift.data.windows import collate_windows
     from robot_dift.policy.ema import make_ema
 
     t_start = time.perf_counter()
@@ -485,7 +480,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, acceler
         for a in range(cfg.grad_accum):
             lo = (a * world + accelerator.process_index) * micro
             chunk = range(lo, lo + micro)  # positions within the global batch: the randomness keys
-            batch = _collate([dataset[int(indices[i])] for i in chunk])
+            batch = collate_windows([dataset[int(indices[i])] for i in chunk])
             sync = a == cfg.grad_accum - 1
             ctx = accelerator.no_sync(module) if not sync and world > 1 else contextlib.nullcontext()
             with ctx, accelerator.autocast():
