@@ -71,7 +71,7 @@ def test_prepare_keeps_head_normalisation_and_rope_in_fp32(policy):
     assert fast.backbone.latents.vae.dtype == torch.bfloat16
     assert next(fast.readout.parameters()).dtype == torch.bfloat16
     assert all(p.dtype == torch.float32 for p in fast.head.parameters())
-    assert fast.action_min.dtype == torch.float32 and fast.state_max.dtype == torch.float32
+    assert fast.action_norm.min.dtype == torch.float32 and fast.state_norm.max.dtype == torch.float32
     assert fast.readout.cross_attn.rope.inv_freq.dtype == torch.float32
     assert fast.backbone.student.timestep.dtype == torch.float32
     assert not any(p.requires_grad for p in fast.parameters()) and not fast.training

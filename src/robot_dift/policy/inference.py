@@ -127,7 +127,7 @@ def prepare_for_inference(
     """
     if device is not None:
         policy.to(device)
-    device = policy.action_min.device
+    device = policy.device
     target = resolve_dtype(dtype, device)
     if cuda_graphs and device.type != "cuda":
         raise ValueError(f"cuda_graphs=True needs the policy on a CUDA device; it is on {str(device)!r}")
@@ -266,7 +266,7 @@ class InferenceSession:
         emb = torch.stack([f.embedding[task] for f in window])[None]  # (1, To, E)
         state = None
         if policy.use_state:
-            state = torch.stack([f.state for f in window])[None].to(policy.action_min.device)  # (1, To, Ds)
+            state = torch.stack([f.state for f in window])[None].to(policy.device)  # (1, To, Ds)
         return policy.conditioning(emb, state)  # (1, G), exactly as encode_obs builds it
 
     @torch.inference_mode()

@@ -30,6 +30,7 @@ from robot_dift.backbone.robot_dift import RobotDiftBackbone, RobotDiftBackboneC
 from robot_dift.backbone.sd import load_clip_text
 from robot_dift.backbone.text import CachedTextEncoder
 from robot_dift.constants import ACTION, ACTION_IS_PAD, OBS_FEATURES, OBS_IMAGES, OBS_LATENTS, OBS_STATE, TASK
+from robot_dift.data.stats import MinMaxNormalizer
 from robot_dift.io_utils import atomic_dir
 from robot_dift.policy.dp_encoder import ResNetGN, SpatialSoftmaxReadout
 from robot_dift.policy.head import DiffusionActionHead, HeadConfig
@@ -38,6 +39,7 @@ from robot_dift.readout.s2fpn import S2FPN, FPNConfig
 
 POLICY_CONFIG = "policy_config.json"
 POLICY_WEIGHTS = "policy.safetensors"
+_EPS = 1e-8  # a data range at most this wide is a constant dimension (normalises to 0, restores exactly)
 
 
 @dataclass
@@ -176,10 +178,12 @@ class RobotDiftPolicy(nn.Module):
             self.readout = LanguageReadout(config.readout, self.fpn.out_channels, readout_text.dim)
         cond_dim = config.n_obs_steps * (self.readout.out_dim + (config.state_dim if config.use_state else 0))
         self.head = DiffusionActionHead(config.head, config.action_dim, config.horizon, cond_dim)
-        self.register_buffer("action_min", -torch.ones(config.action_dim))
-        self.register_buffer("action_max", torch.ones(config.action_dim))
-        self.register_buffer("state_min", -torch.ones(max(config.state_dim, 1)))
-        self.register_buffer("state_max", torch.ones(max(config.state_dim, 1)))
+        # min/max -> [-1, 1], stored with the checkpoint; set from the training data by set_normalization
+        self.action_norm = MinMaxNormalizer(
+            -torch.ones(config.action_dim), torch.ones(config.action_dim), _EPS
+        )
+        ds = max(config.state_dim, 1)
+        self.state_norm = MinMaxNormalizer(-torch.ones(ds), torch.ones(ds), _EPS)
 
     # -- protocol attributes ----------------------------------------------------------------------
     n_obs_steps = property(lambda self: self.config.n_obs_steps)
@@ -205,31 +209,19 @@ class RobotDiftPolicy(nn.Module):
     # -- normalisation (stored with the checkpoint) ----------------------------------------------
     def set_normalization(self, action_min, action_max, state_min=None, state_max=None) -> None:
         """Per-dimension min/max of the training data; actions (and state) map to [-1, 1]."""
-        with torch.no_grad():
-            self.action_min.copy_(torch.as_tensor(action_min, dtype=torch.float32))
-            self.action_max.copy_(torch.as_tensor(action_max, dtype=torch.float32))
-            if state_min is not None:
-                self.state_min.copy_(torch.as_tensor(state_min, dtype=torch.float32))
-                self.state_max.copy_(torch.as_tensor(state_max, dtype=torch.float32))
+        self.action_norm.load_state_dict(MinMaxNormalizer(action_min, action_max, _EPS).state_dict())
+        if state_min is not None:
+            self.state_norm.load_state_dict(MinMaxNormalizer(state_min, state_max, _EPS).state_dict())
 
-    @staticmethod
-    def _to_unit(x, lo, hi):
-        """min/max -> [-1, 1]; a constant (degenerate) dimension maps to 0."""
-        span = hi - lo
-        ok = span > 1e-8
-        return torch.where(ok, (x - lo) / torch.where(ok, span, 1.0) * 2.0 - 1.0, torch.zeros_like(x))
-
-    @staticmethod
-    def _from_unit(x, lo, hi):
-        """Inverse of `_to_unit`; a constant dimension returns exactly its value."""
-        span = hi - lo
-        return torch.where(span > 1e-8, (x + 1.0) / 2.0 * span + lo, lo.expand_as(x))
+    @property
+    def device(self) -> torch.device:
+        return self.action_norm.min.device
 
     def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        return self._to_unit(actions, self.action_min, self.action_max)
+        return self.action_norm.normalize(actions)
 
     def unnormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        return self._from_unit(actions, self.action_min, self.action_max)
+        return self.action_norm.unnormalize(actions)
 
     # -- observation encoding ---------------------------------------------------------------------
     def _check_obs(self, obs: Mapping[str, Any]) -> tuple[int, int, int]:
@@ -268,7 +260,7 @@ class RobotDiftPolicy(nn.Module):
         if not isinstance(self.backbone, RobotDiftBackbone):
             raise TypeError(f"{type(self.backbone).__name__} has no latent stage")
         lead = images.shape[:-3]
-        x = preprocess_images(images.to(self.action_min.device), self.image_size).flatten(0, -4)
+        x = preprocess_images(images.to(self.device), self.image_size).flatten(0, -4)
         z = self.backbone.encode_latents(x, "0_1")
         return z.reshape(*lead, *z.shape[1:])
 
@@ -287,7 +279,7 @@ class RobotDiftPolicy(nn.Module):
         """
         precomputed = isinstance(frames, Mapping)  # cached frozen-backbone maps {name: (N, V, C, H, W)}
         n, v = (next(iter(frames.values())) if precomputed else frames).shape[:2]
-        device = self.action_min.device
+        device = self.device
         texts = [task for task in tasks for _ in range(v)]  # caption per image
         maps = tuple(dict.fromkeys((*(self.fpn.config.maps if self.fpn else ()), *extra_maps)))
         features: dict[str, Any] = {}
@@ -352,7 +344,7 @@ class RobotDiftPolicy(nn.Module):
                 raise ValueError(
                     f"this policy uses proprioception: pass the state (B, To, {self.config.state_dim})"
                 )
-            cond.append(self._to_unit(state.float(), self.state_min, self.state_max).flatten(1))
+            cond.append(self.state_norm.normalize(state.float()).flatten(1))
         return torch.cat(cond, dim=-1)
 
     # -- training / inference ---------------------------------------------------------------------

@@ -319,7 +319,7 @@ def _build_student_cache(cache, reader, policy, cameras, size: int, progress: bo
 
         def encode(frames: np.ndarray, caption: str = caption) -> dict[str, torch.Tensor]:
             x = preprocess_images(resize_frames(frames, (size, size)), size)  # (n, 3, S, S) in [0, 1]
-            out = policy.backbone(x.to(policy.action_min.device), [caption] * len(x), maps=maps)
+            out = policy.backbone(x.to(policy.device), [caption] * len(x), maps=maps)
             return {k: v.cpu() for k, v in out.items()}
 
         cache.build(
