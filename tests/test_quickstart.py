@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-from robot_dift.quickstart import QuickstartConfig, plan, run_quickstart
+from robot_dift.quickstart import QuickstartConfig, _paths, _reference_cmd, _stage2_cmd, plan, run_quickstart
 
 
 def test_plan_and_dry_run(capsys, tmp_path):
@@ -25,12 +25,43 @@ def test_config_errors():
         QuickstartConfig(preset="paper")
     with pytest.raises(ValueError, match="did you mean|Did you mean"):
         QuickstartConfig(target_tasks=("peg-insert-sid-v3",))
+    with pytest.raises(ValueError, match="noise_samples=0"):
+        QuickstartConfig(noise_samples=0)
+    with pytest.raises(ValueError, match="policy_lr=0"):
+        QuickstartConfig(policy_lr=0.0)
     res = subprocess.run(
         [sys.executable, "-m", "robot_dift.cli", "quickstart", "--target-tasks", "nope-v3", "--dry-run"],
         capture_output=True,
         text=True,
     )
     assert res.returncode == 2 and "nope-v3" in res.stderr and "Traceback" not in res.stderr
+
+
+def _flags(cmd: list[str]) -> dict[str, str | bool]:
+    out, i = {}, 0
+    while i < len(cmd):
+        if cmd[i].startswith("--"):
+            has_value = i + 1 < len(cmd) and not cmd[i + 1].startswith("--")
+            out[cmd[i]] = cmd[i + 1] if has_value else True
+            i += 2 if has_value else 1
+        else:
+            i += 1
+    return out
+
+
+@pytest.mark.parametrize("use_state", [False, True])
+def test_reference_and_stage2_get_identical_training_settings(tmp_path, use_state):
+    """The fairness contract of the table: same data, inputs, budget and policy training for both rows."""
+    cfg = QuickstartConfig(out=str(tmp_path / "qs"), use_state=use_state, policy_lr=3e-4, noise_samples=2)
+    paths = _paths(cfg)
+    ours, ref = _flags(_stage2_cmd(cfg, paths)), _flags(_reference_cmd(cfg, paths))
+    only_ours, only_ref = {"--backbone"}, {"--encoder", "--resnet-width"}
+    assert set(ours) - only_ours == set(ref) - only_ref
+    for flag in set(ours) - only_ours - {"--out"}:
+        assert ours[flag] == ref[flag], flag
+    assert ours["--lr"] == "0.0003" and ours["--noise-samples"] == "2"
+    assert ("--state" in ours) == use_state
+    assert ours["--out"] != ref["--out"]
 
 
 @pytest.mark.slow

@@ -44,7 +44,9 @@ class QuickstartConfig:
     target_episodes: int = 25  # demos per target task
     image_size: int = 64
     cameras: tuple[str, ...] = ("corner", "gripperPOV")
-    use_state: bool = False  # proprioception: off for both policies (the paper's preset)
+    # proprioception (end-effector xyz + gripper) on for both policies. The paper's preset has it off;
+    # at 25 demos and 64 px it was worth 0.30 -> 0.60 on the button task here (README, quickstart).
+    use_state: bool = True
     teacher_budget_s: float = 420.0  # includes rendering the random-layout frames and encoding latents
     teacher_random_frames: int = 600
     teacher_frame_stride: int = 2  # every 2nd demo frame: neighbouring frames are near-duplicates
@@ -54,6 +56,11 @@ class QuickstartConfig:
     stage2_steps: int = 3000
     stage2_batch: int = 32
     stage2_budget_s: float = 540.0  # also the reference policy's budget (they train side by side)
+    # Policy training at CPU scale (Stage II and the reference alike): a few thousand steps instead
+    # of the paper's hundreds of epochs, so a larger learning rate than Table S1's 1e-4, and each
+    # observation encoding reused for several noise draws of the diffusion loss.
+    policy_lr: float = 1e-3
+    noise_samples: int = 4
     reference_width: int = 32  # ResNet-18 layout at half width ("ResNet-18/2"); 64 = full ResNet-18
     ddim_steps: int = 8
     eval_episodes: int = 20
@@ -86,9 +93,12 @@ class QuickstartConfig:
             "stage1_steps",
             "stage2_steps",
             "workers",
+            "noise_samples",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if not self.policy_lr > 0:
+            raise ValueError(f"policy_lr={self.policy_lr} must be > 0")
 
 
 def _paths(cfg: QuickstartConfig) -> dict[str, Path]:
@@ -252,6 +262,11 @@ def _stage1_cmd(cfg: QuickstartConfig, paths: dict, teacher: str) -> list[str]:
     return cmd
 
 
+def _policy_args(cfg: QuickstartConfig) -> list[str]:
+    """Identical policy-training settings for Stage II and the reference."""
+    return ["--lr", str(cfg.policy_lr), "--noise-samples", str(cfg.noise_samples)]
+
+
 def _stage2_cmd(cfg: QuickstartConfig, paths: dict) -> list[str]:
     return _train_cmd(
         cfg,
@@ -262,7 +277,7 @@ def _stage2_cmd(cfg: QuickstartConfig, paths: dict) -> list[str]:
         cfg.stage2_batch,
         cfg.stage2_budget_s,
         1,
-        ["--backbone", str(paths["stage1"] / "backbone_ema")],
+        ["--backbone", str(paths["stage1"] / "backbone_ema"), *_policy_args(cfg)],
     )
 
 
@@ -276,7 +291,7 @@ def _reference_cmd(cfg: QuickstartConfig, paths: dict) -> list[str]:
         cfg.stage2_batch,
         cfg.stage2_budget_s,
         1,
-        ["--encoder", "dp_resnet", "--resnet-width", str(cfg.reference_width)],
+        ["--encoder", "dp_resnet", "--resnet-width", str(cfg.reference_width), *_policy_args(cfg)],
     )
 
 
@@ -525,6 +540,8 @@ def run(args: argparse.Namespace) -> int:
         stage2_budget_s=args.stage2_budget,
         stage1_budget_s=args.stage1_budget,
         teacher_budget_s=args.teacher_budget,
+        policy_lr=args.policy_lr,
+        noise_samples=args.noise_samples,
         workers=args.workers,
         seed=args.seed,
         extra_data=tuple(args.data or ()),
@@ -573,7 +590,24 @@ def register_cli(subparsers) -> None:
         default=d.stage2_budget_s,
         help="Stage II seconds (the reference policy gets the same)",
     )
-    p.add_argument("--state", action="store_true", help="proprioception on for both policies (default off)")
+    p.add_argument(
+        "--policy-lr",
+        type=float,
+        default=d.policy_lr,
+        help=f"Stage II and reference learning rate (default {d.policy_lr:g}; Table S1: 1e-4)",
+    )
+    p.add_argument(
+        "--noise-samples",
+        type=int,
+        default=d.noise_samples,
+        help=f"noise draws per observation encoding, Stage II and reference (default {d.noise_samples})",
+    )
+    p.add_argument(
+        "--state",
+        action=argparse.BooleanOptionalAction,
+        default=d.use_state,
+        help="proprioception for both policies (default on; --no-state: images only, as the paper's preset)",
+    )
     p.add_argument("--workers", type=int, default=d.workers, help="simulator worker processes")
     p.add_argument("--seed", type=int, default=d.seed)
     p.set_defaults(func=run)
