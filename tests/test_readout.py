@@ -100,7 +100,30 @@ def test_readout_uses_positions_and_language():
     )
 
 
+@pytest.mark.parametrize("rope", ["keys", "keys_values"])
+def test_cross_attention_rotates_keys_and_values_as_configured(rope):
+    """keys: SDPA(q, R k, v); keys_values: SDPA(q, R k, R v), with R the 2D RoPE of each token."""
+    import torch.nn.functional as F
+    from einops import rearrange
+
+    r = _readout(rope=rope)
+    attn, heads = r.cross_attn, 4
+    q_in, tokens, pos = torch.randn(2, 7, 32), torch.randn(2, 16, 32), grid_positions(4, 4)
+    q = rearrange(attn.q(q_in), "n l (h d) -> n h l d", h=heads)
+    k, v = rearrange(attn.kv(tokens), "n t (two h d) -> two n h t d", two=2, h=heads)
+    k = attn.rope(k, pos)
+    v = attn.rope(v, pos) if rope == "keys_values" else v
+    expected = attn.out(rearrange(F.scaled_dot_product_attention(q, k, v), "n h l d -> n l (h d)"))
+    assert torch.allclose(attn(q_in, tokens, pos), expected, atol=1e-6)
+    # values rotated or not makes a difference (so the check above can tell the two apart)
+    other = _readout(rope="keys" if rope == "keys_values" else "keys_values")
+    other.load_state_dict(r.state_dict())
+    assert not torch.allclose(other.cross_attn(q_in, tokens, pos), expected, atol=1e-4)
+
+
 def test_readout_config_validation():
+    with pytest.raises(ValueError, match="keys_values"):
+        ReadoutConfig(rope="values")
     with pytest.raises(ValueError, match="divisible"):
         ReadoutConfig(width=30, heads=4)
     with pytest.raises(ValueError, match="text tokens"):

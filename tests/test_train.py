@@ -125,6 +125,33 @@ def test_stage2_trains_frozen_backbone_and_exports_policy(demo_file, tmp_path):
     assert policy.camera_names == ("corner", "wrist")
 
 
+def test_stage2_with_other_fpn_maps_and_readout_rope(demo_file, tmp_path):
+    train(_cfg(demo_file, tmp_path / "s1", steps=1, save_every=1), progress=False)
+    backbone = str(tmp_path / "s1" / "backbone_ema")
+    with pytest.raises(ValueError, match="fresh-fpn"):
+        _cfg(demo_file, tmp_path / "x", stage="stage2", backbone_dir=backbone, fpn_maps=("us8", "us10"))
+    with pytest.raises(ValueError, match="us11"):
+        _cfg(demo_file, tmp_path / "x", fpn_maps=("us8", "us11"))
+    summary = train(
+        _cfg(
+            demo_file,
+            tmp_path / "s2",
+            stage="stage2",
+            backbone_dir=backbone,
+            init_fpn_from_backbone=False,
+            fpn_maps=("us8", "us10"),
+            readout_rope="keys_values",
+            steps=1,
+        ),
+        progress=False,
+    )
+    from robot_dift.policy import load_policy
+
+    policy = load_policy(summary["policy"])
+    assert policy.fpn.config.maps == ("us8", "us10") and policy.readout.config.rope == "keys_values"
+    assert set(policy.fpn.laterals) == {"us8", "us10"}
+
+
 def test_config_errors(demo_file, tmp_path):
     with pytest.raises(ValueError, match="backbone"):
         TrainConfig(stage="stage2", data=(demo_file,), out=str(tmp_path))
@@ -225,3 +252,20 @@ def test_non_finite_steps_are_skipped_and_counted(demo_file, tmp_path, monkeypat
     assert all(torch.equal(step1[k], step2[k]) for k in step1)  # the NaN step changed nothing
     assert all(torch.isfinite(v).all() for v in step3.values())
     assert any(not torch.equal(step2[k], step3[k]) for k in step2)  # the next finite step trained
+
+
+def test_train_speed_bench_writes_every_row_and_ratio(demo_file, tmp_path):
+    from robot_dift.bench.train_speed import main
+
+    train(_cfg(demo_file, tmp_path / "s1", steps=1, save_every=1), progress=False)
+    out = tmp_path / "bench" / "train_speed.json"
+    argv = ["--data", demo_file, "--backbone", str(tmp_path / "s1" / "backbone_ema"), "--size", "32"]
+    assert main([*argv, "--steps", "1", "--warmup", "0", "--noise-samples", "2", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    rows = result["rows"]
+    assert set(rows) == {"stage1/latents", "stage1/none", "stage2/student_maps", "stage2/none", "reference"}
+    assert [rows[k]["feature_cache"] for k in rows] == ["latents", "none", "student_maps", "none", "none"]
+    assert all(r["samples_per_s"] > 0 and r["noise_samples_per_obs"] == 2 for r in rows.values())
+    assert rows["stage2/student_maps"]["trainable_params"] == rows["stage2/none"]["trainable_params"]
+    assert result["ratios"]["stage1_cache_vs_no_cache"] > 0
+    assert "stage1/latents" in out.with_suffix(".md").read_text()

@@ -64,7 +64,9 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("ROBOT_DIFT_DEBUG"):
             raise
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"robot-dift {argv[0]}: error: {msg}\n(set ROBOT_DIFT_DEBUG=1 for the traceback)", file=sys.stderr)
+        print(
+            f"robot-dift {argv[0]}: error: {msg}\n(set ROBOT_DIFT_DEBUG=1 for the traceback)", file=sys.stderr
+        )
         return 2
 
 

@@ -7,6 +7,7 @@ horizon, Da = action dim, Ds = state dim.
 
 OBS_IMAGES = "observation.images"  # (B, To, V, 3, h, w) uint8, views in the policy's camera order
 OBS_STATE = "observation.state"  # (B, To, Ds) float32, optional (off in the paper's preset)
+OBS_ENV_STATE = "observation.environment_state"  # (B, To, Dz) privileged sim state: oracle policies only
 TASK = "task"  # list[str] of length B: the language instruction
 ACTION = "action"  # (B, H, Da) float32, raw (unnormalised) actions
 ACTION_IS_PAD = "action_is_pad"  # (B, H) bool, True where the window ran outside the episode (either end)

@@ -539,6 +539,8 @@ def run(args: argparse.Namespace) -> int:
         eval_episodes=args.eval_episodes,
         stage2_budget_s=args.stage2_budget,
         stage1_budget_s=args.stage1_budget,
+        stage1_steps=args.stage1_steps,
+        stage2_steps=args.stage2_steps,
         teacher_budget_s=args.teacher_budget,
         policy_lr=args.policy_lr,
         noise_samples=args.noise_samples,
@@ -582,6 +584,18 @@ def register_cli(subparsers) -> None:
     )
     p.add_argument(
         "--teacher-budget", type=float, default=d.teacher_budget_s, help="teacher pretraining seconds"
+    )
+    p.add_argument(
+        "--stage1-steps",
+        type=int,
+        default=d.stage1_steps,
+        help="Stage I step cap (the budget may stop it first)",
+    )
+    p.add_argument(
+        "--stage2-steps",
+        type=int,
+        default=d.stage2_steps,
+        help="Stage II and reference step cap (the budget may stop them first)",
     )
     p.add_argument("--stage1-budget", type=float, default=d.stage1_budget_s, help="Stage I seconds")
     p.add_argument(

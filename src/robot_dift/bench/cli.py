@@ -1,8 +1,9 @@
-"""`robot-dift bench <benchmark>`: latency, simulator speed, server load.
+"""`robot-dift bench <benchmark>`: latency, simulator speed, server load, training throughput.
 
     robot-dift bench latency --preset tiny --out runs/bench/latency.json
     robot-dift bench sim --out runs/bench/sim_speed.json            (robot_dift.bench.sim_speed)
     robot-dift bench load --out runs/bench/server_load.json         (robot_dift.bench.server_load)
+    robot-dift bench train --data demos.hdf5 --out runs/bench/train_speed.json  (robot_dift.bench.train_speed)
 
 `sim` and `load` hand their arguments to those modules' own command lines unchanged
 (`robot-dift bench sim --help` prints theirs); each benchmark is imported only when it runs.
@@ -20,6 +21,10 @@ FORWARDED = {
         "robot_dift.bench.server_load",
         "policy server throughput and p50/p99 latency, concurrent clients",
     ),
+    "train": (
+        "robot_dift.bench.train_speed",
+        "Stage I / Stage II / reference samples/s with and without the feature caches",
+    ),
 }
 
 
@@ -35,11 +40,11 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "bench",
-        help="benchmarks (latency, simulator speed, server load)",
+        help="benchmarks (latency, simulator speed, server load, training throughput)",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    sub = p.add_subparsers(dest="benchmark", required=True, metavar="{latency,sim,load}")
+    sub = p.add_subparsers(dest="benchmark", required=True, metavar="{latency,sim,load,train}")
     latency.register_cli(sub)
     for name, (module_name, summary) in FORWARDED.items():
         q = sub.add_parser(

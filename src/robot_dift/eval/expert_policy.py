@@ -19,11 +19,9 @@ import warnings
 import numpy as np
 import torch
 
-from robot_dift.constants import TASK
-
-# Privileged simulator state, added to the observation batch only for policies that declare
-# `use_env_state = True` (oracles, state-based baselines). (B, To, Dz) float32.
-OBS_ENV_STATE = "observation.environment_state"
+# OBS_ENV_STATE: privileged simulator state, added to the observation batch only for policies that
+# declare `use_env_state = True` (oracles, state-based baselines). (B, To, Dz) float32.
+from robot_dift.constants import OBS_ENV_STATE, TASK
 
 
 class ScriptedExpertPolicy:

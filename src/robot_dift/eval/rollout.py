@@ -113,8 +113,7 @@ def build_obs_batch(history: Sequence[dict], n_real: int, policy, instruction: s
     """
     import torch
 
-    from robot_dift.constants import OBS_IMAGES, OBS_IS_PAD, OBS_STATE, TASK
-    from robot_dift.eval.expert_policy import OBS_ENV_STATE
+    from robot_dift.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_IS_PAD, OBS_STATE, TASK
 
     to = len(history)
     cams = tuple(policy.camera_names)

@@ -49,6 +49,7 @@ class PolicyConfig:
     resnet_width: int = 64  # dp_resnet only: 64 = ResNet-18; smaller = a narrower ResNet of the same design
     sd_source: str | None = None  # overrides the preset's diffusion components (hub id or folder)
     backbone_dir: str | None = None  # an exported Robot-DIFT backbone (Stage II); wins over sd_source
+    init_fpn_from_backbone: bool = True  # start S2-FPN from the backbone export's (when it has one)
     clip_text_source: str | None = None  # overrides the preset's readout text tower
     camera_names: tuple[str, ...] = ("corner", "gripperPOV")
     image_size: int | None = None  # square side fed to the backbone; None = the preset's
@@ -173,7 +174,7 @@ class RobotDiftPolicy(nn.Module):
             )
         else:
             self.fpn = S2FPN(config.fpn, backbone.map_channels())
-            if fpn_state:
+            if fpn_state and config.init_fpn_from_backbone:
                 self.fpn.load_state_dict(fpn_state)
             self.readout = LanguageReadout(config.readout, self.fpn.out_channels, readout_text.dim)
         cond_dim = config.n_obs_steps * (self.readout.out_dim + (config.state_dim if config.use_state else 0))

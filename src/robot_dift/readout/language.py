@@ -8,7 +8,10 @@
     e = MLP(flatten(H))                       (B, out_dim) observation embedding
 
 RoPE is applied to the visual keys only; text queries stay unrotated (the authors' choice,
-FACTS.md section 2), so attention sees each visual token's image position.
+FACTS.md section 2), so attention sees each visual token's image position. `rope="keys_values"`
+rotates the values too, so the pooled tokens themselves carry the attended positions (the
+paper's "add 2D RoPE ... to preserve spatial coordinates" read literally, with key = value);
+"none" is the no-position ablation.
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ from torch import nn
 
 from robot_dift.readout.rope2d import RoPE2D, grid_positions
 
+ROPE_MODES = ("keys", "keys_values", "none")
+
 
 @dataclass
 class ReadoutConfig:
@@ -32,7 +37,7 @@ class ReadoutConfig:
     mlp_hidden: tuple[int, ...] = (1024, 512)
     out_dim: int = 512
     text_tokens: int = 77  # N_l
-    rope: Literal["keys", "none"] = "keys"
+    rope: Literal["keys", "keys_values", "none"] = "keys"
     rope_theta: float = 100.0
     dropout: float = 0.0
 
@@ -40,16 +45,18 @@ class ReadoutConfig:
         self.mlp_hidden = tuple(self.mlp_hidden)
         if self.width % self.heads:
             raise ValueError(f"{self.width=} must be divisible by {self.heads=}")
-        if self.rope not in ("keys", "none"):
-            raise ValueError(f"{self.rope=}; allowed: 'keys', 'none'")
-        if self.rope == "keys" and (self.width // self.heads) % 4:
+        if self.rope not in ROPE_MODES:
+            raise ValueError(f"{self.rope=}; allowed: {', '.join(map(repr, ROPE_MODES))}")
+        if self.rope != "none" and (self.width // self.heads) % 4:
             raise ValueError(f"2D RoPE needs head dim divisible by 4; got {self.width // self.heads}")
 
 
 class CrossAttention(nn.Module):
-    def __init__(self, width: int, heads: int, rope: RoPE2D | None, dropout: float = 0.0):
+    def __init__(
+        self, width: int, heads: int, rope: RoPE2D | None, dropout: float = 0.0, rope_values: bool = False
+    ):
         super().__init__()
-        self.heads, self.rope, self.dropout = heads, rope, dropout
+        self.heads, self.rope, self.dropout, self.rope_values = heads, rope, dropout, rope_values
         self.q = nn.Linear(width, width)
         self.kv = nn.Linear(width, 2 * width)
         self.out = nn.Linear(width, width)
@@ -62,6 +69,8 @@ class CrossAttention(nn.Module):
         k, v = rearrange(self.kv(tokens), "n t (two h d) -> two n h t d", two=2, h=self.heads)
         if self.rope is not None:
             k = self.rope(k, positions)
+            if self.rope_values:
+                v = self.rope(v, positions)
         x = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
         return self.out(rearrange(x, "n h l d -> n l (h d)"))
 
@@ -91,8 +100,10 @@ class LanguageReadout(nn.Module):
             nn.LayerNorm(visual_dim), nn.Linear(visual_dim, c)
         )  # psi_v(LN(.))
         self.text_adapter = nn.Sequential(nn.LayerNorm(text_dim), nn.Linear(text_dim, c))  # psi_l(LN(.))
-        rope = RoPE2D(c // config.heads, config.rope_theta) if config.rope == "keys" else None
-        self.cross_attn = CrossAttention(c, config.heads, rope, config.dropout)
+        rope = RoPE2D(c // config.heads, config.rope_theta) if config.rope != "none" else None
+        self.cross_attn = CrossAttention(
+            c, config.heads, rope, config.dropout, rope_values=config.rope == "keys_values"
+        )
         self.blocks = nn.ModuleList(
             TransformerBlock(c, config.heads, config.dropout) for _ in range(config.layers)
         )

@@ -61,6 +61,8 @@ def _config_from_args(args: argparse.Namespace):
         time_budget_s=args.time_budget,
         num_inference_steps=args.ddim_steps,
         noise_samples_per_obs=args.noise_samples,
+        fpn_maps=tuple(args.fpn_maps.split(",")) if args.fpn_maps else None,
+        readout_rope=args.readout_rope,
         distill=distill,
         tracker=args.tracker,
         num_threads=args.threads,
@@ -138,6 +140,15 @@ def register_cli(subparsers) -> None:
     )
     p.add_argument("--ddim-steps", type=int, help="DDIM inference steps of the exported policy")
     p.add_argument("--noise-samples", type=int, default=1, help="noise draws per observation encoding")
+    p.add_argument(
+        "--fpn-maps",
+        help="comma-separated S2-FPN input maps, coarse to fine (default: the preset's us3,us6,us8)",
+    )
+    p.add_argument(
+        "--readout-rope",
+        choices=["keys", "keys_values", "none"],
+        help="2D RoPE in the readout: keys (authors', default), keys_values, none",
+    )
     p.add_argument(
         "--no-feature-cache",
         action="store_true",

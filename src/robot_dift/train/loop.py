@@ -32,7 +32,7 @@ import os
 import shutil
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from robot_dift.constants import ACTION, OBS_LATENTS
+from robot_dift.constants import ACTION, OBS_LATENTS, UNET_MAP_NAMES
 from robot_dift.distill.alignment import alignment_weight
 from robot_dift.distill.manifold import DistillConfig, ManifoldDistillation
 from robot_dift.io_utils import write_json_atomic
@@ -82,6 +82,8 @@ class TrainConfig:
     # (one-time data preparation such as building the feature caches is not counted; it is reported)
     num_inference_steps: int | None = None
     noise_samples_per_obs: int = 1
+    fpn_maps: tuple[str, ...] | None = None  # S2-FPN input maps (None: the preset's us3, us6, us8)
+    readout_rope: str | None = None  # "keys" (authors') | "keys_values" | "none"; None: the preset's
     distill: DistillConfig = field(default_factory=DistillConfig)
     tracker: Literal["tensorboard", "none"] = "tensorboard"
     num_threads: int | None = None  # torch intra-op threads; None: torch's default
@@ -109,6 +111,18 @@ class TrainConfig:
             raise ValueError(f"need lr > 0 and 0 < lr_end_factor <= 1; got {self.lr=}, {self.lr_end_factor=}")
         if self.cameras is not None:
             self.cameras = tuple(self.cameras)
+        if self.fpn_maps is not None:
+            self.fpn_maps = tuple(self.fpn_maps)
+            bad = [m for m in self.fpn_maps if m not in UNET_MAP_NAMES]
+            if bad or len(self.fpn_maps) < 1:
+                raise ValueError(
+                    f"fpn_maps={self.fpn_maps}: {bad or 'empty'}; allowed: {', '.join(UNET_MAP_NAMES)}"
+                )
+            if self.stage == "stage2" and self.backbone_dir and self.init_fpn_from_backbone:
+                raise ValueError(
+                    "fpn_maps changes S2-FPN's inputs, so it cannot start from the backbone's S2-FPN: "
+                    "add --fresh-fpn"
+                )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -224,7 +238,13 @@ def _build_policy(cfg: TrainConfig, cameras: tuple[str, ...], action_dim: int, s
             **({"num_inference_steps": cfg.num_inference_steps} if cfg.num_inference_steps else {}),
         }
     )
+    overrides = {}
+    if cfg.fpn_maps is not None:
+        overrides["fpn"] = replace(preset.fpn, maps=cfg.fpn_maps)
+    if cfg.readout_rope is not None:
+        overrides["readout"] = replace(preset.readout, rope=cfg.readout_rope)
     pcfg = PolicyConfig(
+        **overrides,
         preset=cfg.preset,
         encoder=cfg.encoder,
         resnet_width=cfg.resnet_width,
@@ -237,12 +257,10 @@ def _build_policy(cfg: TrainConfig, cameras: tuple[str, ...], action_dim: int, s
         use_state=cfg.use_state,
         state_dim=state_dim if cfg.use_state else 0,
         freeze_backbone=cfg.stage == "stage2" and cfg.encoder == "robot_dift",
+        init_fpn_from_backbone=cfg.init_fpn_from_backbone,
         head=head,
     )
-    policy = RobotDiftPolicy(pcfg)
-    if cfg.stage == "stage2" and cfg.encoder == "robot_dift" and not cfg.init_fpn_from_backbone:
-        policy.fpn.apply(lambda m: m.reset_parameters() if hasattr(m, "reset_parameters") else None)
-    return policy
+    return RobotDiftPolicy(pcfg)
 
 
 def _datasets(cfg: TrainConfig, policy, readers, cameras, accelerator, progress: bool):
