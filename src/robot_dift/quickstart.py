@@ -50,6 +50,11 @@ class QuickstartConfig:
     teacher_budget_s: float = 420.0  # includes rendering the random-layout frames and encoding latents
     teacher_random_frames: int = 600
     teacher_frame_stride: int = 2  # every 2nd demo frame: neighbouring frames are near-duplicates
+    # Under a wall-clock budget small VAE batches win: 100 s of VAE training gave held-out MSE 0.032
+    # (batch 32, 73 steps), 0.023 (16, 140) and 0.016 (8, 280) here; the mean frame scores 0.070.
+    teacher_vae_batch: int = 8
+    teacher_vae_fraction: float = 0.3  # share of the teacher's training time given to the VAE
+    teacher_warmup_steps: int = 5
     stage1_steps: int = 150
     stage1_batch: int = 16
     stage1_budget_s: float = 240.0
@@ -241,6 +246,9 @@ def step_teacher(cfg: QuickstartConfig, paths: dict) -> str:
         seed=cfg.seed,
         vae_steps=100_000,
         unet_steps=100_000,
+        vae_batch_size=cfg.teacher_vae_batch,
+        vae_time_fraction=cfg.teacher_vae_fraction,
+        warmup_steps=cfg.teacher_warmup_steps,
     )
     return str(paths["teacher"])
 
