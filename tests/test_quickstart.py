@@ -87,3 +87,23 @@ def test_quickstart_end_to_end_small(tmp_path):
     assert (tmp_path / "qs" / "training_curves.png").stat().st_size > 0
     again = run_quickstart(cfg)  # resumes: every step is found done
     assert again["rows"] == report["rows"]
+
+
+def test_job_wall_time_is_the_process_own_not_the_wait(tmp_path):
+    import time
+
+    from robot_dift.quickstart import _Job
+
+    wall: dict[str, float] = {}
+    job = _Job(
+        "reference",
+        [sys.executable, "-c", "import time; time.sleep(0.2)"],
+        {"reference": tmp_path / "r"},
+        wall,
+    )
+    time.sleep(1.5)  # the quickstart waits for the reference only after Stage I
+    job.wait()
+    assert 0.2 <= wall["reference"] < 1.2
+    failing = _Job("stage2", [sys.executable, "-c", "raise SystemExit(3)"], {"stage2": tmp_path / "s"}, wall)
+    with pytest.raises(RuntimeError, match="stage2 failed \\(exit 3\\)"):
+        failing.wait()

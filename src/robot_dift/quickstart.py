@@ -304,20 +304,36 @@ def _reference_cmd(cfg: QuickstartConfig, paths: dict) -> list[str]:
 
 
 class _Job:
-    """A training subprocess (one torch thread: two of them share the two cores without contention)."""
+    """A training subprocess (one torch thread: two of them share the two cores without contention).
+
+    A watcher thread notes when the process exits, so its wall time is its own even when the
+    quickstart only waits for it later.
+    """
 
     def __init__(self, name: str, cmd: list[str], paths: dict, wall: dict):
+        import threading
+
         self.name, self.log, self.wall = name, paths[name].with_suffix(".log"), wall
         self.done = (paths[name] / ("backbone_ema" if name == "stage1" else "policy")).exists()
-        self.t0 = time.perf_counter()
+        self.t0 = self.t_end = time.perf_counter()
         self.proc = None if self.done else _run(cmd, self.log, 1)
+        self._watcher = None
+        if self.proc is not None:
+            self._watcher = threading.Thread(target=self._watch, daemon=True)
+            self._watcher.start()
         _log(f"{name}: {'exists, skipped' if self.done else f'started (log {self.log})'}")
+
+    def _watch(self) -> None:
+        self.proc.wait()
+        self.t_end = time.perf_counter()
 
     def wait(self) -> None:
         if self.proc is not None:
+            self._watcher.join()
             _wait(self.proc, self.log, self.name)
-            self.wall[self.name] = self.wall.get(self.name, 0.0) + time.perf_counter() - self.t0
-            _log(f"{self.name} done in {time.perf_counter() - self.t0:.0f} s")
+            seconds = self.t_end - self.t0
+            self.wall[self.name] = self.wall.get(self.name, 0.0) + seconds
+            _log(f"{self.name} done in {seconds:.0f} s")
 
 
 def policy_names(cfg: QuickstartConfig) -> dict[str, str]:
@@ -443,13 +459,12 @@ def _plot_curves(paths: dict, names: dict, out: Path) -> None:
 
 # -- plan / run ------------------------------------------------------------------------------------------
 
-# Per-step costs measured on the 2-core reference machine (see the README), for the dry-run estimate.
+# Per-step costs measured on the 2-core reference machine (idle; docs/quickstart.md), for the dry-run estimate.
 _EST = {
-    "demo_episode_s": 2.5,
-    "eval_episode_s": 6.0,
-    "teacher_data_s": 30.0,
-    "stage1_cache_s": 40.0,
-    "stage2_cache_s": 120.0,
+    "demo_episode_s": 1.6,  # per episode and worker, 64 px, two cameras
+    "eval_episode_s": 5.7,  # per episode and worker, tiny Robot-DIFT policy, 250-step cap
+    "stage1_cache_s": 60.0,  # VAE latents of the pretraining frames
+    "stage2_cache_s": 170.0,  # frozen Student maps of the target frames
 }
 
 
@@ -467,7 +482,7 @@ def plan(cfg: QuickstartConfig) -> list[tuple[str, str, float]]:
         (
             "teacher",
             "tiny LDM (VAE + U-Net) on pretraining frames" if not cfg.sd_source else f"use {cfg.sd_source}",
-            0.0 if cfg.sd_source else cfg.teacher_budget_s + _EST["teacher_data_s"],
+            0.0 if cfg.sd_source else cfg.teacher_budget_s,  # the budget includes its data steps
         ),
         (
             "stage1",
