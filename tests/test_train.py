@@ -152,6 +152,23 @@ def test_stage2_with_other_fpn_maps_and_readout_rope(demo_file, tmp_path):
     assert set(policy.fpn.laterals) == {"us8", "us10"}
 
 
+def test_stage2_keeps_the_stage1_fpn_maps(demo_file, tmp_path):
+    train(_cfg(demo_file, tmp_path / "s1", steps=1, save_every=1, fpn_maps=("us8", "us10")), progress=False)
+    summary = train(
+        _cfg(
+            demo_file,
+            tmp_path / "s2",
+            stage="stage2",
+            backbone_dir=str(tmp_path / "s1" / "backbone_ema"),
+            steps=1,
+        ),
+        progress=False,
+    )
+    from robot_dift.policy import load_policy
+
+    assert load_policy(summary["policy"]).fpn.config.maps == ("us8", "us10")
+
+
 def test_config_errors(demo_file, tmp_path):
     with pytest.raises(ValueError, match="backbone"):
         TrainConfig(stage="stage2", data=(demo_file,), out=str(tmp_path))

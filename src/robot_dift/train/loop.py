@@ -241,6 +241,8 @@ def _build_policy(cfg: TrainConfig, cameras: tuple[str, ...], action_dim: int, s
     overrides = {}
     if cfg.fpn_maps is not None:
         overrides["fpn"] = replace(preset.fpn, maps=cfg.fpn_maps)
+    elif cfg.stage == "stage2" and cfg.backbone_dir and cfg.init_fpn_from_backbone:
+        overrides["fpn"] = _exported_fpn_config(cfg.backbone_dir)  # S2-FPN continues as Stage I built it
     if cfg.readout_rope is not None:
         overrides["readout"] = replace(preset.readout, rope=cfg.readout_rope)
     pcfg = PolicyConfig(
@@ -261,6 +263,20 @@ def _build_policy(cfg: TrainConfig, cameras: tuple[str, ...], action_dim: int, s
         head=head,
     )
     return RobotDiftPolicy(pcfg)
+
+
+def _exported_fpn_config(backbone_dir: str):
+    """The S2-FPN config stored with a Stage I export (None when the export has no S2-FPN)."""
+    from robot_dift.backbone.robot_dift import BACKBONE_CONFIG
+    from robot_dift.readout.s2fpn import FPNConfig
+
+    meta_file = Path(backbone_dir) / BACKBONE_CONFIG
+    if not meta_file.is_file():
+        raise FileNotFoundError(
+            f"{backbone_dir} is not an exported Robot-DIFT backbone: no {BACKBONE_CONFIG}"
+        )
+    fpn = json.loads(meta_file.read_text()).get("fpn")
+    return FPNConfig(**fpn) if fpn else None
 
 
 def _datasets(cfg: TrainConfig, policy, readers, cameras, accelerator, progress: bool):
