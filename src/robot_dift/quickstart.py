@@ -45,7 +45,7 @@ class QuickstartConfig:
     image_size: int = 64
     cameras: tuple[str, ...] = ("corner", "gripperPOV")
     # proprioception (end-effector xyz + gripper) on for both policies. The paper's preset has it off;
-    # at 25 demos and 64 px it was worth 0.30 -> 0.60 on the button task here (README, quickstart).
+    # at 25 demos and 64 px it was worth 0.30 -> 0.60 on the button task here (docs/quickstart.md).
     use_state: bool = True
     teacher_budget_s: float = 420.0  # includes rendering the random-layout frames and encoding latents
     teacher_random_frames: int = 600
