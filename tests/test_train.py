@@ -103,14 +103,21 @@ def test_resume_matches_uninterrupted(demo_file, tmp_path):
         assert not any(k.startswith(("teacher", "heads", "distill")) for k in names)
 
 
-def test_stage2_trains_frozen_backbone_and_exports_policy(demo_file, tmp_path):
-    train(_cfg(demo_file, tmp_path / "s1", steps=1, save_every=1), progress=False)
+@pytest.fixture(scope="module")
+def stage1_export(demo_file, tmp_path_factory) -> Path:
+    """The backbone_ema export of a 1-step Stage I (read-only for the tests that use it)."""
+    out = tmp_path_factory.mktemp("stage1") / "s1"
+    train(_cfg(demo_file, out, steps=1, save_every=1), progress=False)
+    return out / "backbone_ema"
+
+
+def test_stage2_trains_frozen_backbone_and_exports_policy(demo_file, stage1_export, tmp_path):
     summary = train(
         _cfg(
             demo_file,
             tmp_path / "s2",
             stage="stage2",
-            backbone_dir=str(tmp_path / "s1" / "backbone_ema"),
+            backbone_dir=str(stage1_export),
             steps=2,
         ),
         progress=False,
@@ -119,15 +126,14 @@ def test_stage2_trains_frozen_backbone_and_exports_policy(demo_file, tmp_path):
     from robot_dift.policy import load_policy
 
     policy = load_policy(summary["policy"])
-    s1 = load_file(str(tmp_path / "s1" / "backbone_ema" / "unet" / "diffusion_pytorch_model.safetensors"))
+    s1 = load_file(str(stage1_export / "unet" / "diffusion_pytorch_model.safetensors"))
     for k, v in policy.backbone.student.unet.state_dict().items():
         assert torch.equal(v, s1[k]), k  # the Student did not move in Stage II
     assert policy.camera_names == ("corner", "wrist")
 
 
-def test_stage2_with_other_fpn_maps_and_readout_rope(demo_file, tmp_path):
-    train(_cfg(demo_file, tmp_path / "s1", steps=1, save_every=1), progress=False)
-    backbone = str(tmp_path / "s1" / "backbone_ema")
+def test_stage2_with_other_fpn_maps_and_readout_rope(demo_file, stage1_export, tmp_path):
+    backbone = str(stage1_export)
     with pytest.raises(ValueError, match="fresh-fpn"):
         _cfg(demo_file, tmp_path / "x", stage="stage2", backbone_dir=backbone, fpn_maps=("us8", "us10"))
     with pytest.raises(ValueError, match="us11"):
@@ -271,12 +277,11 @@ def test_non_finite_steps_are_skipped_and_counted(demo_file, tmp_path, monkeypat
     assert any(not torch.equal(step2[k], step3[k]) for k in step2)  # the next finite step trained
 
 
-def test_train_speed_bench_writes_every_row_and_ratio(demo_file, tmp_path):
+def test_train_speed_bench_writes_every_row_and_ratio(demo_file, stage1_export, tmp_path):
     from robot_dift.bench.train_speed import main
 
-    train(_cfg(demo_file, tmp_path / "s1", steps=1, save_every=1), progress=False)
     out = tmp_path / "bench" / "train_speed.json"
-    argv = ["--data", demo_file, "--backbone", str(tmp_path / "s1" / "backbone_ema"), "--size", "32"]
+    argv = ["--data", demo_file, "--backbone", str(stage1_export), "--size", "32"]
     assert main([*argv, "--steps", "1", "--warmup", "0", "--noise-samples", "2", "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     rows = result["rows"]

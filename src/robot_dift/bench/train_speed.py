@@ -5,8 +5,8 @@
         --stage2-data runs/quickstart/demos/target.hdf5 --out runs/bench/train_speed.json
     robot-dift bench train --data demos.hdf5 --out train_speed.json        (tiny random teacher)
 
-Each row builds the stage's model and dataset exactly as `robot-dift train` does (`_build_policy`,
-`_datasets`, `TrainModule`, `collate_windows`, Adam + grad clip) and times optimiser steps on
+Each row builds the stage's model and dataset exactly as `robot-dift train` does (`build_train_module`,
+`_datasets`, `collate_windows`, Adam + grad clip) and times optimiser steps on
 keyed batches, one process:
 
   * stage1 / latents   Stage I with the VAE latents cached per frame (the training default)
@@ -38,29 +38,13 @@ def _measure(cfg, steps: int, warmup: int) -> dict:
 
     from robot_dift.data import open_dataset
     from robot_dift.data.windows import collate_windows
-    from robot_dift.distill.manifold import ManifoldDistillation
-    from robot_dift.train.loop import (
-        TrainModule,
-        _build_policy,
-        _datasets,
-        _normalization,
-        global_batch_indices,
-    )
+    from robot_dift.train.loop import _datasets, build_train_module, global_batch_indices
 
     accelerator = Accelerator(cpu=True)
     readers = [open_dataset(p) for p in cfg.data]
-    cameras = tuple(cfg.cameras or readers[0].camera_keys)
-    torch.manual_seed(cfg.seed)
-    policy = _build_policy(cfg, cameras, readers[0].action_dim, readers[0].state_dim or 0)
-    policy.set_normalization(*_normalization(readers, cfg.use_state))
-    distill = None
-    if cfg.stage == "stage1":
-        distill = ManifoldDistillation.from_student(
-            policy.backbone.student.unet, policy.backbone.scheduler, cfg.distill
-        )
-    module = TrainModule(policy, distill, cfg)
+    module, cameras = build_train_module(cfg, readers)
     t = time.perf_counter()
-    dataset, mode = _datasets(cfg, policy, readers, cameras, accelerator, progress=False)
+    dataset, mode = _datasets(cfg, module.policy, readers, cameras, accelerator, progress=False)
     prep = time.perf_counter() - t
     params = [p for p in module.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=cfg.lr)
@@ -93,6 +77,14 @@ def _measure(cfg, steps: int, warmup: int) -> dict:
     }
 
 
+def _cached_and_not(stage: str, cached: str, data: tuple[str, ...], batch: int, **source) -> list:
+    """The (name, TrainConfig fields) rows of one stage with its feature cache on, then off."""
+    return [
+        (f"{stage}/{name}", dict(stage=stage, data=data, feature_cache=on, batch_size=batch, **source))
+        for name, on in ((cached, True), ("none", False))
+    ]
+
+
 def run_bench(args: argparse.Namespace) -> dict:
     from robot_dift.train.loop import TrainConfig
 
@@ -108,52 +100,14 @@ def run_bench(args: argparse.Namespace) -> dict:
     )
     rows: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        plan = [
-            (
-                "stage1/latents",
-                dict(
-                    stage="stage1",
-                    data=tuple(args.data),
-                    sd_source=args.sd_source,
-                    feature_cache=True,
-                    batch_size=args.stage1_batch,
-                ),
-            ),
-            (
-                "stage1/none",
-                dict(
-                    stage="stage1",
-                    data=tuple(args.data),
-                    sd_source=args.sd_source,
-                    feature_cache=False,
-                    batch_size=args.stage1_batch,
-                ),
-            ),
-        ]
+        plan = _cached_and_not(
+            "stage1", "latents", tuple(args.data), args.stage1_batch, sd_source=args.sd_source
+        )
         data2 = tuple(args.stage2_data or args.data)
         if args.backbone:
-            plan += [
-                (
-                    "stage2/student_maps",
-                    dict(
-                        stage="stage2",
-                        data=data2,
-                        backbone_dir=args.backbone,
-                        feature_cache=True,
-                        batch_size=args.stage2_batch,
-                    ),
-                ),
-                (
-                    "stage2/none",
-                    dict(
-                        stage="stage2",
-                        data=data2,
-                        backbone_dir=args.backbone,
-                        feature_cache=False,
-                        batch_size=args.stage2_batch,
-                    ),
-                ),
-            ]
+            plan += _cached_and_not(
+                "stage2", "student_maps", data2, args.stage2_batch, backbone_dir=args.backbone
+            )
         plan.append(
             (
                 "reference",

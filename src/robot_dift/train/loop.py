@@ -279,6 +279,29 @@ def _exported_fpn_config(backbone_dir: str):
     return FPNConfig(**fpn) if fpn else None
 
 
+def build_train_module(cfg: TrainConfig, readers) -> tuple[TrainModule, tuple[str, ...]]:
+    """The stage's policy (+ Manifold Distillation in Stage I), normalised on the readers' data.
+
+    Returns (module, cameras). Randomly initialised parts (S2-FPN, readout, head, g_phi) depend on
+    cfg.seed only.
+    """
+    cameras = tuple(cfg.cameras or readers[0].camera_keys)
+    action_dims = {r.action_dim for r in readers}
+    if len(action_dims) != 1:
+        raise ValueError(
+            f"datasets disagree on the action dimension: {[(p, r.action_dim) for p, r in zip(cfg.data, readers, strict=True)]}"
+        )
+    torch.manual_seed(cfg.seed)
+    policy = _build_policy(cfg, cameras, action_dims.pop(), readers[0].state_dim or 0)
+    policy.set_normalization(*_normalization(readers, cfg.use_state))
+    distill = None
+    if cfg.stage == "stage1":
+        distill = ManifoldDistillation.from_student(
+            policy.backbone.student.unet, policy.backbone.scheduler, cfg.distill
+        )
+    return TrainModule(policy, distill, cfg), cameras
+
+
 def _datasets(cfg: TrainConfig, policy, readers, cameras, accelerator, progress: bool):
     """Windowed datasets over every reader, with the frozen parts cached per frame.
 
@@ -443,27 +466,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, acceler
             f"{world} x {cfg.grad_accum}"
         )
     readers = [open_dataset(p) for p in cfg.data]
-    cameras = cfg.cameras or readers[0].camera_keys
-    action_dims = {r.action_dim for r in readers}
-    if len(action_dims) != 1:
-        raise ValueError(
-            f"datasets disagree on the action dimension: {[(p, r.action_dim) for p, r in zip(cfg.data, readers, strict=True)]}"
-        )
-    state_dim = readers[0].state_dim or 0
-    torch.manual_seed(
-        cfg.seed
-    )  # randomly initialised parts (S2-FPN, readout, head, g_phi) depend on the seed only
-    policy = _build_policy(cfg, tuple(cameras), action_dims.pop(), state_dim)
-    policy.set_normalization(*_normalization(readers, cfg.use_state))
-    distill = None
-    if cfg.stage == "stage1":
-        distill = ManifoldDistillation.from_student(
-            policy.backbone.student.unet, policy.backbone.scheduler, cfg.distill
-        )
-    module = TrainModule(policy, distill, cfg).to(accelerator.device)
+    module, cameras = build_train_module(cfg, readers)
+    module = module.to(accelerator.device)
     t_data = time.perf_counter()
     dataset, cached = _datasets(
-        cfg, policy, readers, tuple(cameras), accelerator, progress and accelerator.is_main_process
+        cfg, module.policy, readers, cameras, accelerator, progress and accelerator.is_main_process
     )
     data_time = time.perf_counter() - t_data
 
