@@ -8,11 +8,13 @@ policy before they reach this head.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from diffusers import DDIMScheduler
+from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
 from robot_dift.policy.unet1d import ConditionalUnet1D
@@ -119,16 +121,27 @@ class DiffusionActionHead(nn.Module):
     def sample(
         self,
         global_cond: torch.Tensor,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
         num_inference_steps: int | None = None,
     ) -> torch.Tensor:
-        """DDIM sampling: global_cond (B, G) -> normalised actions (B, H, Da)."""
+        """DDIM sampling: global_cond (B, G) -> normalised actions (B, H, Da).
+
+        `generator` may be one generator for the batch or B generators, one per row: row b's initial
+        noise x_T is then drawn from generator b alone, exactly as a batch of one would draw it, so a
+        row's actions do not depend on which other rows share its batch (batched evaluation and
+        serving). DDIM with eta = 0 draws nothing after x_T.
+        """
+        b = global_cond.shape[0]
+        if isinstance(generator, Sequence):
+            generator = list(generator)
+            if len(generator) != b:
+                raise ValueError(f"got {len(generator)} generators for a batch of {b}; give one per row")
         scheduler = DDIMScheduler.from_config(self.scheduler.config)  # own timestep state, thread-safe
         scheduler.set_timesteps(
             num_inference_steps or self.config.num_inference_steps, device=global_cond.device
         )
-        x = torch.randn(
-            (global_cond.shape[0], self.horizon, self.action_dim),
+        x = randn_tensor(
+            (b, self.horizon, self.action_dim),
             generator=generator,
             device=global_cond.device,
             dtype=global_cond.dtype,

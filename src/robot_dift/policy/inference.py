@@ -24,14 +24,13 @@ a 16-wide grid lose ~0.1 rad in bf16).
 
 from __future__ import annotations
 
-from collections import deque
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
-import numpy as np
 import torch
 from torch import nn
+
+from robot_dift.policy.history import ObservationHistory, collate
 
 DType = Literal["fp32", "bf16", "fp16"]
 DTYPES: dict[str, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -156,53 +155,35 @@ def prepare_for_inference(
 
 
 # ---------------------------------------------------------------------------------------------
-# Per-episode session
+# Planning from episode histories (closed-loop evaluation, serving, one-episode sessions)
 
 
-@dataclass(eq=False)
-class _Frame:
-    images: torch.Tensor  # (V, 3, h, w) uint8, the policy's camera order
-    state: torch.Tensor | None  # (Ds,) float32
-    task: str
-    embedding: dict[str, torch.Tensor] = field(default_factory=dict)  # instruction -> (E,)
+def plan_trajectories(
+    policy: nn.Module,
+    histories: Sequence[ObservationHistory],
+    tasks: Sequence[str],
+    generator: torch.Generator | Sequence[torch.Generator] | None = None,
+) -> torch.Tensor:
+    """(B, H, Da) raw actions for B episode histories in one policy call.
 
-
-def frames_from_cameras(images: Mapping[str, Any], camera_names: tuple[str, ...]) -> torch.Tensor:
-    """{camera: (h, w, 3) uint8 array or tensor} -> (V, 3, h, w) uint8 tensor in `camera_names` order."""
-    if not isinstance(images, Mapping):
-        raise TypeError(
-            f"images must be a mapping camera_name -> (h, w, 3) uint8; got {type(images).__name__}"
-        )
-    missing = [c for c in camera_names if c not in images]
-    extra = [c for c in images if c not in camera_names]
-    if missing or extra:
-        raise KeyError(
-            f"cameras {sorted(images)} do not match the policy's {list(camera_names)} (missing {missing}, unexpected {extra})"
-        )
-    views = []
-    for cam in camera_names:
-        img = images[cam]
-        img = (
-            torch.from_numpy(np.ascontiguousarray(img))
-            if isinstance(img, np.ndarray)
-            else torch.as_tensor(img)
-        )
-        if img.dtype != torch.uint8 or img.ndim != 3 or img.shape[-1] != 3:
-            raise ValueError(f"camera {cam!r}: expected (h, w, 3) uint8, got {tuple(img.shape)} {img.dtype}")
-        views.append(img.permute(2, 0, 1))  # (3, h, w)
-    shapes = {tuple(v.shape) for v in views}
-    if len(shapes) != 1:
-        raise ValueError(f"all cameras must have the same image shape; got {sorted(shapes)}")
-    return torch.stack(views).contiguous()  # (V, 3, h, w)
+    A policy that can plan from histories (`RobotDiftPolicy.plan`: every frame embedded once,
+    however many plans it stays in the window for) does; any other `VisuomotorPolicy` gets the
+    collated observation batch. `generator`: one per row keeps each episode's sampling noise its
+    own, whatever else is in the batch.
+    """
+    plan = getattr(policy, "plan", None)
+    with torch.inference_mode():
+        if callable(plan):
+            return plan(histories, tasks, generator)
+        return policy.predict_trajectory(collate(histories, tasks), generator=generator)
 
 
 class InferenceSession:
     """One episode of closed-loop control: one `observe` per control step, `plan` when re-planning.
 
-    Keeps the last To observations; each frame's embedding (backbone + S2-FPN + readout,
-    `policy.encode_frames`) is computed once, when a plan first needs it, and reused by later
-    plans. The conditioning is built as `policy.encode_obs` builds it ([e_1..e_To, state_1..state_To])
-    and the head samples it, so `plan(generator)` equals `policy.predict_trajectory` on the
+    Keeps the last To observations (`ObservationHistory`); each frame's embedding (backbone +
+    S2-FPN + readout) is computed once, when a plan first needs it, and reused by later plans
+    (`RobotDiftPolicy.plan`), so `plan(generator)` equals `policy.predict_trajectory` on the
     equivalent To-frame batch with the same generator. At the start of an episode the first frame
     fills the whole history, as Diffusion Policy pads (embedded once).
 
@@ -214,16 +195,18 @@ class InferenceSession:
     def __init__(self, policy: nn.Module, generator: torch.Generator | None = None):
         self.policy = policy
         self.generator = generator
-        self.backbone_calls = 0  # encode_frames calls
+        self.history = ObservationHistory.for_policy(policy)
+        self.backbone_calls = 0  # embedding calls (each a batched pass over the new frames)
         self.frames_embedded = 0  # frames (each V views) through the backbone
-        self._history: deque[_Frame] = deque(maxlen=int(policy.n_obs_steps))
+        self._task: str | None = None
 
     @property
     def history_length(self) -> int:
-        return len(self._history)
+        return len(self.history)
 
     def reset(self) -> None:
-        self._history.clear()
+        self.history.reset()
+        self._task = None
         self.backbone_calls = self.frames_embedded = 0
         self.policy.reset()
 
@@ -231,43 +214,19 @@ class InferenceSession:
         """Add the newest observation: {camera: (h, w, 3) uint8}, the instruction, (Ds,) state if used."""
         if not isinstance(task, str):
             raise TypeError(f"task must be one instruction string; got {type(task).__name__}")
-        frames = frames_from_cameras(images, tuple(self.policy.camera_names))
-        state_t = None
-        if self.policy.use_state:
-            if state is None:
-                raise ValueError("this policy uses proprioception: observe(..., state=(Ds,) array)")
-            state_t = torch.as_tensor(np.asarray(state, dtype=np.float32))
-            ds = self.policy.config.state_dim
-            if state_t.shape != (ds,) or not torch.isfinite(state_t).all():
-                raise ValueError(
-                    f"state must be finite with shape ({ds},); got {tuple(state_t.shape)}: {state_t}"
-                )
-        frame = _Frame(frames, state_t, task)
-        if not self._history:
-            self._history.extend([frame] * self._history.maxlen)  # pad_before: repeat the first frame
-        else:
-            self._history.append(frame)
+        self.history.append(images, state)
+        self._task = task
 
     @torch.inference_mode()
     def conditioning(self) -> torch.Tensor:
         """(1, G) global conditioning of the current history; embeds only frames not embedded yet."""
-        if not self._history:
+        if self._task is None:
             raise RuntimeError("no observation yet: call observe() before plan()")
-        policy = self.policy
-        window = list(self._history)  # To frames, oldest first
-        task = window[-1].task  # encode_obs conditions all To frames on the batch's instruction
-        todo = list({id(f): f for f in window if task not in f.embedding}.values())
-        if todo:
-            emb, _ = policy.encode_frames(torch.stack([f.images for f in todo]), [task] * len(todo))  # (M, E)
-            for f, e in zip(todo, emb, strict=True):
-                f.embedding[task] = e
+        emb, new = self.policy.embed_histories([self.history], [self._task])  # (1, To, E)
+        if new:
             self.backbone_calls += 1
-            self.frames_embedded += len(todo)
-        emb = torch.stack([f.embedding[task] for f in window])[None]  # (1, To, E)
-        state = None
-        if policy.use_state:
-            state = torch.stack([f.state for f in window])[None].to(policy.device)  # (1, To, Ds)
-        return policy.conditioning(emb, state)  # (1, G), exactly as encode_obs builds it
+            self.frames_embedded += new
+        return self.policy.conditioning(emb, self.policy.history_state([self.history]))
 
     @torch.inference_mode()
     def plan(self, generator: torch.Generator | None = None) -> torch.Tensor:

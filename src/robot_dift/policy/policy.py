@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -34,6 +34,7 @@ from robot_dift.data.stats import MinMaxNormalizer
 from robot_dift.io_utils import atomic_dir
 from robot_dift.policy.dp_encoder import ResNetGN, SpatialSoftmaxReadout
 from robot_dift.policy.head import DiffusionActionHead, HeadConfig
+from robot_dift.policy.history import Frame, ObservationHistory
 from robot_dift.readout.language import LanguageReadout, ReadoutConfig
 from robot_dift.readout.s2fpn import S2FPN, FPNConfig
 
@@ -383,6 +384,48 @@ class RobotDiftPolicy(nn.Module):
         """(B, Ta, Da): predicted indices To-1 .. To-1+Ta-1, as Diffusion Policy executes them."""
         start = self.n_obs_steps - 1
         return self.predict_trajectory(obs, generator)[:, start : start + self.n_action_steps]
+
+    # -- planning from episode histories (evaluation, serving) -----------------------------------
+    @torch.inference_mode()
+    def embed_histories(
+        self, histories: Sequence[ObservationHistory], tasks: Sequence[str]
+    ) -> tuple[torch.Tensor, int]:
+        """Per-frame embeddings (B, To, E) of B histories, conditioned on each row's instruction, and
+        how many frames had to be embedded now: frames embedded by an earlier plan (for the same
+        instruction) are reused, and all new frames of all rows go through the backbone in one pass."""
+        windows = [h.window for h in histories]
+        todo: dict[tuple[int, str], tuple[Frame, str]] = {}
+        for window, task in zip(windows, tasks, strict=True):
+            for frame in window:
+                if task not in frame.embeddings:
+                    todo.setdefault((id(frame), task), (frame, task))
+        if todo:
+            frames, frame_tasks = zip(*todo.values(), strict=True)
+            emb, _ = self.encode_frames(torch.stack([f.images for f in frames]), list(frame_tasks))  # (M, E)
+            for frame, task, e in zip(frames, frame_tasks, emb, strict=True):
+                frame.embeddings[task] = e
+        emb = torch.stack(
+            [torch.stack([f.embeddings[t] for f in w]) for w, t in zip(windows, tasks, strict=True)]
+        )  # (B, To, E)
+        return emb, len(todo)
+
+    def history_state(self, histories: Sequence[ObservationHistory]) -> torch.Tensor | None:
+        """(B, To, Ds) raw proprioception of the histories' windows (None without proprioception)."""
+        if not self.use_state:
+            return None
+        return torch.stack([torch.stack([f.state for f in h.window]) for h in histories]).to(self.device)
+
+    @torch.inference_mode()
+    def plan(
+        self,
+        histories: Sequence[ObservationHistory],
+        tasks: Sequence[str],
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
+    ) -> torch.Tensor:
+        """(B, H, Da) raw actions: `predict_trajectory` of the collated histories, each frame embedded once."""
+        emb, _ = self.embed_histories(histories, tasks)
+        cond = self.conditioning(emb, self.history_state(histories))
+        return self.unnormalize_actions(self.head.sample(cond, generator))
 
     # -- persistence ------------------------------------------------------------------------------
     def _own_state(self) -> dict[str, torch.Tensor]:
