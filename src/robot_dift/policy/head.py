@@ -137,16 +137,14 @@ class DiffusionActionHead(nn.Module):
             if len(generator) != b:
                 raise ValueError(f"got {len(generator)} generators for a batch of {b}; give one per row")
         scheduler = DDIMScheduler.from_config(self.scheduler.config)  # own timestep state, thread-safe
-        scheduler.set_timesteps(
-            num_inference_steps or self.config.num_inference_steps, device=global_cond.device
-        )
+        scheduler.set_timesteps(num_inference_steps or self.config.num_inference_steps)
         x = randn_tensor(
             (b, self.horizon, self.action_dim),
             generator=generator,
             device=global_cond.device,
             dtype=global_cond.dtype,
         )
-        for t in scheduler.timesteps:
+        for t in scheduler.timesteps.tolist():  # python ints: the U-Net builds its step tensor on x's device
             eps = self.unet(x, t, global_cond)
             x = scheduler.step(eps, t, x, generator=generator).prev_sample
         return x
