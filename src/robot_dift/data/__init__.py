@@ -17,7 +17,8 @@ from robot_dift.data.base import (
 )
 from robot_dift.data.cache import FrameFeatureCache, TextEmbeddingCache, model_fingerprint
 from robot_dift.data.hdf5 import RobomimicHDF5Reader, write_robomimic_hdf5
-from robot_dift.data.lerobot import LeRobotV3Reader, write_lerobot_v3
+from robot_dift.data.lerobot_reader import LeRobotV3Reader
+from robot_dift.data.lerobot_writer import write_lerobot_v3
 from robot_dift.data.stats import FeatureStats, MinMaxNormalizer, compute_stats, dataset_stats
 from robot_dift.data.windows import WindowConfig, WindowedDataset, collate_windows, split_episodes
 

@@ -7,7 +7,7 @@ talks to this interface, so a new format costs one reader.
 
 Formats:
     robomimic HDF5 (ours, LIBERO, RoboCasa)  -> `robot_dift.data.hdf5.RobomimicHDF5Reader`
-    LeRobot v3.0 (parquet + MP4)             -> `robot_dift.data.lerobot.LeRobotV3Reader`
+    LeRobot v3.0 (parquet + MP4)             -> `robot_dift.data.lerobot_reader.LeRobotV3Reader`
 
 `open_dataset(path)` picks the reader from what the path is.
 """
@@ -252,7 +252,7 @@ def open_dataset(path: str | os.PathLike, **kwargs) -> EpisodeReader:
         raise FileNotFoundError(f"dataset not found: {p}")
     if p.is_dir():
         if (p / "meta" / "info.json").is_file():
-            from robot_dift.data.lerobot import LeRobotV3Reader
+            from robot_dift.data.lerobot_reader import LeRobotV3Reader
 
             return LeRobotV3Reader(p, **kwargs)
         raise DatasetFormatError(

@@ -1,0 +1,395 @@
+"""Write episodes as a LeRobot dataset v3.0 directory (parquet + real MP4); layout in `lerobot_format`.
+
+For example, to convert our HDF5 demonstrations:
+
+    from robot_dift.data import open_dataset, episodes_from_reader, write_lerobot_v3
+    reader = open_dataset("demos.hdf5")
+    write_lerobot_v3("demos_lerobot", episodes_from_reader(reader), fps=20)
+
+The output passes `lerobot-doctor check` (FACTS.md section 8). pyarrow and PyAV are imported
+inside the functions that need them (see `lerobot_reader`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterable, Sequence
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from robot_dift.data.base import Episode
+from robot_dift.data.lerobot_format import (
+    CODEBASE_VERSION,
+    DEFAULT_DATA_PATH,
+    DEFAULT_VIDEO_PATH,
+    EPISODES_PATH,
+    IMAGE_KEY_PREFIX,
+)
+
+
+def _pick_codec(codec: str) -> str:
+    import av
+
+    if codec != "auto":
+        if codec not in av.codecs_available:
+            raise ValueError(f"codec {codec!r} is not in this PyAV build; try 'libx264', 'mpeg4' or 'auto'")
+        return codec
+    for name in ("libx264", "mpeg4"):
+        if name in av.codecs_available:
+            return name
+    raise RuntimeError("this PyAV build has neither libx264 nor mpeg4 to encode MP4 video")
+
+
+class _VideoFile:
+    """One MP4 being written: frames appended with consecutive pts at 1/fps."""
+
+    def __init__(self, path: Path, fps: int, h: int, w: int, codec: str, crf: int, gop: int, pix_fmt: str):
+        import av
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.container = av.open(str(path), "w")
+        options = {"g": str(gop), "bf": "0"}  # no B-frames: decode order = presentation order
+        if codec == "mpeg4":
+            options |= {"flags": "+qscale", "global_quality": str(2 * 118)}  # mpeg4 has no crf: q=2
+        else:
+            options["crf"] = str(crf)
+        self.stream = self.container.add_stream(codec, rate=fps, options=options)
+        self.stream.width, self.stream.height, self.stream.pix_fmt = w, h, pix_fmt
+        self.stream.time_base = Fraction(1, fps)
+        self.frames = 0
+
+    def append(self, frames: np.ndarray) -> None:
+        import av
+
+        for img in frames:  # (h, w, 3)
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+            frame.pts = self.frames
+            self.frames += 1
+            for packet in self.stream.encode(frame):
+                self.container.mux(packet)
+
+    def close(self) -> None:
+        for packet in self.stream.encode():
+            self.container.mux(packet)
+        self.container.close()
+
+
+def _feature_stats(x: np.ndarray) -> dict[str, list]:
+    x = x.astype(np.float64)
+    return {
+        "min": x.min(0).tolist(),
+        "max": x.max(0).tolist(),
+        "mean": x.mean(0).tolist(),
+        "std": x.std(0).tolist(),
+        "count": [int(len(x))],
+    }
+
+
+def write_lerobot_v3(
+    root: str | os.PathLike,
+    episodes: Iterable[Episode],
+    fps: int,
+    *,
+    codec: str = "auto",
+    crf: int = 18,
+    gop: int = 2,
+    pix_fmt: str = "yuv420p",
+    episodes_per_file: int | None = None,
+    chunks_size: int = 1000,
+    robot_type: str | None = None,
+    action_names: Sequence[str] | None = None,
+    state_names: Sequence[str] | None = None,
+    overwrite: bool = False,
+) -> dict:
+    """Write episodes as a LeRobot v3.0 dataset directory; returns its info.json content.
+
+    Episodes are written to data / video files of `episodes_per_file` episodes each (None: one
+    file), `chunks_size` files per chunk directory, cameras as `observation.images.<camera>`
+    video features (real MP4: libx264 when PyAV has it, else mpeg4; LeRobot's own default is
+    "libsvtav1" with crf 30; `gop` frames between keyframes, LeRobot uses 2 for fast random
+    access), state as `observation.state`.
+    The directory is assembled next to `root` and renamed into place when complete.
+    """
+    import av
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if not isinstance(fps, int) or fps <= 0:
+        raise ValueError(f"fps must be a positive int, got {fps!r}")
+    if episodes_per_file is not None and episodes_per_file < 1:
+        raise ValueError(f"episodes_per_file must be >= 1 or None, got {episodes_per_file}")
+    if chunks_size < 1:
+        raise ValueError(f"chunks_size must be >= 1, got {chunks_size}")
+    root = Path(root)
+    if root.exists() and not overwrite:
+        raise FileExistsError(f"{root} exists; pass overwrite=True to replace it")
+    codec = _pick_codec(codec)
+    tmp = root.with_name(f".{root.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+
+    cameras: list[str] | None = None
+    shapes: dict[str, tuple[int, int]] = {}
+    action_dim = state_dim = None
+    tasks: dict[str, int] = {}
+    episode_rows: list[dict] = []
+    all_actions, all_states = [], []
+    image_sums: dict[str, np.ndarray] = {}
+    image_sq: dict[str, np.ndarray] = {}
+    image_min: dict[str, np.ndarray] = {}
+    image_max: dict[str, np.ndarray] = {}
+    file_number, file_episodes = 0, 0
+    file_rows: dict[str, list] = {}
+    videos: dict[str, _VideoFile] = {}
+    global_index = 0
+
+    def location(n: int) -> tuple[int, int]:
+        return n // chunks_size, n % chunks_size
+
+    def flush_file() -> None:
+        nonlocal file_rows, videos
+        if not file_rows.get("index"):
+            return
+        chunk, fidx = location(file_number)
+        columns = {
+            "index": pa.array(file_rows["index"], pa.int64()),
+            "episode_index": pa.array(file_rows["episode_index"], pa.int64()),
+            "frame_index": pa.array(file_rows["frame_index"], pa.int64()),
+            "timestamp": pa.array(file_rows["timestamp"], pa.float32()),
+            "task_index": pa.array(file_rows["task_index"], pa.int64()),
+        }
+        acts = np.concatenate(file_rows["action"]).astype(np.float32)  # (N, Da)
+        columns["action"] = pa.FixedSizeListArray.from_arrays(pa.array(acts.reshape(-1)), action_dim)
+        if state_dim is not None:
+            st = np.concatenate(file_rows["state"]).astype(np.float32)  # (N, Ds)
+            columns["observation.state"] = pa.FixedSizeListArray.from_arrays(
+                pa.array(st.reshape(-1)), state_dim
+            )
+        path = tmp / DEFAULT_DATA_PATH.format(chunk_index=chunk, file_index=fidx)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table(columns), path)
+        for video in videos.values():
+            video.close()
+        file_rows = {}
+        videos = {}
+
+    try:
+        for ep in episodes:
+            if cameras is None:
+                cameras = list(ep.images)
+                action_dim = ep.actions.shape[1]
+                state_dim = ep.state.shape[1] if ep.state is not None else None
+                for cam in cameras:
+                    h, w = ep.images[cam].shape[1:3]
+                    if pix_fmt == "yuv420p" and (h % 2 or w % 2):
+                        raise ValueError(f"camera {cam!r}: {h}x{w} frames; yuv420p video needs even sides")
+                    shapes[cam] = (h, w)
+            n = len(episode_rows)
+            if list(ep.images) != cameras:
+                raise ValueError(f"episode {n}: cameras {list(ep.images)}, expected {cameras}")
+            if ep.actions.shape[1] != action_dim:
+                raise ValueError(f"episode {n}: action dim {ep.actions.shape[1]}, expected {action_dim}")
+            if (ep.state is None) != (state_dim is None) or (
+                ep.state is not None and ep.state.shape[1] != state_dim
+            ):
+                raise ValueError(
+                    f"episode {n}: state {None if ep.state is None else ep.state.shape}, expected dim {state_dim}"
+                )
+            for cam in cameras:
+                if ep.images[cam].shape[1:3] != shapes[cam]:
+                    raise ValueError(
+                        f"episode {n}: camera {cam!r} frames {ep.images[cam].shape[1:3]}, expected {shapes[cam]}"
+                    )
+            if episodes_per_file is not None and file_episodes == episodes_per_file:
+                flush_file()
+                file_number += 1
+                file_episodes = 0
+            T = ep.length
+            task_index = tasks.setdefault(ep.instruction, len(tasks))
+            chunk, fidx = location(file_number)
+            row = {
+                "episode_index": n,
+                "tasks": [ep.instruction],
+                "length": T,
+                "data/chunk_index": chunk,
+                "data/file_index": fidx,
+                "dataset_from_index": global_index,
+                "dataset_to_index": global_index + T,
+            }
+            for cam in cameras:
+                key = IMAGE_KEY_PREFIX + cam
+                if cam not in videos:
+                    path = tmp / DEFAULT_VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=fidx)
+                    videos[cam] = _VideoFile(path, fps, *shapes[cam], codec, crf, gop, pix_fmt)
+                start = videos[cam].frames / fps
+                videos[cam].append(ep.images[cam])
+                row[f"videos/{key}/chunk_index"] = chunk
+                row[f"videos/{key}/file_index"] = fidx
+                row[f"videos/{key}/from_timestamp"] = start
+                row[f"videos/{key}/to_timestamp"] = start + T / fps
+                px = ep.images[cam].reshape(-1, 3).astype(np.float64) / 255.0  # (T*h*w, 3)
+                image_sums[cam] = image_sums.get(cam, 0) + px.sum(0)
+                image_sq[cam] = image_sq.get(cam, 0) + (px**2).sum(0)
+                image_min[cam] = np.minimum(image_min.get(cam, np.ones(3)), px.min(0))
+                image_max[cam] = np.maximum(image_max.get(cam, np.zeros(3)), px.max(0))
+            row["meta/episodes/chunk_index"] = 0
+            row["meta/episodes/file_index"] = 0
+            for stat, value in _feature_stats(ep.actions).items():
+                row[f"stats/action/{stat}"] = value
+            if ep.state is not None:
+                for stat, value in _feature_stats(ep.state).items():
+                    row[f"stats/observation.state/{stat}"] = value
+            episode_rows.append(row)
+            file_rows.setdefault("index", []).extend(range(global_index, global_index + T))
+            file_rows.setdefault("episode_index", []).extend([n] * T)
+            file_rows.setdefault("frame_index", []).extend(range(T))
+            file_rows.setdefault("timestamp", []).extend((np.arange(T) / fps).tolist())
+            file_rows.setdefault("task_index", []).extend([task_index] * T)
+            file_rows.setdefault("action", []).append(ep.actions)
+            if ep.state is not None:
+                file_rows.setdefault("state", []).append(ep.state)
+                all_states.append(ep.state)
+            all_actions.append(ep.actions)
+            global_index += T
+            file_episodes += 1
+        if not episode_rows:
+            raise ValueError("write_lerobot_v3: no episodes given")
+        flush_file()
+
+        ep_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+        ep_path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.Table.from_pylist(episode_rows), ep_path)
+        _write_tasks(tmp / "meta" / "tasks.parquet", tasks)
+
+        total = global_index
+        features: dict[str, dict] = {}
+        for cam in cameras:
+            h, w = shapes[cam]
+            features[IMAGE_KEY_PREFIX + cam] = {
+                "dtype": "video",
+                "shape": [h, w, 3],
+                "names": ["height", "width", "channels"],
+                "info": {
+                    "video.height": h,
+                    "video.width": w,
+                    "video.codec": av.codec.Codec(codec, "w").canonical_name,  # h264, av1, mpeg4
+                    "video.pix_fmt": pix_fmt,
+                    "video.is_depth_map": False,
+                    "video.fps": fps,
+                    "video.channels": 3,
+                    "has_audio": False,
+                },
+            }
+        features["action"] = {
+            "dtype": "float32",
+            "shape": [action_dim],
+            "names": list(action_names) if action_names else None,
+        }
+        if state_dim is not None:
+            features["observation.state"] = {
+                "dtype": "float32",
+                "shape": [state_dim],
+                "names": list(state_names) if state_names else None,
+            }
+        for name, dtype in (
+            ("timestamp", "float32"),
+            ("frame_index", "int64"),
+            ("episode_index", "int64"),
+            ("index", "int64"),
+            ("task_index", "int64"),
+        ):
+            features[name] = {"dtype": dtype, "shape": [1], "names": None}
+        info = {
+            "codebase_version": CODEBASE_VERSION,
+            "robot_type": robot_type,
+            "total_episodes": len(episode_rows),
+            "total_frames": total,
+            "total_tasks": len(tasks),
+            "chunks_size": chunks_size,
+            "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 500,
+            "fps": fps,
+            "splits": {"train": f"0:{len(episode_rows)}"},
+            "data_path": DEFAULT_DATA_PATH,
+            "video_path": DEFAULT_VIDEO_PATH,
+            "features": features,
+        }
+        stats = {"action": _feature_stats(np.concatenate(all_actions))}
+        if all_states:
+            stats["observation.state"] = _feature_stats(np.concatenate(all_states))
+        for cam in cameras:
+            n_px = total * shapes[cam][0] * shapes[cam][1]
+            mean = image_sums[cam] / n_px
+            std = np.sqrt(np.maximum(image_sq[cam] / n_px - mean**2, 0.0))
+            stats[IMAGE_KEY_PREFIX + cam] = {
+                "min": image_min[cam].reshape(3, 1, 1).tolist(),
+                "max": image_max[cam].reshape(3, 1, 1).tolist(),
+                "mean": mean.reshape(3, 1, 1).tolist(),
+                "std": std.reshape(3, 1, 1).tolist(),
+                "count": [total],
+            }
+        (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+        (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
+    except BaseException:
+        for video in videos.values():
+            try:
+                video.container.close()
+            except Exception:
+                pass
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if root.exists():
+        trash = root.with_name(f".{root.name}.old-{os.getpid()}")
+        os.replace(root, trash)
+        os.replace(tmp, root)
+        shutil.rmtree(trash)
+    else:
+        os.replace(tmp, root)
+    return info
+
+
+def _write_tasks(path: Path, tasks: dict[str, int]) -> None:
+    """tasks.parquet as pandas writes it (index "task", column "task_index"), so LeRobot reads it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": {"encoding": "UTF-8"},
+            }
+        ],
+        "columns": [
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {
+                "name": "task",
+                "field_name": "task",
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": None,
+            },
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.0",
+    }
+    table = pa.table(
+        {"task_index": pa.array(list(tasks.values()), pa.int64()), "task": pa.array(list(tasks), pa.string())}
+    ).replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, path)
