@@ -8,21 +8,17 @@ Usage:
     action_norm = MinMaxNormalizer.from_stats(dataset_stats(reader)["action"])
 """
 
-from robot_dift.data.base import (
-    DatasetFormatError,
-    Episode,
-    EpisodeReader,
-    episodes_from_reader,
-    open_dataset,
-)
+from robot_dift.data.base import DatasetFormatError, Episode, EpisodeReader, episodes_from_reader
 from robot_dift.data.cache import FrameFeatureCache, TextEmbeddingCache, model_fingerprint
 from robot_dift.data.hdf5 import RobomimicHDF5Reader, write_robomimic_hdf5
 from robot_dift.data.lerobot_reader import LeRobotV3Reader
 from robot_dift.data.lerobot_writer import write_lerobot_v3
+from robot_dift.data.registry import DatasetFormat, dataset_formats, open_dataset, register_format
 from robot_dift.data.stats import FeatureStats, MinMaxNormalizer, compute_stats, dataset_stats
 from robot_dift.data.windows import WindowConfig, WindowedDataset, collate_windows, split_episodes
 
 __all__ = [
+    "DatasetFormat",
     "DatasetFormatError",
     "Episode",
     "EpisodeReader",
@@ -36,10 +32,12 @@ __all__ = [
     "WindowedDataset",
     "collate_windows",
     "compute_stats",
+    "dataset_formats",
     "dataset_stats",
     "episodes_from_reader",
     "model_fingerprint",
     "open_dataset",
+    "register_format",
     "split_episodes",
     "write_lerobot_v3",
     "write_robomimic_hdf5",

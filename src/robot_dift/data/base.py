@@ -9,7 +9,8 @@ Formats:
     robomimic HDF5 (ours, LIBERO, RoboCasa)  -> `robot_dift.data.hdf5.RobomimicHDF5Reader`
     LeRobot v3.0 (parquet + MP4)             -> `robot_dift.data.lerobot_reader.LeRobotV3Reader`
 
-`open_dataset(path)` picks the reader from what the path is.
+`robot_dift.data.registry.open_dataset(path)` picks the reader from what the path is; this
+module knows none of its subclasses.
 """
 
 from __future__ import annotations
@@ -239,34 +240,3 @@ def episodes_from_reader(reader: EpisodeReader, cameras: Sequence[str] | None = 
     """Stream a reader's episodes (e.g. into `write_lerobot_v3` to convert HDF5 demos to LeRobot)."""
     for i in range(reader.num_episodes):
         yield reader.read_episode(i, cameras)
-
-
-def open_dataset(path: str | os.PathLike, **kwargs) -> EpisodeReader:
-    """Open a dataset with the reader its path calls for.
-
-    - an HDF5 file (robomimic layout: ours, LIBERO, RoboCasa) -> `RobomimicHDF5Reader(path, **kwargs)`
-    - a directory with meta/info.json (LeRobot v3.0)          -> `LeRobotV3Reader(path, **kwargs)`
-    """
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"dataset not found: {p}")
-    if p.is_dir():
-        if (p / "meta" / "info.json").is_file():
-            from robot_dift.data.lerobot_reader import LeRobotV3Reader
-
-            return LeRobotV3Reader(p, **kwargs)
-        raise DatasetFormatError(
-            f"{p} is a directory without meta/info.json: expected a LeRobot v3.0 dataset directory "
-            "(meta/info.json, data/, videos/) or a robomimic HDF5 file"
-        )
-    import h5py
-
-    if h5py.is_hdf5(p):
-        from robot_dift.data.hdf5 import RobomimicHDF5Reader
-
-        return RobomimicHDF5Reader(p, **kwargs)
-    if p.suffix.lower() in (".hdf5", ".h5", ".he5"):
-        raise DatasetFormatError(f"{p}: not a readable HDF5 file (corrupt or truncated; no HDF5 signature)")
-    raise DatasetFormatError(
-        f"{p}: unsupported dataset; expected a robomimic HDF5 file (.hdf5) or a LeRobot v3.0 directory"
-    )

@@ -31,7 +31,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
 from torch import nn
+from tqdm.auto import tqdm
 
 from robot_dift.data.base import DatasetFormatError, EpisodeReader, as_frame_indices, hash_json
 
@@ -78,8 +81,6 @@ def model_fingerprint(module: nn.Module, extra: Mapping | None = None) -> str:
 
 
 def _save_atomic(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
-    from safetensors.torch import save_file
-
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
@@ -91,8 +92,6 @@ def _save_atomic(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[st
 
 
 def _load(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    from safetensors import safe_open
-
     try:
         with safe_open(str(path), framework="pt") as f:
             metadata = f.metadata() or {}
@@ -106,8 +105,6 @@ def _load(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
 
 def _read_metadata(path: Path) -> dict[str, str] | None:
     """The file's metadata, or None when it is unreadable."""
-    from safetensors import safe_open
-
     try:
         with safe_open(str(path), framework="pt") as f:
             return f.metadata() or {}
@@ -232,8 +229,6 @@ class FrameFeatureCache(_Manifested):
         dict of (n, ...) tensors; it does its own preprocessing, which `preprocess` must describe.
         Resumable: episodes already on disk are skipped.
         """
-        from tqdm.auto import tqdm
-
         if reader.fingerprint != self.dataset_fingerprint:
             raise ValueError(
                 f"cache {self.directory} is keyed to dataset {self.dataset_fingerprint!r}, "
@@ -336,8 +331,6 @@ class TextEmbeddingCache(_Manifested):
         progress: bool = False,
     ) -> int:
         """Encode the instructions not yet cached (each distinct string once); returns how many."""
-        from tqdm.auto import tqdm
-
         if isinstance(instructions, str):
             raise ValueError("instructions must be a sequence of strings, not one string")
         todo = [s for s in dict.fromkeys(instructions) if s not in self]

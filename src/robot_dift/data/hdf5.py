@@ -18,6 +18,9 @@ Image orientation: LIBERO's stored frames are upside down (the robosuite/OpenGL 
 open them with `flip="rotate180"` - the same `img[::-1, ::-1]` openpi applies to LIBERO frames -
 so that images from the dataset match what a correctly oriented camera shows. Ours and RoboCasa
 need no flip ("none"). "vertical" flips rows only.
+
+h5py is imported inside the functions that need it: `robot_dift.data` is imported by the policy
+and the server, which never read a dataset, and h5py costs ~0.15 s to import.
 """
 
 from __future__ import annotations
@@ -46,6 +49,21 @@ from robot_dift.data.base import (
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
 _IMAGE_SUFFIXES = ("_image", "_rgb")
 DEFAULT_STATE_KEY = "robot0_proprio"  # what our demo writer stores: (T, 4) hand xyz + gripper
+HDF5_SUFFIXES = (".hdf5", ".h5", ".he5")
+
+
+def is_hdf5_file(path: Path) -> bool:
+    """True when `path` is an HDF5 file, by its signature (not its name): the registry's probe."""
+    import h5py
+
+    return path.is_file() and h5py.is_hdf5(path)
+
+
+def why_not_hdf5(path: Path) -> str | None:
+    """Why a file named like HDF5 is not one (for open_dataset's error); None if not named so."""
+    if path.is_file() and path.suffix.lower() in HDF5_SUFFIXES:
+        return "not a readable HDF5 file (corrupt or truncated; no HDF5 signature)"
+    return None
 
 
 def _attr_str(value: object) -> str:

@@ -4,12 +4,13 @@
     actions = reader.read_actions(0)                      # (T, Da) float32
     frames = reader.read_images(0, "exterior_1_left", [0, 10])   # (2, h, w, 3) uint8, decoded MP4
 
-pyarrow, PyAV and PIL are imported inside the functions that need them: `robot_dift.data` is
-imported by the policy and the server, which never read a dataset, and these cost ~0.3 s.
+pyarrow and PyAV are imported inside the functions that need them: `robot_dift.data` is imported
+by the policy and the server, which never read a dataset, and the two cost ~0.25 s to import.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -17,6 +18,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+from PIL import Image
 
 from robot_dift.data.base import (
     FLIP_MODES,
@@ -33,9 +35,22 @@ from robot_dift.data.lerobot_format import (
     DEFAULT_VIDEO_PATH,
     EPISODE_COLUMNS,
     IMAGE_KEY_PREFIX,
+    INFO_PATH,
     VIDEO_COLUMNS,
     VISUAL_DTYPES,
 )
+
+
+def is_lerobot_dir(path: Path) -> bool:
+    """True when `path` is a directory holding meta/info.json: the registry's probe."""
+    return path.is_dir() and (path / INFO_PATH).is_file()
+
+
+def why_not_lerobot(path: Path) -> str | None:
+    """Why a directory is not a LeRobot dataset (for open_dataset's error); None for a file."""
+    if path.is_dir():
+        return f"a directory without {INFO_PATH}"
+    return None
 
 
 def _list_column_to_numpy(column, dim: int, n: int, where: str) -> np.ndarray:
@@ -518,10 +533,6 @@ class LeRobotV3Reader(EpisodeReader):
         return apply_flip(frames, self._flip)
 
     def _decode_image_column(self, i: int, key: str, idx: np.ndarray) -> np.ndarray:
-        import io
-
-        from PIL import Image
-
         sub = self._data_rows(i, [key])
         cells = sub[key].take(idx).to_pylist()
         out = []

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
+from tqdm.auto import tqdm
 
 from robot_dift.constants import (
     ACTION,
@@ -191,8 +192,6 @@ class WindowedDataset(Dataset):
         if self.feature_cache is not None:
             self.feature_cache.preload(self.cameras, self.episodes)
             return
-        from tqdm.auto import tqdm
-
         frames = {}
         for e in tqdm(self.episodes, desc="preloading frames", disable=not progress, unit="episode"):
             views = [
