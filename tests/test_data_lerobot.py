@@ -223,18 +223,138 @@ def test_shapes_disagreeing_with_info_json(dataset, tmp_path):
     root, _, _ = dataset
     bad = _copy(root, tmp_path, "shapes")
     info = json.loads((bad / "meta/info.json").read_text())
-    info["features"]["action"]["shape"] = [6]
     info["features"]["observation.images.front"]["shape"] = [32, 32, 3]
     (bad / "meta/info.json").write_text(json.dumps(info))
-    r = open_dataset(bad)
-    with pytest.raises(
-        DatasetFormatError, match=r"file-000.parquet:action: expected 6 rows of 6 values, got 42 values"
-    ):
-        r.read_actions(0)
+    r = open_dataset(bad)  # an image shape is only known once a frame is decoded
     with pytest.raises(
         DatasetFormatError, match=r"file-000.mp4: frames are \(24, 32, 3\), info.json says \(32, 32, 3\)"
     ):
         r.read_images(0, "front", [0])
+
+
+def test_variable_length_action_lists_are_checked_when_read(dataset, tmp_path):
+    import pyarrow as pa
+
+    root, eps, _ = dataset
+    var = _copy(root, tmp_path, "varlist")
+    for data in sorted(var.glob("data/chunk-*/file-*.parquet")):
+        table = pq.read_table(data)
+        i = table.column_names.index("action")
+        table = table.set_column(i, "action", table["action"].cast(pa.list_(pa.float32())))
+        pq.write_table(table, data)
+    np.testing.assert_array_equal(open_dataset(var).read_actions(1), eps[1].actions)
+    info = json.loads((var / "meta/info.json").read_text())
+    info["features"]["action"]["shape"] = [6]
+    (var / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(
+        DatasetFormatError,
+        match=r"file-000.parquet:action: expected 6 rows of 6 values \(the feature's shape in meta/info.json\)",
+    ):
+        open_dataset(var).read_actions(0)
+
+
+def _set(path, value):
+    """info.json mutation: set the (nested) key `path` to `value`."""
+
+    def mutate(info):
+        *parents, last = path
+        d = info
+        for k in parents:
+            d = d[k]
+        d[last] = value
+        return info
+
+    return mutate
+
+
+def _drop(path):
+    def mutate(info):
+        *parents, last = path
+        d = info
+        for k in parents:
+            d = d[k]
+        del d[last]
+        return info
+
+    return mutate
+
+
+ACTION = ("features", "action")
+FRONT = ("features", "observation.images.front")
+
+# (case id, mutation of info.json, text the message must hold besides the file name)
+BAD_INFO = [
+    ("file-is-array", lambda info: [info], "the top level must be a JSON object"),
+    ("file-is-string", lambda info: "v3.0", "the top level must be a JSON object"),
+    ("features-list", lambda info: {**info, "features": list(info["features"].values())}, "features must be"),
+    ("features-empty", _set(("features",), {}), "features is empty"),
+    ("no-features", _drop(("features",)), "missing field 'features'"),
+    ("no-fps", _drop(("fps",)), "missing field 'fps'"),
+    ("no-version", _drop(("codebase_version",)), "missing field 'codebase_version'"),
+    ("version-int", _set(("codebase_version",), 3), "codebase_version 3"),
+    (
+        "fps-word",
+        _set(("fps",), "twenty"),
+        "fps must be a positive number (frames per second, e.g. 20), got 'twenty'",
+    ),
+    ("fps-zero", _set(("fps",), 0), "fps must be a positive number"),
+    ("fps-negative", _set(("fps",), -10), "got -10"),
+    ("fps-bool", _set(("fps",), True), "fps must be a positive number"),
+    ("fps-null", _set(("fps",), None), "fps must be a positive number"),
+    ("fps-nan", _set(("fps",), float("nan")), "got nan"),
+    ("feature-string", _set(ACTION, "float32"), "features['action'] must be a JSON object"),
+    ("feature-no-dtype", _drop((*ACTION, "dtype")), "features['action']: missing field 'dtype'"),
+    ("feature-no-shape", _drop((*ACTION, "shape")), "features['action']: missing field 'shape'"),
+    ("dtype-int", _set((*ACTION, "dtype"), 7), "features['action'].dtype must be a string"),
+    ("shape-int", _set((*ACTION, "shape"), 7), "features['action'].shape must be a non-empty list"),
+    ("shape-empty", _set((*ACTION, "shape"), []), "features['action'].shape must be a non-empty list"),
+    ("shape-zero", _set((*ACTION, "shape"), [0]), "got [0]"),
+    ("shape-string", _set((*ACTION, "shape"), ["7"]), "got ['7']"),
+    ("shape-float", _set((*ACTION, "shape"), [7.0]), "features['action'].shape"),
+    ("shape-2d-action", _set((*ACTION, "shape"), [7, 1]), "features['action'] must be a 1-D numeric vector"),
+    ("action-not-numeric", _set((*ACTION, "dtype"), "string"), "features['action'] must be a 1-D numeric"),
+    (
+        "action-wrong-width",
+        _set((*ACTION, "shape"), [6]),
+        "features['action'].shape is [6], but the 'action'",
+    ),
+    (
+        "state-wrong-width",
+        _set(("features", "observation.state", "shape"), [4]),
+        "features['observation.state']",
+    ),
+    (
+        "video-shape-2d",
+        _set((*FRONT, "shape"), [24, 32]),
+        "features['observation.images.front'].shape must be",
+    ),
+    ("names-number", _set((*ACTION, "names"), 5), "features['action'].names must be null"),
+    ("data-path-int", _set(("data_path",), 42), "data_path must be a path template string"),
+    ("data-path-field", _set(("data_path",), "data/{chunk}/x.parquet"), "data_path 'data/{chunk}/x.parquet'"),
+    ("data-path-absolute", _set(("data_path",), "/d/{chunk_index}-{file_index}.parquet"), "must be relative"),
+    ("video-path-missing", _drop(("video_path",)), "missing field 'video_path'"),
+    ("video-path-spec", _set(("video_path",), "{video_key:d}/{chunk_index}/{file_index}"), "video_path"),
+    ("total-episodes-str", _set(("total_episodes",), "5"), "total_episodes must be an integer >= 0, got '5'"),
+    ("total-episodes-off", _set(("total_episodes",), 4), "lists 5 episodes"),
+    ("total-frames-off", _set(("total_frames",), 1), "total_frames is 1, but"),
+    ("total-frames-negative", _set(("total_frames",), -1), "total_frames must be an integer >= 0"),
+    ("chunks-size-zero", _set(("chunks_size",), 0), "chunks_size must be an integer >= 1"),
+]
+
+
+@pytest.mark.parametrize("mutate, expected", [c[1:] for c in BAD_INFO], ids=[c[0] for c in BAD_INFO])
+def test_malformed_info_json_names_file_key_and_value(dataset, tmp_path, mutate, expected):
+    root, _, _ = dataset
+    bad = _copy(root, tmp_path, "bad")
+    info_path = bad / "meta/info.json"
+    info_path.write_text(json.dumps(mutate(json.loads(info_path.read_text()))))
+    with pytest.raises(DatasetFormatError) as err:
+        open_dataset(bad)
+    msg = str(err.value)
+    assert msg.startswith(f"{info_path}: "), msg
+    assert expected in msg, msg
+    assert "stats.json" not in msg
+    assert len(msg) < 400, msg  # bad values are shown cut short
 
 
 def test_truncated_video_and_parquet(dataset, tmp_path):

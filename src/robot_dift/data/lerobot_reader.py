@@ -31,13 +31,15 @@ from robot_dift.data.base import (
     hash_json,
 )
 from robot_dift.data.lerobot_format import (
-    DEFAULT_DATA_PATH,
     DEFAULT_VIDEO_PATH,
     EPISODE_COLUMNS,
+    EPISODES_DIR,
     IMAGE_KEY_PREFIX,
     INFO_PATH,
+    STATS_PATH,
+    TASKS_PATH,
     VIDEO_COLUMNS,
-    VISUAL_DTYPES,
+    read_info,
 )
 
 
@@ -70,7 +72,8 @@ def _list_column_to_numpy(column, dim: int, n: int, where: str) -> np.ndarray:
         raise DatasetFormatError(f"{where}: expected a list column of length {dim}, got type {arr.type}")
     if flat.size != n * dim:
         raise DatasetFormatError(
-            f"{where}: expected {n} rows of {dim} values, got {flat.size} values in total"
+            f"{where}: expected {n} rows of {dim} values (the feature's shape in {INFO_PATH}), "
+            f"got {flat.size} values in total"
         )
     return flat.reshape(n, dim)
 
@@ -160,62 +163,38 @@ class LeRobotV3Reader(EpisodeReader):
         self._instruction_override = instruction
         self._tables: dict[Path, object] = {}
         self._row_index: dict[Path, np.ndarray] = {}
-        info_path = self._root / "meta" / "info.json"
+        info_path = self._root / INFO_PATH
         if not info_path.is_file():
             raise FileNotFoundError(f"{info_path} not found: {self._root} is not a LeRobot dataset directory")
-        try:
-            info = json.loads(info_path.read_text())
-        except json.JSONDecodeError as err:
-            raise DatasetFormatError(f"{info_path}: not valid JSON ({err})") from err
-        self._info = info
-        version = str(info.get("codebase_version", ""))
-        if not version.startswith("v3."):
-            raise DatasetFormatError(
-                f"{info_path}: codebase_version {version!r}; this reader supports LeRobot v3.x "
-                "(convert v2.1 datasets with lerobot's convert_dataset_v21_to_v30)"
-            )
-        for key in ("fps", "features"):
-            if key not in info:
-                raise DatasetFormatError(f"{info_path}: missing field {key!r}")
-        self._fps = float(info["fps"])
-        features = info["features"]
-        self._features = features
-        self._data_path = info.get("data_path", DEFAULT_DATA_PATH)
-        self._video_path = info.get("video_path", DEFAULT_VIDEO_PATH)
+        meta = read_info(info_path)  # every malformed field raises DatasetFormatError here
+        self._meta = meta
+        self._info = info = meta.raw
+        self._fps = meta.fps
+        self._features = features = meta.features
+        self._data_path = meta.data_path
+        self._video_path = meta.video_path or DEFAULT_VIDEO_PATH
 
-        if action_key not in features:
-            raise DatasetFormatError(
-                f"{info_path}: features has no {action_key!r}; features are {sorted(features)}"
-            )
         self._action_key = action_key
-        self._action_dim = self._vector_dim(action_key, info_path)
+        self._action_dim = self._vector_dim(action_key, "action_key")
         if state_key == "auto":
             state_key = "observation.state" if "observation.state" in features else None
-        if state_key is not None and state_key not in features:
-            raise DatasetFormatError(
-                f"{info_path}: features has no {state_key!r}; features are {sorted(features)}"
-            )
         self._state_key = state_key
-        self._state_dim = self._vector_dim(state_key, info_path) if state_key else None
-        self._cameras = self._resolve_cameras(cameras, info_path)
+        self._state_dim = self._vector_dim(state_key, "state_key") if state_key else None
+        self._cameras = self._resolve_cameras(cameras)
         self._image_shapes = {}
         for cam, key in self._cameras.items():
-            shape = features[key].get("shape")
-            names = features[key].get("names") or []
-            if not shape or len(shape) != 3:
-                raise DatasetFormatError(f"{info_path}: features[{key!r}].shape {shape}, expected (h, w, 3)")
-            if names and list(names)[:1] == ["channels"]:  # (3, h, w) layout
-                self._image_shapes[cam] = (int(shape[1]), int(shape[2]))
+            shape, names = features[key].shape, features[key].names
+            if isinstance(names, list) and names[:1] == ["channels"]:  # (3, h, w) layout
+                self._image_shapes[cam] = (shape[1], shape[2])
             else:
-                self._image_shapes[cam] = (int(shape[0]), int(shape[1]))
-        if any(features[k]["dtype"] == "video" for k in self._cameras.values()) and "video_path" not in info:
-            raise DatasetFormatError(f"{info_path}: video features but no 'video_path' template")
+                self._image_shapes[cam] = (shape[0], shape[1])
 
         self._episodes = self._load_episodes(episodes)
+        self._check_vector_columns()
         self._tasks = self._load_tasks()
         self._subset = episodes is not None
         self._instructions = [self._episode_instruction(i) for i in range(len(self._episodes))]
-        files = sorted((self._root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        files = sorted((self._root / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
         referenced = sorted({str(p) for i in range(len(self._episodes)) for p in self._episode_files(i)})
         self._fingerprint = f"{self._root.resolve()}:" + hash_json(
             {
@@ -233,15 +212,49 @@ class LeRobotV3Reader(EpisodeReader):
 
     # -- metadata ---------------------------------------------------------------------------
 
-    def _vector_dim(self, key: str, where: Path) -> int:
+    def _vector_dim(self, key: str, option: str) -> int:
+        """Da or Ds: the length of a 1-D numeric feature (`option` names the argument that chose it)."""
+        where = self._meta.path
+        if key not in self._features:
+            raise DatasetFormatError(
+                f"{where}: features has no {key!r} ({option}={key!r}); features are {sorted(self._features)}"
+            )
         ft = self._features[key]
-        shape = ft.get("shape")
-        if not shape or len(shape) != 1 or not str(ft.get("dtype", "")).startswith(("float", "int")):
-            raise DatasetFormatError(f"{where}: features[{key!r}] must be a 1-D numeric vector, got {ft}")
-        return int(shape[0])
+        if len(ft.shape) != 1 or not ft.is_numeric:
+            raise DatasetFormatError(
+                f"{where}: features[{key!r}] must be a 1-D numeric vector (dtype float*/int*, shape [d]) "
+                f"to serve as {option}, got dtype {ft.dtype!r}, shape {list(ft.shape)}"
+            )
+        return ft.shape[0]
 
-    def _resolve_cameras(self, cameras, where: Path) -> dict[str, str]:
-        visual = [k for k, ft in self._features.items() if ft.get("dtype") in VISUAL_DTYPES]
+    def _check_vector_columns(self) -> None:
+        """info.json's action / state widths against the first data file's fixed-size list columns.
+
+        A disagreement is info.json's to answer for (the data is what it is), so it is reported
+        here, at open, rather than later as a stats.json or a data file mismatch. Variable-length
+        list columns carry no width in their schema and are checked when read.
+        """
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        path = self._data_file(0)
+        try:
+            schema = pq.read_schema(path)
+        except Exception:  # missing or corrupt: reported, with the episode, when read
+            return
+        for key, dim in ((self._action_key, self._action_dim), (self._state_key, self._state_dim)):
+            if key is None or key not in schema.names:
+                continue
+            col = schema.field(key).type
+            if pa.types.is_fixed_size_list(col) and col.list_size != dim:
+                raise DatasetFormatError(
+                    f"{self._meta.path}: features[{key!r}].shape is [{dim}], but the {key!r} column of "
+                    f"{path} holds {col.list_size} values per row"
+                )
+
+    def _resolve_cameras(self, cameras) -> dict[str, str]:
+        where = self._meta.path
+        visual = [k for k, ft in self._features.items() if ft.is_visual]
         if isinstance(cameras, str):
             raise ValueError(f"cameras must be a sequence or mapping, got the string {cameras!r}")
         if isinstance(cameras, Mapping):
@@ -268,12 +281,12 @@ class LeRobotV3Reader(EpisodeReader):
     def _load_episodes(self, selected: Sequence[int] | None) -> list[dict]:
         import pyarrow.parquet as pq
 
-        files = sorted((self._root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        files = sorted((self._root / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
         if not files:
-            raise DatasetFormatError(f"{self._root / 'meta/episodes'}: no chunk-XXX/file-XXX.parquet files")
+            raise DatasetFormatError(f"{self._root / EPISODES_DIR}: no chunk-XXX/file-XXX.parquet files")
         needed = list(EPISODE_COLUMNS)
         for key in self._cameras.values():
-            if self._features[key]["dtype"] == "video":
+            if self._features[key].dtype == "video":
                 needed += [f"videos/{key}/{c}" for c in VIDEO_COLUMNS]
         rows: list[dict] = []
         for path in files:
@@ -293,7 +306,8 @@ class LeRobotV3Reader(EpisodeReader):
         rows.sort(key=lambda r: r["episode_index"])
         by_index = {int(r["episode_index"]): r for r in rows}
         if len(by_index) != len(rows):
-            raise DatasetFormatError(f"{self._root / 'meta/episodes'}: duplicate episode_index values")
+            raise DatasetFormatError(f"{self._root / EPISODES_DIR}: duplicate episode_index values")
+        self._check_totals(rows)
         if selected is not None:
             unknown = [int(e) for e in selected if int(e) not in by_index]
             if unknown:
@@ -307,17 +321,30 @@ class LeRobotV3Reader(EpisodeReader):
                 r["length"]
             ):
                 raise DatasetFormatError(
-                    f"{self._root / 'meta/episodes'}: episode {r['episode_index']} has length {r['length']} "
+                    f"{self._root / EPISODES_DIR}: episode {r['episode_index']} has length {r['length']} "
                     f"but dataset_from_index..to_index = {r['dataset_from_index']}..{r['dataset_to_index']}"
                 )
         if not rows:
             raise ValueError(f"no episodes selected from {self._root}")
         return rows
 
+    def _check_totals(self, rows: list[dict]) -> None:
+        """info.json's total_episodes / total_frames against the episode table (when given)."""
+        counts = {
+            "total_episodes": (len(rows), "episodes"),
+            "total_frames": (sum(int(r["length"]) for r in rows), "frames in its episodes"),
+        }
+        for key, (found, what) in counts.items():
+            stated = getattr(self._meta, key)
+            if stated is not None and stated != found:
+                raise DatasetFormatError(
+                    f"{self._meta.path}: {key} is {stated}, but {self._root / EPISODES_DIR} lists {found} {what}"
+                )
+
     def _load_tasks(self) -> dict[int, str]:
         import pyarrow.parquet as pq
 
-        path = self._root / "meta" / "tasks.parquet"
+        path = self._root / TASKS_PATH
         if not path.is_file():
             return {}
         try:
@@ -355,7 +382,7 @@ class LeRobotV3Reader(EpisodeReader):
         task_index = int(table["task_index"][0].as_py())
         if task_index not in self._tasks:
             raise DatasetFormatError(
-                f"{self._root / 'meta/tasks.parquet'}: no task with task_index {task_index} "
+                f"{self._root / TASKS_PATH}: no task with task_index {task_index} "
                 f"(episode {row['episode_index']})"
             )
         return self._tasks[task_index]
@@ -365,7 +392,7 @@ class LeRobotV3Reader(EpisodeReader):
     def _episode_files(self, i: int) -> list[Path]:
         files = [self._data_file(i)]
         for key in self._cameras.values():
-            if self._features[key]["dtype"] == "video":
+            if self._features[key].dtype == "video":
                 files.append(self._video_file(i, key))
         return files
 
@@ -516,7 +543,7 @@ class LeRobotV3Reader(EpisodeReader):
         length = self.episode_length(i)
         idx = as_frame_indices(frame_indices, length, f"{self._root}:{key}")
         h, w = self._image_shapes[camera]
-        if self._features[key]["dtype"] == "video":
+        if self._features[key].dtype == "video":
             path = self._video_file(i, key)
             if not path.is_file():
                 raise DatasetFormatError(
@@ -545,13 +572,15 @@ class LeRobotV3Reader(EpisodeReader):
 
     def precomputed_stats(self) -> dict[str, dict[str, np.ndarray]] | None:
         """meta/stats.json for action (and state), when the reader covers the whole dataset."""
-        path = self._root / "meta" / "stats.json"
+        path = self._root / STATS_PATH
         if self._subset or not path.is_file():
             return None
         try:
             raw = json.loads(path.read_text())
         except json.JSONDecodeError as err:
             raise DatasetFormatError(f"{path}: not valid JSON ({err})") from err
+        if not isinstance(raw, dict):
+            raise DatasetFormatError(f"{path}: the top level must be a JSON object (feature -> stats)")
         out = {}
         for name, key, dim in (
             ("action", self._action_key, self._action_dim),
@@ -561,14 +590,22 @@ class LeRobotV3Reader(EpisodeReader):
                 continue
             if key not in raw:
                 return None
+            if not isinstance(raw[key], dict):
+                raise DatasetFormatError(f"{path}: stats of {key!r} must be a JSON object (min, max, ...)")
             entry = {}
             for stat in ("min", "max", "mean", "std"):
                 if stat not in raw[key]:
                     raise DatasetFormatError(f"{path}: stats of {key!r} lack {stat!r}")
-                value = np.asarray(raw[key][stat], dtype=np.float64).reshape(-1)
+                try:
+                    value = np.asarray(raw[key][stat], dtype=np.float64).reshape(-1)
+                except (TypeError, ValueError) as err:
+                    raise DatasetFormatError(
+                        f"{path}: {key}.{stat} is not a list of numbers ({err})"
+                    ) from err
                 if value.shape != (dim,):
                     raise DatasetFormatError(
-                        f"{path}: {key}.{stat} has shape {value.shape}, expected ({dim},)"
+                        f"{path}: {key}.{stat} has shape {value.shape}, expected ({dim},) as "
+                        f"features[{key!r}].shape in {INFO_PATH}"
                     )
                 entry[stat] = value
             count = raw[key].get("count", [self.total_frames])
