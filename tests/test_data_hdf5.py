@@ -253,3 +253,108 @@ def test_truncated_and_garbage_files(ours, tmp_path):
         open_dataset(tmp_path)
     with pytest.raises(FileNotFoundError):
         open_dataset(tmp_path / "nope.hdf5")
+
+
+def test_written_layout_is_what_robomimic_reads(ours):
+    """robomimic's SequenceDataset (defaults: load_next_obs=True, dataset_keys actions/rewards/dones)."""
+    path, eps = ours
+    with h5py.File(path, "r") as f:
+        data = f["data"]
+        env_args = json.loads(data.attrs["env_args"])
+        assert set(env_args) >= {"env_name", "type", "env_kwargs"}
+        assert env_args["env_kwargs"]["cameras"] == ["corner", "gripperPOV"]
+        assert int(data.attrs["total"]) == sum(e.length for e in eps)
+        assert sorted(data) == ["demo_0", "demo_1", "demo_2"]
+        for i, ep in enumerate(eps):
+            demo, T = data[f"demo_{i}"], ep.length
+            assert set(demo) == {"actions", "obs", "next_obs", "rewards", "dones"}
+            assert int(demo.attrs["num_samples"]) == T
+            assert demo["actions"].shape == (T, 4)
+            assert demo["rewards"].shape == (T,) and demo["rewards"].dtype == np.float32
+            assert demo["dones"][:].tolist() == [0] * (T - 1) + [1]
+            keys = {"corner_image", "gripperPOV_image", "robot0_proprio"}
+            assert set(demo["obs"]) == set(demo["next_obs"]) == keys
+            for key in keys:
+                obs, nxt = demo["obs"][key][:], demo["next_obs"][key][:]
+                assert nxt.shape == obs.shape and nxt.dtype == obs.dtype
+                np.testing.assert_array_equal(nxt[:-1], obs[1:])  # next_obs[t] == obs[t + 1]
+                np.testing.assert_array_equal(nxt[-1], obs[-1])  # no observation after the last action
+
+
+def test_reader_ignores_next_obs(ours, tmp_path):
+    path, eps = ours
+    lean = tmp_path / "lean.hdf5"
+    write_robomimic_hdf5(lean, eps, next_obs=False)
+    with h5py.File(lean, "r") as f:
+        assert "next_obs" not in f["data/demo_0"]
+    assert lean.stat().st_size < 0.75 * path.stat().st_size
+    # next_obs replaced by junk of another shape: nothing the reader returns changes, so it never reads it
+    with h5py.File(path, "a") as f:
+        del f["data/demo_1/next_obs/corner_image"]
+        f["data/demo_1/next_obs/corner_image"] = np.zeros((2, 3), np.float64)
+    full, small = open_dataset(path), open_dataset(lean)
+    skip = ("path", "fingerprint")
+    assert {k: v for k, v in full.describe().items() if k not in skip} == {
+        k: v for k, v in small.describe().items() if k not in skip
+    }
+    for i, ep in enumerate(eps):
+        np.testing.assert_array_equal(full.read_images(i, "corner"), ep.images["corner"])
+        np.testing.assert_array_equal(full.read_state(i), small.read_state(i))
+    assert open_dataset(path).fingerprint == full.fingerprint  # stable: caches keyed on it stay valid
+
+
+def _import_robomimic_dataset(monkeypatch):
+    """robomimic.utils.dataset, with robomimic's import-time extras stubbed (FACTS.md section 8)."""
+    import importlib.util
+    import sys
+    import types
+
+    if importlib.util.find_spec("robomimic") is None:
+        pytest.skip("robomimic is not installed")
+    if importlib.util.find_spec("termcolor") is None:
+        stub = types.ModuleType("termcolor")
+        stub.colored = lambda text, *args, **kwargs: text
+        monkeypatch.setitem(sys.modules, "termcolor", stub)
+    for name in ("robomimic.algo", "robomimic.config"):  # they import torchvision, which fails here
+        if name not in sys.modules:
+            monkeypatch.setitem(sys.modules, name, types.ModuleType(name))
+    try:
+        import robomimic.utils.dataset as dataset
+        import robomimic.utils.obs_utils as obs_utils
+    except ImportError as err:
+        pytest.skip(f"robomimic.utils.dataset does not import here: {err}")
+    return dataset, obs_utils
+
+
+@pytest.mark.slow
+def test_robomimic_sequence_dataset_reads_our_file(ours, tmp_path, monkeypatch):
+    rm_dataset, obs_utils = _import_robomimic_dataset(monkeypatch)
+    path, eps = ours
+    obs_utils.initialize_obs_modality_mapping_from_dict(
+        {"rgb": ["corner_image", "gripperPOV_image"], "low_dim": ["robot0_proprio"]}
+    )
+    obs_keys = ("corner_image", "gripperPOV_image", "robot0_proprio")
+    for cache in (None, "all"):
+        ds = rm_dataset.SequenceDataset(
+            str(path),
+            obs_keys=obs_keys,
+            dataset_keys=("actions", "rewards", "dones"),
+            seq_length=3,
+            hdf5_cache_mode=cache,
+            hdf5_use_swmr=False,
+        )
+        assert len(ds) == sum(e.length for e in eps)
+        item = ds[eps[0].length + 2]  # demo_1, t = 2
+        np.testing.assert_array_equal(item["actions"], eps[1].actions[2:5])
+        np.testing.assert_array_equal(item["obs"]["corner_image"], eps[1].images["corner"][2:5])
+        np.testing.assert_array_equal(item["next_obs"]["robot0_proprio"], eps[1].state[3:6])
+    lean = tmp_path / "lean.hdf5"
+    write_robomimic_hdf5(lean, eps, next_obs=False)
+    with pytest.raises(KeyError):  # h5py: no data/demo_0/next_obs
+        rm_dataset.SequenceDataset(
+            str(lean), obs_keys, ("actions",), hdf5_cache_mode="all", hdf5_use_swmr=False
+        )
+    ds = rm_dataset.SequenceDataset(
+        str(lean), obs_keys, ("actions",), hdf5_cache_mode="all", hdf5_use_swmr=False, load_next_obs=False
+    )
+    assert "next_obs" not in ds[0]

@@ -7,6 +7,9 @@ Layout read here (robomimic convention; FACTS.md section 4):
     data/demo_<i>.attrs           num_samples, instruction (ours), ep_meta JSON {"lang": ...} (RoboCasa)
     data/demo_<i>/actions         (T, Da) float
     data/demo_<i>/obs/<key>       (T, h, w, 3) uint8 images, (T, d) float low-dim observations
+    data/demo_<i>/next_obs/<key>  the observation after each action (robomimic's own datasets and
+                                  ours; LIBERO has none); not read here: readers only use obs/
+    data/demo_<i>/rewards, dones  (T,) (robomimic's SequenceDataset reads them by default)
     mask/<filter>                 array of demo names (robomimic filter keys, e.g. "train", "valid")
 
 Camera obs keys differ by source: ours `<camera>_image` (e.g. corner_image, gripperPOV_image),
@@ -479,12 +482,23 @@ class RobomimicHDF5Reader(EpisodeReader):
         return apply_flip(frames, self._flip)
 
 
+def next_observations(x: np.ndarray) -> np.ndarray:
+    """(T, ...) observations -> (T, ...) next observations: out[t] = x[t + 1], out[T - 1] = x[T - 1].
+
+    robomimic's dataset_states_to_obs.py gets the last next observation by playing the final
+    action in the simulator; a stored episode has no observation after its last action, so the
+    final one is repeated.
+    """
+    return np.concatenate([x[1:], x[-1:]], axis=0)
+
+
 def write_robomimic_hdf5(
     path: str | os.PathLike,
     episodes: Iterable[Episode],
     env_args: dict | None = None,
     filter_keys: Mapping[str, Sequence[int]] | None = None,
     state_key: str = DEFAULT_STATE_KEY,
+    next_obs: bool = True,
 ) -> int:
     """Write episodes in our robomimic layout, atomically (temp file, then rename). Returns the count.
 
@@ -492,6 +506,13 @@ def write_robomimic_hdf5(
     the demo's attrs. `filter_keys` maps a filter name to episode indices (mask/<name>). Used to
     convert other datasets (e.g. LeRobot) into the layout `RobomimicHDF5Reader` and LIBERO-style
     tooling read; `robot-dift demos` has its own resumable writer with the same layout.
+
+    For robomimic's `SequenceDataset` with its defaults, each demo also gets
+    next_obs/<key> (`next_observations`: the final observation repeated at the last step; pass
+    next_obs=False to halve the file when only our readers use it, then robomimic needs
+    `load_next_obs=False`), dones (T,) uint8, 1 at the last step (robomimic's done_mode 1), and
+    rewards (T,) float32 zeros: episodes carry no reward, and zeros are what SequenceDataset
+    itself substitutes for a missing rewards key when it caches the file.
     """
     import h5py
 
@@ -509,11 +530,20 @@ def write_robomimic_hdf5(
                     raise ValueError(f"episode {count} has cameras {list(ep.images)}, expected {cameras}")
                 demo = data.create_group(f"demo_{count}")
                 demo.create_dataset("actions", data=ep.actions)
-                obs = demo.create_group("obs")
-                for cam, frames in ep.images.items():
-                    obs.create_dataset(f"{cam}_image", data=frames, chunks=(1, *frames.shape[1:]))
-                if ep.state is not None:
-                    obs.create_dataset(state_key, data=ep.state)
+                groups = [(demo.create_group("obs"), lambda x: x)]
+                if next_obs:
+                    groups.append((demo.create_group("next_obs"), next_observations))
+                for group, shift in groups:
+                    for cam, frames in ep.images.items():
+                        group.create_dataset(
+                            f"{cam}_image", data=shift(frames), chunks=(1, *frames.shape[1:])
+                        )
+                    if ep.state is not None:
+                        group.create_dataset(state_key, data=shift(ep.state))
+                dones = np.zeros(ep.length, np.uint8)
+                dones[-1] = 1
+                demo.create_dataset("rewards", data=np.zeros(ep.length, np.float32))
+                demo.create_dataset("dones", data=dones)
                 demo.attrs["num_samples"] = ep.length
                 demo.attrs["instruction"] = ep.instruction
                 for k, v in ep.metadata.items():
