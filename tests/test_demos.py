@@ -1,5 +1,6 @@
 """`robot-dift demos`: exact robomimic layout, obs-before-action pairs, resume without duplicates."""
 
+import dataclasses
 import json
 
 import h5py
@@ -8,7 +9,7 @@ import pytest
 
 from robot_dift.cli import main
 from robot_dift.sim.base import EnvConfig
-from robot_dift.sim.demos import DemoConfig, generate_demos, shard_path
+from robot_dift.sim.demos import EPISODE_FIELDS, DemoConfig, generate_demos, register_cli, shard_path
 from robot_dift.sim.instructions import METAWORLD_INSTRUCTIONS
 from robot_dift.sim.layouts import SPLIT_SPAN
 from robot_dift.sim.metaworld_env import MetaWorldEnv
@@ -47,8 +48,18 @@ def test_demos_write_the_exact_robomimic_layout(tmp_path):
             assert demo.attrs["success"] and demo.attrs["task"] in TASKS
             assert demo.attrs["instruction"] == METAWORLD_INSTRUCTIONS[demo.attrs["task"]]
             assert 0 <= demo.attrs["seed"] < SPLIT_SPAN  # a training layout
-            assert set(demo) == {"actions", "obs", "states", "rewards", "dones"}
-            assert set(demo["obs"]) == {"corner_image", "gripperPOV_image", "robot0_proprio"}
+            assert set(demo) == {"actions", "obs", "next_obs", "states", "rewards", "dones"}
+            assert (
+                set(demo["obs"])
+                == set(demo["next_obs"])
+                == {"corner_image", "gripperPOV_image", "robot0_proprio"}
+            )
+            for key in demo["obs"]:
+                obs, nxt = demo["obs"][key], demo["next_obs"][key]
+                assert (
+                    nxt.shape == obs.shape and nxt.dtype == obs.dtype and nxt.compression == obs.compression
+                )
+                np.testing.assert_array_equal(nxt[:-1], obs[1:])  # next_obs[t] == obs[t + 1]
             assert demo["actions"].shape == (t, 4) and demo["actions"].dtype == np.float32
             assert np.abs(demo["actions"][:]).max() <= 1.0
             for cam in ("corner", "gripperPOV"):
@@ -74,6 +85,11 @@ def test_demos_write_the_exact_robomimic_layout(tmp_path):
         np.testing.assert_array_equal(env.sim_state(), demo["states"][0])
         obs, *_ = env.step(demo["actions"][0])
         np.testing.assert_array_equal(obs["state"], demo["obs/robot0_proprio"][1])
+        for action in demo["actions"][1:]:
+            obs, *_ = env.step(action)
+        # the last next_obs is the observation after the final action (robomimic's dataset_states_to_obs)
+        np.testing.assert_array_equal(obs["state"], demo["next_obs/robot0_proprio"][-1])
+        np.testing.assert_array_equal(obs["images"]["corner"], demo["next_obs/corner_image"][-1])
         env.close()
 
 
@@ -99,6 +115,35 @@ def test_resume_extends_and_repairs_without_duplicates(tmp_path):
     with h5py.File(config.out, "r") as f:
         for d, actions in before.items():
             np.testing.assert_array_equal(f["data"][d]["actions"][:], actions)  # deterministic redo
+        with_next = {d: f["data"][d]["obs/corner_image"][:] for d in f["data"]}
+
+    # --no-next-obs changes no episode: the same shards are reused, only next_obs is left out
+    (tmp_path / "demos.hdf5").unlink()
+    lean = generate_demos(dataclasses.replace(config, next_obs=False), progress=False)
+    assert all(s["new_attempts"] == 0 for s in lean["tasks"].values())
+    with h5py.File(config.out, "r") as f:
+        for d, frames in with_next.items():
+            assert set(f["data"][d]) == {"actions", "obs", "states", "rewards", "dones"}
+            np.testing.assert_array_equal(f["data"][d]["obs/corner_image"][:], frames)
+
+
+def test_shards_of_an_older_format_are_refused(tmp_path):
+    config = _config(tmp_path, episodes=1)
+    config.shard_dir.mkdir(parents=True)
+    manifest = {name: getattr(config, name) for name in EPISODE_FIELDS} | {"format": 1}
+    (config.shard_dir / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match=r"shards of format 1, written by an older robot-dift .* delete"):
+        generate_demos(config, progress=False)
+
+
+def test_no_next_obs_flag(tmp_path):
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    register_cli(parser.add_subparsers())
+    args = ["demos", "--tasks", TASKS[0], "--episodes", "1", "--out", str(tmp_path / "x.hdf5")]
+    assert parser.parse_args(args).next_obs is True
+    assert parser.parse_args([*args, "--no-next-obs"]).next_obs is False
 
 
 def test_resume_with_other_settings_is_refused(tmp_path):

@@ -16,6 +16,12 @@ shard folder refuses a resume whose arguments would change the episodes. The fin
 written to a temporary name and moved into place; the shards are then removed (keep them with
 `--keep-shards` to extend the dataset later with a larger `--episodes`).
 
+next_obs (robomimic's `SequenceDataset` loads it by default) is built when the final file is
+assembled: next_obs[t] = obs[t + 1], and for the last step the observation after the final
+action, recorded in the shard (as robomimic's dataset_states_to_obs.py does by playing the final
+action). `--no-next-obs` leaves it out (about half the file); robomimic then needs
+`SequenceDataset(..., load_next_obs=False)`. It changes no episode, so a resume may switch it.
+
 Layout (the dataset readers in `robot_dift.data` read exactly this):
 
     data.attrs["env_args"]   JSON {"env_name": task or "multi", "type": "metaworld",
@@ -25,6 +31,7 @@ Layout (the dataset readers in `robot_dift.data` read exactly this):
     data/demo_<i>/actions            (T, 4) float32
     data/demo_<i>/obs/<cam>_image    (T, h, w, 3) uint8, upright
     data/demo_<i>/obs/robot0_proprio (T, 4) float32 (MetaWorld obs[:4])
+    data/demo_<i>/next_obs/<key>     the same keys and shapes: the observation after action t
     data/demo_<i>/states             (T, nq + nv) float64 (MuJoCo qpos, qvel)
     data/demo_<i>/rewards (T,) float32, dones (T,) uint8 (1 at success steps and the last step)
     mask/<task>, mask/train          arrays of demo names (robomimic filter keys)
@@ -68,6 +75,7 @@ class DemoConfig:
     workers: int = 1
     compression: str = "lzf"
     keep_shards: bool = False
+    next_obs: bool = True  # write data/demo_<i>/next_obs (robomimic's default load_next_obs=True)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tasks", tuple(self.tasks))
@@ -103,6 +111,10 @@ class DemoConfig:
 
 # Fields that change what an attempt's episode contains: a resume must match them exactly.
 EPISODE_FIELDS = ("image_size", "cameras", "seed", "max_steps", "steps_after_success", "compression")
+# Shard layout version, in the manifest. 2: shards hold final_obs (the observation after the last
+# action) for next_obs; shards of format 1 lack it and cannot be resumed.
+SHARD_FORMAT = 2
+FINAL_OBS = "final_obs"
 
 
 # ---------------------------------------------------------------------------- one episode
@@ -128,11 +140,14 @@ def record_episode(env, attempt: int, max_steps: int, steps_after_success: int) 
             break
         if truncated:
             break
+    # obs is now the observation after the last action: next_obs of the last step
     dones = np.asarray(successes, dtype=np.uint8)
     dones[-1] = 1
     return {
         "images": {cam: np.stack(frames) for cam, frames in images.items()},  # (T, h, w, 3) uint8
         "proprio": np.stack(proprio).astype(np.float32),  # (T, 4)
+        "final_images": {cam: obs["images"][cam][None] for cam in env.camera_names},  # (1, h, w, 3)
+        "final_proprio": np.asarray(obs["state"], dtype=np.float32)[None],  # (1, 4)
         "actions": np.stack(actions).astype(np.float32),  # (T, 4)
         "states": np.stack(states).astype(np.float64),  # (T, nq + nv)
         "rewards": np.asarray(rewards, dtype=np.float32),  # (T,)
@@ -172,6 +187,10 @@ def _write_shard(path: Path, task: str, attempt: int, episode: dict, compression
                     f"{cam}_image", data=frames, chunks=(1, *frames.shape[1:]), compression=comp
                 )
             obs.create_dataset("robot0_proprio", data=episode["proprio"])
+            final = g.create_group(FINAL_OBS)
+            for cam, frame in episode["final_images"].items():
+                final.create_dataset(f"{cam}_image", data=frame)
+            final.create_dataset("robot0_proprio", data=episode["final_proprio"])
     os.replace(tmp, path)
 
 
@@ -219,7 +238,7 @@ def close_worker_envs() -> None:
 
 # ---------------------------------------------------------------------------- resume state
 def _manifest_of(config: DemoConfig) -> dict:
-    return {name: getattr(config, name) for name in EPISODE_FIELDS} | {"format": 1}
+    return {name: getattr(config, name) for name in EPISODE_FIELDS} | {"format": SHARD_FORMAT}
 
 
 def _check_or_write_manifest(config: DemoConfig) -> None:
@@ -228,6 +247,12 @@ def _check_or_write_manifest(config: DemoConfig) -> None:
     want = json.loads(json.dumps(_manifest_of(config)))  # tuples -> lists, as stored
     if path.exists():
         have = json.loads(path.read_text())
+        if have.get("format") != SHARD_FORMAT:
+            raise ValueError(
+                f"{shard_dir} holds shards of format {have.get('format')!r}, written by an older robot-dift "
+                f"(this one writes format {SHARD_FORMAT}, with the final observation for next_obs); "
+                f"delete {shard_dir} to start over"
+            )
         diff = {k: (have.get(k), want[k]) for k in want if have.get(k) != want[k]}
         if diff:
             changes = ", ".join(f"{k}: on disk {a!r} vs now {b!r}" for k, (a, b) in diff.items())
@@ -377,7 +402,7 @@ def _merge(config: DemoConfig, done: dict, seconds: float, new_attempts: dict) -
             for attempt in kept:
                 with h5py.File(shard_path(config.shard_dir, task, attempt), "r") as shard:
                     name = f"demo_{index}"
-                    shard.copy(shard["demo"], data, name=name)
+                    _copy_demo(shard["demo"], data, name, config.next_obs)
                 total += int(data[name].attrs["num_samples"])
                 names.append(name)
                 index += 1
@@ -426,6 +451,31 @@ def _merge(config: DemoConfig, done: dict, seconds: float, new_attempts: dict) -
         data.attrs["generation"] = json.dumps(summary)
     os.replace(tmp, out)
     return summary
+
+
+def _copy_demo(src, data, name: str, next_obs: bool) -> None:
+    """Copy a shard's demo group to data/<name>, without final_obs; with next_obs when asked.
+
+    next_obs/<key> = obs/<key>[1:] followed by final_obs/<key>, stored like obs/<key> (same
+    dtype, chunks and compression).
+    """
+    demo = data.create_group(name)
+    demo.attrs.update(src.attrs)
+    for key in src:
+        if key != FINAL_OBS:
+            src.copy(src[key], demo, name=key)
+    if not next_obs:
+        return
+    nxt = demo.create_group("next_obs")
+    for key, ds in src["obs"].items():
+        values = np.concatenate([ds[1:], src[FINAL_OBS][key][()]], axis=0)  # (T, ...)
+        nxt.create_dataset(
+            key,
+            data=values,
+            chunks=ds.chunks,
+            compression=ds.compression,
+            compression_opts=ds.compression_opts,
+        )
 
 
 def format_summary(summary: dict) -> str:
@@ -492,6 +542,12 @@ def register_cli(subparsers) -> None:
     p.add_argument(
         "--keep-shards", action="store_true", help="keep the per-episode shards (to extend the dataset later)"
     )
+    p.add_argument(
+        "--no-next-obs",
+        dest="next_obs",
+        action="store_false",
+        help="leave out data/demo_<i>/next_obs (about half the file); robomimic then needs load_next_obs=False",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.set_defaults(func=_main)
 
@@ -513,6 +569,7 @@ def _main(args: argparse.Namespace) -> int:
             workers=args.workers,
             compression=args.compression,
             keep_shards=args.keep_shards,
+            next_obs=args.next_obs,
         )
         from robot_dift.sim.render import check_cameras
 
