@@ -234,6 +234,54 @@ def test_extract_cli(tmp_path):
     assert bad.returncode == 2 and "up2" in bad.stderr and "us10" in bad.stderr
 
 
+def test_extract_gives_byte_identical_files(tmp_path, capsys):
+    from PIL import Image
+
+    from robot_dift.cli import main
+
+    Image.fromarray((np.random.rand(20, 24, 3) * 255).astype("uint8")).save(tmp_path / "im.png")
+    outs = [tmp_path / f"run{i}.safetensors" for i in range(2)]
+    for out in outs:
+        args = [
+            "extract",
+            str(tmp_path / "im.png"),
+            "--maps",
+            "us10,us3,mid",
+            "--prompt",
+            "p",
+            "--out",
+            str(out),
+        ]
+        assert main(args) == 0
+    capsys.readouterr()
+    blobs = [out.read_bytes() for out in outs]
+    assert blobs[0] == blobs[1]
+    n = int.from_bytes(blobs[0][:8], "little")
+    assert n % 8 == 0
+    header = json.loads(blobs[0][8 : 8 + n])
+    assert list(header) == sorted(header) and list(header["__metadata__"]) == sorted(header["__metadata__"])
+    with safe_open(str(outs[0]), framework="pt") as f:
+        assert f.metadata()["maps"] == "us10,us3,mid" and f.metadata()["prompt"] == "p"
+        assert sorted(f.keys()) == ["mid", "us10", "us3"]
+    assert not list(tmp_path.glob(".*tmp*"))  # written atomically, nothing left behind
+
+
+def test_canonical_safetensors_loads_like_save_file(tmp_path):
+    from safetensors.torch import save_file
+
+    from robot_dift.backbone.extract import save_safetensors_canonical
+
+    tensors = {"b": torch.randn(2, 3), "a": torch.arange(5, dtype=torch.float32)}
+    meta = {f"k{i}": str(i) for i in range(6)}
+    save_safetensors_canonical(tensors, tmp_path / "c.safetensors", meta)
+    save_file(tensors, str(tmp_path / "s.safetensors"), metadata=meta)
+    for name in ("c", "s"):
+        with safe_open(str(tmp_path / f"{name}.safetensors"), framework="pt") as f:
+            assert f.metadata() == meta
+            for k, v in tensors.items():
+                torch.testing.assert_close(f.get_tensor(k), v, rtol=0, atol=0)
+
+
 def test_cached_latents_give_the_same_actions_as_images():
     policy = _policy().eval()
     obs = _obs()

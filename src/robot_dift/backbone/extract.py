@@ -3,7 +3,8 @@
     robot-dift extract img1.png img2.jpg --prompt "press the button" --maps us3,us6,us8 --out feats.safetensors
 
 Each image is one batch entry; the file holds one (N, C, H, W) float32 tensor per requested map
-(any of mid, us1 ... us10), plus the image paths and settings in its metadata.
+(any of mid, us1 ... us10), plus the image paths and settings in its metadata. The same inputs
+give a byte-identical file (the header's keys are sorted; see `save_safetensors_canonical`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import save as safetensors_bytes
 
 from robot_dift.constants import UNET_MAP_NAMES
 
@@ -37,6 +39,36 @@ def load_images(paths: list[str], size: int) -> torch.Tensor:
     return torch.stack(out)
 
 
+def save_safetensors_canonical(
+    tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict[str, str]
+) -> None:
+    """Write a safetensors file whose bytes depend only on the tensors and the metadata, atomically.
+
+    safetensors' writer emits `__metadata__` in hash-map order, which changes from run to run, so
+    two runs on the same input give files with different bytes. The header JSON is rewritten here
+    with sorted keys (tensor names and metadata keys) and padded with spaces to a multiple of 8
+    bytes as safetensors pads it; data offsets count from the end of the header, so the data block
+    is kept as it is.
+    """
+    blob = safetensors_bytes({k: tensors[k] for k in sorted(tensors)}, metadata=metadata)
+    n = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8 : 8 + n])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(len(text).to_bytes(8, "little") + text + blob[8 + n :])
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
 def parse_maps(text: str) -> tuple[str, ...]:
     maps = tuple(m.strip() for m in text.split(",") if m.strip())
     bad = [m for m in maps if m not in UNET_MAP_NAMES]
@@ -48,8 +80,6 @@ def parse_maps(text: str) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from safetensors.torch import save_file
-
     from robot_dift.backbone.robot_dift import RobotDiftBackbone
     from robot_dift.presets import get_preset, resolve_sd_source
 
@@ -69,8 +99,6 @@ def run(args: argparse.Namespace) -> int:
     with torch.inference_mode():
         feats = backbone(images, [args.prompt] * len(images), maps=args.maps, input_range="uint8")
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
     meta = {
         "images": json.dumps(args.images),
         "prompt": args.prompt,
@@ -78,8 +106,7 @@ def run(args: argparse.Namespace) -> int:
         "size": str(size),
         "maps": ",".join(args.maps),
     }
-    save_file({k: v.float().contiguous() for k, v in feats.items()}, str(tmp), metadata=meta)
-    os.replace(tmp, out)
+    save_safetensors_canonical({k: v.float().contiguous() for k, v in feats.items()}, out, meta)
     print(f"{'map':<6} {'shape (N, C, H, W)':<24}")
     for k, v in feats.items():
         print(f"{k:<6} {str(tuple(v.shape)):<24}")
