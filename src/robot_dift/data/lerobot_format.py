@@ -105,10 +105,6 @@ class LeRobotInfo:
     total_episodes: int | None
     total_frames: int | None
 
-    def where(self, key: str) -> str:
-        """`<file>: <key>` prefix of an error message about one field."""
-        return f"{self.path}: {key}"
-
 
 def read_info(path: str | Path) -> LeRobotInfo:
     """Read and validate meta/info.json; raises DatasetFormatError on any malformed field."""
