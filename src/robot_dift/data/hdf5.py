@@ -7,6 +7,9 @@ Layout read here (robomimic convention; FACTS.md section 4):
     data/demo_<i>.attrs           num_samples, instruction (ours), ep_meta JSON {"lang": ...} (RoboCasa)
     data/demo_<i>/actions         (T, Da) float
     data/demo_<i>/obs/<key>       (T, h, w, 3) uint8 images, (T, d) float low-dim observations
+    data/demo_<i>/next_obs/<key>  the observation after each action (robomimic's own datasets and
+                                  ours; LIBERO has none); not read here: readers only use obs/
+    data/demo_<i>/rewards, dones  (T,) (robomimic's SequenceDataset reads them by default)
     mask/<filter>                 array of demo names (robomimic filter keys, e.g. "train", "valid")
 
 Camera obs keys differ by source: ours `<camera>_image` (e.g. corner_image, gripperPOV_image),
@@ -18,6 +21,9 @@ Image orientation: LIBERO's stored frames are upside down (the robosuite/OpenGL 
 open them with `flip="rotate180"` - the same `img[::-1, ::-1]` openpi applies to LIBERO frames -
 so that images from the dataset match what a correctly oriented camera shows. Ours and RoboCasa
 need no flip ("none"). "vertical" flips rows only.
+
+h5py is imported inside the functions that need it: `robot_dift.data` is imported by the policy
+and the server, which never read a dataset, and h5py costs ~0.15 s to import.
 """
 
 from __future__ import annotations
@@ -46,6 +52,21 @@ from robot_dift.data.base import (
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
 _IMAGE_SUFFIXES = ("_image", "_rgb")
 DEFAULT_STATE_KEY = "robot0_proprio"  # what our demo writer stores: (T, 4) hand xyz + gripper
+HDF5_SUFFIXES = (".hdf5", ".h5", ".he5")
+
+
+def is_hdf5_file(path: Path) -> bool:
+    """True when `path` is an HDF5 file, by its signature (not its name): the registry's probe."""
+    import h5py
+
+    return path.is_file() and h5py.is_hdf5(path)
+
+
+def why_not_hdf5(path: Path) -> str | None:
+    """Why a file named like HDF5 is not one (for open_dataset's error); None if not named so."""
+    if path.is_file() and path.suffix.lower() in HDF5_SUFFIXES:
+        return "not a readable HDF5 file (corrupt or truncated; no HDF5 signature)"
+    return None
 
 
 def _attr_str(value: object) -> str:
@@ -461,12 +482,23 @@ class RobomimicHDF5Reader(EpisodeReader):
         return apply_flip(frames, self._flip)
 
 
+def next_observations(x: np.ndarray) -> np.ndarray:
+    """(T, ...) observations -> (T, ...) next observations: out[t] = x[t + 1], out[T - 1] = x[T - 1].
+
+    robomimic's dataset_states_to_obs.py gets the last next observation by playing the final
+    action in the simulator; a stored episode has no observation after its last action, so the
+    final one is repeated.
+    """
+    return np.concatenate([x[1:], x[-1:]], axis=0)
+
+
 def write_robomimic_hdf5(
     path: str | os.PathLike,
     episodes: Iterable[Episode],
     env_args: dict | None = None,
     filter_keys: Mapping[str, Sequence[int]] | None = None,
     state_key: str = DEFAULT_STATE_KEY,
+    next_obs: bool = True,
 ) -> int:
     """Write episodes in our robomimic layout, atomically (temp file, then rename). Returns the count.
 
@@ -474,6 +506,13 @@ def write_robomimic_hdf5(
     the demo's attrs. `filter_keys` maps a filter name to episode indices (mask/<name>). Used to
     convert other datasets (e.g. LeRobot) into the layout `RobomimicHDF5Reader` and LIBERO-style
     tooling read; `robot-dift demos` has its own resumable writer with the same layout.
+
+    For robomimic's `SequenceDataset` with its defaults, each demo also gets
+    next_obs/<key> (`next_observations`: the final observation repeated at the last step; pass
+    next_obs=False to halve the file when only our readers use it, then robomimic needs
+    `load_next_obs=False`), dones (T,) uint8, 1 at the last step (robomimic's done_mode 1), and
+    rewards (T,) float32 zeros: episodes carry no reward, and zeros are what SequenceDataset
+    itself substitutes for a missing rewards key when it caches the file.
     """
     import h5py
 
@@ -491,11 +530,20 @@ def write_robomimic_hdf5(
                     raise ValueError(f"episode {count} has cameras {list(ep.images)}, expected {cameras}")
                 demo = data.create_group(f"demo_{count}")
                 demo.create_dataset("actions", data=ep.actions)
-                obs = demo.create_group("obs")
-                for cam, frames in ep.images.items():
-                    obs.create_dataset(f"{cam}_image", data=frames, chunks=(1, *frames.shape[1:]))
-                if ep.state is not None:
-                    obs.create_dataset(state_key, data=ep.state)
+                groups = [(demo.create_group("obs"), lambda x: x)]
+                if next_obs:
+                    groups.append((demo.create_group("next_obs"), next_observations))
+                for group, shift in groups:
+                    for cam, frames in ep.images.items():
+                        group.create_dataset(
+                            f"{cam}_image", data=shift(frames), chunks=(1, *frames.shape[1:])
+                        )
+                    if ep.state is not None:
+                        group.create_dataset(state_key, data=shift(ep.state))
+                dones = np.zeros(ep.length, np.uint8)
+                dones[-1] = 1
+                demo.create_dataset("rewards", data=np.zeros(ep.length, np.float32))
+                demo.create_dataset("dones", data=dones)
                 demo.attrs["num_samples"] = ep.length
                 demo.attrs["instruction"] = ep.instruction
                 for k, v in ep.metadata.items():
