@@ -33,6 +33,8 @@ def to_signed_unit(images: torch.Tensor, input_range: ImageRange) -> torch.Tenso
             "(declare input_range='uint8' for uint8 images)"
         )
     lo, hi = (0.0, 1.0) if input_range == "0_1" else (-1.0, 1.0)
+    if images.device.type == "meta":  # no data to check (shape-only runs)
+        return images * 2.0 - 1.0 if input_range == "0_1" else images
     mn, mx = float(images.min()), float(images.max())
     if mn < lo - _TOL or mx > hi + _TOL or images.isnan().any():
         raise ValueError(

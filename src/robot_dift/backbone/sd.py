@@ -9,8 +9,10 @@ and then loads them through exactly the same `load_sd_components`.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -289,3 +291,38 @@ SD21_TEXT_CONFIG = dict(
     hidden_act="gelu",
     projection_dim=512,
 )
+
+
+@contextlib.contextmanager
+def default_dtype(dtype: torch.dtype | None) -> Iterator[None]:
+    """Build modules directly in `dtype` (no transient fp32 copy: faster, and honest peak memory)."""
+    previous = torch.get_default_dtype()
+    if dtype is not None:
+        torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(previous)
+
+
+def build_random_sd_components(
+    unet_config: dict | None = None,
+    vae_config: dict | None = None,
+    text_config: CLIPTextConfig | dict | None = None,
+    tokenizer: PreTrainedTokenizerBase | None = None,
+    torch_dtype: torch.dtype | None = None,
+    seed: int = 0,
+) -> SDComponents:
+    """SD components from architecture configs with random weights (default: SD2.1 sizes).
+
+    The default tokenizer is the byte-level stand-in (`sd.byte_tokenizer`): SD2.1's OpenCLIP BPE
+    vocabulary ships only with the weights. Costs do not depend on weights or token ids (77 tokens).
+    """
+    torch.manual_seed(seed)
+    with default_dtype(torch_dtype):
+        unet = UNet2DConditionModel(**(unet_config or SD21_UNET_CONFIG))
+        vae = AutoencoderKL(**(vae_config or SD21_VAE_CONFIG))
+        if not isinstance(text_config, CLIPTextConfig):
+            text_config = CLIPTextConfig(**(text_config or SD21_TEXT_CONFIG))
+        text = CLIPTextModel(text_config)
+    return SDComponents(unet, vae, text, tokenizer or byte_tokenizer(), DDPMScheduler(**SD_SCHEDULER_CONFIG))

@@ -78,5 +78,6 @@ class TeacherUNet(nn.Module):
         """Teacher maps f^(k)_tau at z_tau built from z0 (N, c, h, w); returns (maps, tau (N,))."""
         if tau is None:
             tau = sample_tau(z0.shape[0], self.tau_low, self.tau_high, z0.device, generator)
+        tau = tau.to(z0.device)
         z_tau = noise_latents(self.scheduler, z0, tau, generator, noise)  # (N, c, h, w)
         return self.extractor(z_tau, tau, text_emb.to(z0.dtype), maps), tau

@@ -49,7 +49,8 @@ def alignment_loss(
     return total, terms
 
 
-LambdaMode = Literal["anneal", "constant"]
+LambdaMode = Literal["anneal", "constant", "none"]
+LAMBDA_MODES: tuple[str, ...] = ("anneal", "constant", "none")
 
 
 def alignment_weight(
@@ -63,12 +64,15 @@ def alignment_weight(
     """lambda(t) = lambda_min + (lambda_0 - lambda_min) * max(0, 1 - t / T_decay) (Eq. 4).
 
     t is the absolute optimiser step (it continues across resume), T_decay = floor(decay_fraction * T).
-    mode="constant" returns lambda_0 at every step (the NoAnneal ablation).
+    mode="constant" returns lambda_0 at every step (the NoAnneal ablation); "none" returns 0 (no
+    alignment: the training job then builds no Teacher at all).
     """
     if mode == "constant":
         return float(lambda_0)
+    if mode == "none":
+        return 0.0
     if mode != "anneal":
-        raise ValueError(f"mode={mode!r}; allowed: 'anneal', 'constant'")
+        raise ValueError(f"mode={mode!r}; allowed: 'anneal', 'constant', 'none'")
     if step < 0 or total_steps <= 0:
         raise ValueError(f"need step >= 0 and total_steps > 0; got step={step}, total_steps={total_steps}")
     t_decay = max(1, int(decay_fraction * total_steps))

@@ -98,5 +98,6 @@ class ProjectionHeads(nn.Module):
         )
 
     def forward(self, features: Mapping[str, torch.Tensor], tau: torch.Tensor) -> dict[str, torch.Tensor]:
-        cond = self.time(tau)  # (N, D)
+        device = next(iter(features.values())).device
+        cond = self.time(tau.to(device))  # (N, D)
         return {k: self.heads[k](features[k], cond.to(features[k].dtype)) for k in self.maps}

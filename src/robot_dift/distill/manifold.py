@@ -18,35 +18,55 @@ from diffusers import DDPMScheduler, UNet2DConditionModel
 from torch import nn
 
 from robot_dift.backbone.teacher import TeacherUNet
-from robot_dift.backbone.unet_maps import validate_map_names
+from robot_dift.config import Config, set_frozen
 from robot_dift.constants import UNET_MAP_NAMES
-from robot_dift.distill.alignment import LambdaMode, alignment_loss, cosine_alignment_terms
+from robot_dift.distill.alignment import (
+    LAMBDA_MODES,
+    LambdaMode,
+    alignment_loss,
+    alignment_weight,
+    cosine_alignment_terms,
+)
 from robot_dift.distill.heads import ProjectionHeads
+from robot_dift.rng import STREAM_TAU, STREAM_TAU_NOISE, KeyedRandom
 
 
-@dataclass
-class DistillConfig:
-    maps: tuple[str, ...] = UNET_MAP_NAMES  # K = 11 aligned decoder maps
+@dataclass(frozen=True)
+class DistillConfig(Config):
+    maps: tuple[str, ...] = UNET_MAP_NAMES  # K aligned maps (Robot-DIFT: the 11 decoder maps)
     map_weights: dict[str, float] = field(default_factory=dict)  # w_k, default 1
     tau_low: int = 1
     tau_high: int = 999
     lambda_0: float = 0.1
     lambda_min: float = 0.001
     decay_fraction: float = 0.5  # T_decay = floor(0.5 T)
-    lambda_mode: LambdaMode = "anneal"
+    lambda_mode: LambdaMode = "anneal"  # "constant": NoAnneal; "none": no alignment, the Teacher never runs
     head_cond_dim: int = 256
     head_blocks: int = 3
 
     def __post_init__(self):
-        self.maps = validate_map_names(self.maps)
+        set_frozen(self, "maps", tuple(self.maps))
+        set_frozen(self, "map_weights", dict(self.map_weights))
+        if not self.maps or len(set(self.maps)) != len(self.maps):
+            raise ValueError(f"maps={self.maps} must be non-empty and distinct")
         if not 0 < self.tau_low <= self.tau_high:
             raise ValueError(f"need 0 < tau_low <= tau_high; got {self.tau_low=}, {self.tau_high=}")
-        if self.lambda_mode not in ("anneal", "constant"):
-            raise ValueError(f"{self.lambda_mode=}; allowed: 'anneal', 'constant'")
+        if self.lambda_mode not in LAMBDA_MODES:
+            raise ValueError(f"{self.lambda_mode=}; allowed: {', '.join(map(repr, LAMBDA_MODES))}")
         if not 0 < self.decay_fraction <= 1:
             raise ValueError(f"{self.decay_fraction=} must be in (0, 1]")
         if self.lambda_0 < 0 or self.lambda_min < 0:
             raise ValueError(f"alignment weights must be >= 0; got {self.lambda_0=}, {self.lambda_min=}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.lambda_mode != "none"
+
+    def weight(self, step: int, total_steps: int) -> float:
+        """lambda(t) of Eq. 4 at optimiser step `step` of `total_steps`."""
+        return alignment_weight(
+            step, total_steps, self.lambda_0, self.lambda_min, self.decay_fraction, self.lambda_mode
+        )
 
 
 class ManifoldDistillation(nn.Module):
@@ -55,6 +75,11 @@ class ManifoldDistillation(nn.Module):
         self.config = config
         self.teacher = TeacherUNet(teacher_unet, scheduler, config.tau_low, config.tau_high)
         channels = self.teacher.map_channels()
+        missing = [k for k in config.maps if k not in channels]
+        if missing:
+            raise ValueError(
+                f"aligned map(s) {missing} do not exist in the Teacher; it has {', '.join(channels)}"
+            )
         self.heads = ProjectionHeads(
             {k: channels[k] for k in config.maps},
             config.head_cond_dim,
@@ -69,8 +94,21 @@ class ManifoldDistillation(nn.Module):
         """Teacher theta_0 = a frozen copy of the Student's weights at the start of Stage I."""
         return cls(copy.deepcopy(student_unet), scheduler, config)
 
+    @property
+    def maps(self) -> tuple[str, ...]:
+        return self.config.maps
+
     def trainable_parameters(self):
         return self.heads.parameters()
+
+    def align(self, features, rng: KeyedRandom) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """L_align and its logs for one Student pass (`EncoderOutput`: inputs z0, context, maps),
+        with tau and eps keyed per image by `rng` (one key per image of the pass)."""
+        z0 = features.inputs  # (N, c, h, w), views and frames flattened into N
+        tau = rng.randint(self.config.tau_low, self.config.tau_high + 1, STREAM_TAU)  # (N,)
+        eps = rng.randn(z0.shape[1:], STREAM_TAU_NOISE)  # (N, c, h, w)
+        loss, logs, _ = self(z0, features.context, features.maps, tau=tau, noise=eps)
+        return loss, logs
 
     def forward(
         self,

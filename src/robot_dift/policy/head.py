@@ -17,11 +17,12 @@ from diffusers import DDIMScheduler
 from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
+from robot_dift.config import Config, set_frozen
 from robot_dift.policy.unet1d import ConditionalUnet1D
 
 
-@dataclass
-class HeadConfig:
+@dataclass(frozen=True)
+class HeadConfig(Config):
     down_dims: tuple[int, ...] = (256, 512, 1024)
     kernel_size: int = 5
     n_groups: int = 8
@@ -35,7 +36,7 @@ class HeadConfig:
     noise_samples_per_obs: int = 1  # reuse one observation encoding for several noise draws
 
     def __post_init__(self):
-        self.down_dims = tuple(self.down_dims)
+        set_frozen(self, "down_dims", tuple(self.down_dims))
         if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
             raise ValueError(f"need 1 <= {self.num_inference_steps=} <= {self.num_train_timesteps=}")
         if self.noise_samples_per_obs < 1:

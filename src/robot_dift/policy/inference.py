@@ -78,7 +78,7 @@ def _fp32_output(_module, _inputs, output):
 def _compile_blocks(policy: nn.Module, mode: str) -> None:
     """Compile the policy's blocks in place (`nn.Module.compile`, state-dict keys unchanged).
 
-    The Student's decoder taps carry the early-stop hooks of `UNetFeatureExtractor`, so the U-Net is
+    A Student U-Net's decoder taps carry the early-stop hooks of `UNetFeatureExtractor`, so the U-Net is
     compiled at its resnet / transformer-block granularity, skipping the tap modules themselves.
     """
     from diffusers.models.attention import BasicTransformerBlock
@@ -86,16 +86,16 @@ def _compile_blocks(policy: nn.Module, mode: str) -> None:
 
     from robot_dift.backbone.unet_maps import unet_tap_modules
 
-    backbone = policy.backbone
-    unet = getattr(getattr(backbone, "student", None), "unet", None)
+    encoder = policy.encoder
+    unet = getattr(getattr(encoder, "student", None), "unet", None)
     if unet is not None:
         taps = {id(m) for m in unet_tap_modules(unet).values()}
         for m in unet.modules():
             if isinstance(m, (ResnetBlock2D, BasicTransformerBlock)) and id(m) not in taps:
                 m.compile(mode=mode)
     else:
-        backbone.compile(mode=mode)
-    latents = getattr(backbone, "latents", None)
+        encoder.compile(mode=mode)
+    latents = getattr(encoder, "latents", None)
     if latents is not None:
         latents.vae.encoder.compile(mode=mode)
     policy.fpn.compile(mode=mode)
@@ -138,10 +138,10 @@ def prepare_for_inference(
     for handle in getattr(policy, _HOOKS_ATTR, []):
         handle.remove()
     hooks = []
-    for name in ("backbone", "readout_text", "fpn", "readout"):
+    for name in ("encoder", "readout_text", "fpn", "readout"):
         cast_module(getattr(policy, name), target)
     policy.head.float()
-    student = getattr(policy.backbone, "student", None)
+    student = getattr(policy.encoder, "student", None)
     if student is not None:
         student.timestep.data = student.timestep.data.float()  # 261 is not representable in bf16 (-> 260)
     if target != torch.float32:

@@ -1,11 +1,15 @@
-"""The Robot-DIFT policy: backbone -> S2-FPN -> language readout -> diffusion-policy head.
+"""The visuomotor policy: any registry encoder -> readout (S2-FPN ...) -> language readout -> diffusion head.
 
-    images (B, To, V, 3, h, w) uint8 --preprocess--> (B To V, 3, S, S) in [0, 1]
-    backbone (Student)  -> {us3, us6, us8}            one pass, all views and frames batched
-    S2-FPN              -> M_v (B To V, C, H, W)
-    readout (+ CLIP text of the instruction) -> e (B To, E); max over the V views inside
+    images (B, To, V, 3, h, w) uint8 --preprocess--> (B To V, 3, S, S) in [0, 1], S = encoder.input_size
+    encoder             -> {us3, us6, us8} (or DINO layers, ...)   one pass, all views and frames batched
+    S2-FPN / readout    -> M_v (B To V, C, H, W)
+    language readout (+ CLIP text of the instruction) -> e (B To, E); max over the V views inside
     global_cond = [e_1 .. e_To (, state_1 .. state_To)]   (B, To E (+ To Ds))
     head: DDIM over (B, H, Da) normalised actions -> unnormalised; executed = [To-1, To-1+Ta)
+
+The encoder is whatever `PolicyConfig.encoder` names in the registry (robot_dift.encoders): the
+policy holds no encoder-specific code, so a controlled swap changes one config field. With the
+Robot-DIFT Student this is the paper's policy; with DINOv2 + S2-FPN it is Table 2b's control.
 
 Paper symbols -> code: To = n_obs_steps, H = horizon, Ta = n_action_steps (Table S1: 2 / 16 / 8).
 """
@@ -15,9 +19,9 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -25,64 +29,64 @@ from einops import rearrange
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from robot_dift.backbone.base import FeatureBackbone
-from robot_dift.backbone.robot_dift import RobotDiftBackbone, RobotDiftBackboneConfig
 from robot_dift.backbone.sd import load_clip_text
 from robot_dift.backbone.text import CachedTextEncoder
+from robot_dift.config import Config, set_frozen
 from robot_dift.constants import ACTION, ACTION_IS_PAD, OBS_FEATURES, OBS_IMAGES, OBS_LATENTS, OBS_STATE, TASK
 from robot_dift.data.stats import MinMaxNormalizer
-from robot_dift.io_utils import atomic_dir
-from robot_dift.policy.dp_encoder import ResNetGN, SpatialSoftmaxReadout
+from robot_dift.encoders import Encoder, EncoderConfig, EncoderOutput, build_encoder, get_spec
+from robot_dift.encoders.base import read_encoder_json
+from robot_dift.hub import resolve_source
+from robot_dift.io_utils import atomic_dir, write_json_atomic
 from robot_dift.policy.head import DiffusionActionHead, HeadConfig
 from robot_dift.policy.history import Frame, ObservationHistory
-from robot_dift.readout.language import LanguageReadout, ReadoutConfig
+from robot_dift.readout.build import READOUT_KINDS, build_readout, effective_fpn
+from robot_dift.readout.language import ReadoutConfig
 from robot_dift.readout.s2fpn import S2FPN, FPNConfig
+from robot_dift.rng import STREAM_ACTION_NOISE, STREAM_ACTION_TIMESTEP, STREAM_ENCODER_NOISE, KeyedRandom
 
 POLICY_CONFIG = "policy_config.json"
 POLICY_WEIGHTS = "policy.safetensors"
+ENCODER_DIR = "encoder"  # the policy's encoder, as its own export folder
+READOUT_TEXT_DIR = "readout_text"
+FPN_FILE = "fpn"  # <export>/fpn.safetensors: the S2-FPN a Stage I export carries
 _EPS = 1e-8  # a data range at most this wide is a constant dimension (normalises to 0, restores exactly)
+Generators = torch.Generator | Sequence[torch.Generator] | None
 
 
-@dataclass
-class PolicyConfig:
-    preset: str = "tiny"
-    encoder: Literal["robot_dift", "dp_resnet"] = "robot_dift"  # dp_resnet: Diffusion Policy's ResNet-18-GN
-    resnet_width: int = 64  # dp_resnet only: 64 = ResNet-18; smaller = a narrower ResNet of the same design
-    sd_source: str | None = None  # overrides the preset's diffusion components (hub id or folder)
-    backbone_dir: str | None = None  # an exported Robot-DIFT backbone (Stage II); wins over sd_source
-    init_fpn_from_backbone: bool = True  # start S2-FPN from the backbone export's (when it has one)
-    clip_text_source: str | None = None  # overrides the preset's readout text tower
+@dataclass(frozen=True)
+class PolicyConfig(Config):
+    encoder: EncoderConfig
+    clip_text_source: str  # the readout's frozen CLIP text tower (hub id or folder)
+    readout_kind: str = "s2fpn"  # s2fpn | concat | single | native (robot_dift.readout.build)
+    fpn: FPNConfig = field(default_factory=FPNConfig)  # defaults: the paper's widths (Table S1)
+    readout: ReadoutConfig = field(default_factory=ReadoutConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
     camera_names: tuple[str, ...] = ("corner", "gripperPOV")
-    image_size: int | None = None  # square side fed to the backbone; None = the preset's
+    image_size: int = 256  # side of the square frames the policy is given (render / camera size)
     n_obs_steps: int = 2  # To
     horizon: int = 16  # H
     n_action_steps: int = 8  # Ta
     action_dim: int = 4  # Da
     use_state: bool = False  # proprioception (off in the paper's preset)
     state_dim: int = 0
-    freeze_backbone: bool = False  # Stage II: the Student is frozen
-    backbone: RobotDiftBackboneConfig = field(default_factory=RobotDiftBackboneConfig)
-    fpn: FPNConfig | None = None  # None = the preset's
-    readout: ReadoutConfig | None = None
-    head: HeadConfig | None = None
+    freeze_encoder: bool = False  # Stage II: frozen (unless the encoder trains from scratch)
+    init_fpn_from_export: bool = True  # start S2-FPN from the encoder export's (when it carries one)
 
     def __post_init__(self):
-        from robot_dift.presets import get_preset
-
-        preset = get_preset(self.preset)
-        self.camera_names = tuple(self.camera_names)
-        self.image_size = self.image_size or preset.image_size
-        self.fpn = self.fpn or FPNConfig(**asdict(preset.fpn))
-        self.readout = self.readout or ReadoutConfig(**asdict(preset.readout))
-        self.head = self.head or HeadConfig(**asdict(preset.head))
-        if self.encoder not in ("robot_dift", "dp_resnet"):
-            raise ValueError(f"{self.encoder=}; allowed: 'robot_dift', 'dp_resnet'")
-        if not self.camera_names:
-            raise ValueError("camera_names is empty; give at least one camera")
+        set_frozen(self, "camera_names", tuple(self.camera_names))
+        spec = get_spec(self.encoder.name)
+        if self.readout_kind not in READOUT_KINDS:
+            raise ValueError(f"readout_kind={self.readout_kind!r}; allowed: {', '.join(READOUT_KINDS)}")
+        if self.readout_kind not in spec.readouts:
+            raise ValueError(
+                f"encoder {spec.name!r} cannot feed readout {self.readout_kind!r}; it supports {', '.join(spec.readouts)}"
+            )
+        if not self.camera_names or len(set(self.camera_names)) != len(self.camera_names):
+            raise ValueError(f"camera_names={self.camera_names} must be non-empty and distinct")
         if self.n_obs_steps < 1 or self.n_action_steps < 1:
             raise ValueError(
-                f"need n_obs_steps >= 1 and n_action_steps >= 1; got {self.n_obs_steps=}, "
-                f"{self.n_action_steps=}"
+                f"need n_obs_steps >= 1 and n_action_steps >= 1; got {self.n_obs_steps=}, {self.n_action_steps=}"
             )
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
             raise ValueError(
@@ -93,27 +97,8 @@ class PolicyConfig:
             raise ValueError(f"use_state=True needs state_dim > 0; got {self.state_dim=}")
         if self.action_dim <= 0:
             raise ValueError(f"{self.action_dim=} must be > 0")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> PolicyConfig:
-        nested = {
-            "backbone": RobotDiftBackboneConfig,
-            "fpn": FPNConfig,
-            "readout": ReadoutConfig,
-            "head": HeadConfig,
-        }
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown PolicyConfig keys {sorted(unknown)}")
-        kwargs = dict(data)
-        for key, klass in nested.items():
-            if kwargs.get(key) is not None and not is_dataclass(kwargs[key]):
-                kwargs[key] = klass(**kwargs[key])
-        return cls(**kwargs)
+        if self.image_size < 8:
+            raise ValueError(f"{self.image_size=} must be >= 8")
 
 
 def preprocess_images(images: torch.Tensor, size: int) -> torch.Tensor:
@@ -133,51 +118,51 @@ def preprocess_images(images: torch.Tensor, size: int) -> torch.Tensor:
     return x.reshape(*lead, 3, size, size)
 
 
+def _draw(shape: tuple[int, ...], generator: Generators, device: torch.device) -> torch.Tensor:
+    """Noise (N, ...) from one generator, or one generator per row (len N), drawn on the CPU if they are."""
+    if isinstance(generator, Sequence) and not isinstance(generator, torch.Generator):
+        if len(generator) != shape[0]:
+            raise ValueError(f"got {len(generator)} generators for {shape[0]} rows")
+        return torch.stack([torch.randn(shape[1:], generator=g, device=g.device) for g in generator]).to(
+            device
+        )
+    gen_device = generator.device if generator is not None else device
+    return torch.randn(shape, generator=generator, device=gen_device).to(device)
+
+
 class RobotDiftPolicy(nn.Module):
-    """Implements `robot_dift.policy.interface.VisuomotorPolicy`."""
+    """Implements `robot_dift.policy.interface.VisuomotorPolicy` for any registry encoder."""
 
     def __init__(
         self,
         config: PolicyConfig,
-        backbone: FeatureBackbone | None = None,
+        encoder: Encoder | None = None,
         readout_text: CachedTextEncoder | None = None,
-        fpn_state: Mapping[str, torch.Tensor] | None = None,
     ):
         super().__init__()
-        from robot_dift.presets import get_preset, resolve_clip_text_source, resolve_sd_source
-
-        self.config = config
-        preset = get_preset(config.preset)
-        if backbone is None and config.encoder == "dp_resnet":
-            backbone = ResNetGN(config.resnet_width)
-        elif backbone is None:
-            if config.backbone_dir:
-                backbone, _, fpn_state = RobotDiftBackbone.from_pretrained(config.backbone_dir)
-            else:
-                backbone = RobotDiftBackbone.from_source(
-                    config.sd_source or resolve_sd_source(preset), config.backbone
-                )
-        self.backbone = backbone
-        if config.freeze_backbone:
-            self.backbone.freeze()
+        self.spec = get_spec(config.encoder.name)
+        self.encoder = encoder if encoder is not None else build_encoder(config.encoder)
+        if config.freeze_encoder:
+            self.encoder.freeze()
         if readout_text is None:
             readout_text = CachedTextEncoder(
-                *load_clip_text(config.clip_text_source or resolve_clip_text_source(preset))
+                *load_clip_text(resolve_source(config.clip_text_source, "readout text"))
             )
         self.readout_text = readout_text
-        if config.encoder == "dp_resnet":
-            self.fpn = None  # Diffusion Policy's encoder pools each view with a spatial softmax instead
-            self.readout = SpatialSoftmaxReadout(
-                backbone.map_channels()["res4"],
-                len(config.camera_names),
-                readout_text.dim,
-                out_dim=config.readout.out_dim,
-            )
-        else:
-            self.fpn = S2FPN(config.fpn, backbone.map_channels())
-            if fpn_state and config.init_fpn_from_backbone:
-                self.fpn.load_state_dict(fpn_state)
-            self.readout = LanguageReadout(config.readout, self.fpn.out_channels, readout_text.dim)
+        fpn = effective_fpn(config.readout_kind, config.fpn, self.encoder.native_map)
+        self.config = config = config.replace(fpn=fpn)  # what is built is what is recorded
+        self.fpn, self.readout = build_readout(
+            config.readout_kind,
+            fpn,
+            config.readout,
+            self.encoder.map_channels(),
+            self.encoder.native_map,
+            self.spec.native,
+            len(config.camera_names),
+            readout_text.dim,
+        )
+        if config.init_fpn_from_export and isinstance(self.fpn, S2FPN):
+            self._init_fpn_from_export()
         cond_dim = config.n_obs_steps * (self.readout.out_dim + (config.state_dim if config.use_state else 0))
         self.head = DiffusionActionHead(config.head, config.action_dim, config.horizon, cond_dim)
         # min/max -> [-1, 1], stored with the checkpoint; set from the training data by set_normalization
@@ -186,6 +171,23 @@ class RobotDiftPolicy(nn.Module):
         )
         ds = max(config.state_dim, 1)
         self.state_norm = MinMaxNormalizer(-torch.ones(ds), torch.ones(ds), _EPS)
+
+    def _init_fpn_from_export(self) -> None:
+        """Stage II: S2-FPN continues from the one a Stage I export carries (same config required)."""
+        source = self.config.encoder.source
+        if source is None or not Path(source).is_dir():
+            return
+        record = read_encoder_json(source)
+        file = Path(source) / f"{FPN_FILE}.safetensors"
+        if record is None or not file.is_file() or not record.get("fpn"):
+            return
+        exported = FPNConfig.from_dict(record["fpn"])
+        if exported != self.config.fpn:
+            raise ValueError(
+                f"the export {source} carries an S2-FPN built as {exported}, but this policy builds "
+                f"{self.config.fpn}; match it or start a fresh S2-FPN (init_fpn_from_export=False, --fresh-fpn)"
+            )
+        self.fpn.load_state_dict(load_file(str(file)))
 
     # -- protocol attributes ----------------------------------------------------------------------
     n_obs_steps = property(lambda self: self.config.n_obs_steps)
@@ -199,11 +201,10 @@ class RobotDiftPolicy(nn.Module):
 
     @property
     def name(self) -> str:
-        return (
-            "Robot-DIFT"
-            if self.config.encoder == "robot_dift"
-            else f"DP ResNet-GN (width {self.config.resnet_width})"
-        )
+        width = getattr(self.config.encoder, "width", 64)
+        suffix = f"/{64 // width} (width {width})" if self.spec.name == "resnet18-gn" and width != 64 else ""
+        readout = "" if self.config.readout_kind == "s2fpn" else f" [{self.config.readout_kind}]"
+        return f"{self.spec.display}{suffix}{readout}"
 
     def reset(self) -> None:
         """No per-episode state: the observation history is passed in each batch."""
@@ -235,13 +236,10 @@ class RobotDiftPolicy(nn.Module):
             )
         frames = obs[key]
         if key == OBS_FEATURES:
-            needed = self.fpn.config.maps if self.fpn is not None else ()
-            missing = [m for m in needed if m not in frames] or (
-                [] if needed else ["(this encoder has no S2-FPN)"]
-            )
+            missing = [m for m in self.read_maps if m not in frames]
             if missing:
-                raise KeyError(f"{OBS_FEATURES} lacks the maps {missing} this policy's S2-FPN reads")
-            frames = frames[needed[0]]
+                raise KeyError(f"{OBS_FEATURES} lacks the maps {missing} this policy's readout reads")
+            frames = frames[self.read_maps[0]]
         if frames.ndim != 6:
             raise ValueError(f"{key} must be (B, To, V, C, h, w); got {tuple(frames.shape)}")
         b, t, v = frames.shape[:3]
@@ -257,83 +255,112 @@ class RobotDiftPolicy(nn.Module):
             raise KeyError(f"this policy uses proprioception: the batch needs {OBS_STATE!r} (B, To, Ds)")
         return b, t, v
 
-    def encode_latents(self, images: torch.Tensor) -> torch.Tensor:
-        """uint8 frames (..., 3, h, w) -> cached-able VAE latents (..., c, h', w') (frozen VAE, no grad)."""
-        if not isinstance(self.backbone, RobotDiftBackbone):
-            raise TypeError(f"{type(self.backbone).__name__} has no latent stage")
+    @property
+    def read_maps(self) -> tuple[str, ...]:
+        """The encoder maps the readout reads (what a frozen-encoder feature cache must hold)."""
+        return tuple(self.config.fpn.maps)
+
+    @torch.no_grad()
+    def encode_inputs(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 frames (..., 3, h, w) -> the encoder's model inputs (..., *) (e.g. VAE latents): the
+        frozen input stage, cached per frame in training when the encoder says it is worth it."""
         lead = images.shape[:-3]
-        x = preprocess_images(images.to(self.device), self.image_size).flatten(0, -4)
-        z = self.backbone.encode_latents(x, "0_1")
+        x = preprocess_images(images.to(self.device), self.encoder.input_size).flatten(0, -4)
+        z = self.encoder.encode_inputs(x)
         return z.reshape(*lead, *z.shape[1:])
+
+    def _encoder_noise(
+        self, x: torch.Tensor, n_frames: int, rng: KeyedRandom | None, generator: Generators
+    ) -> torch.Tensor | None:
+        shape = self.encoder.noise_shape(x) if self.encoder.stochastic else None
+        if shape is None:
+            return None
+        if rng is not None:  # training: keyed per image of each sample
+            return rng.expand(x.shape[0] // len(rng)).randn(shape[1:], STREAM_ENCODER_NOISE)
+        per_frame = x.shape[0] // n_frames
+        if isinstance(generator, Sequence) and not isinstance(generator, torch.Generator):  # one per frame
+            noise = _draw((n_frames, per_frame, *shape[1:]), list(generator), x.device)
+            return noise.flatten(0, 1)
+        return _draw(shape, generator, x.device)
 
     def encode_frames(
         self,
         frames: torch.Tensor | Mapping[str, torch.Tensor],
         tasks: list[str],
-        latents: bool = False,
+        inputs: bool = False,
         extra_maps: tuple[str, ...] = (),
-    ) -> tuple[torch.Tensor, dict[str, Any]]:
-        """Per-frame observation embedding: frames (N, V, 3, h, w) uint8 (or latents (N, V, c, h', w')
-        with `latents=True`) and N instructions -> (e (N, E), backbone features).
+        rng: KeyedRandom | None = None,
+        generator: Generators = None,
+    ) -> tuple[torch.Tensor, EncoderOutput]:
+        """Per-frame observation embedding: frames (N, V, 3, h, w) uint8 (or the encoder's cached
+        inputs (N, V, ...) with `inputs=True`, or cached maps {name: (N, V, C, H, W)}) and N
+        instructions -> (e (N, E), the encoder's output).
 
-        All N*V images go through the backbone in one batched pass; the readout maxes over views.
-        Features: {"maps": {name: (N V, C, H, W)}, and for Robot-DIFT "z0", "text_emb"}.
+        All N*V images go through the encoder in one batched pass; the readout maxes over views. A
+        stochastic encoder's noise is keyed by `rng` (training: one key per image of each sample) or
+        drawn from `generator` (one, or one per frame).
         """
-        precomputed = isinstance(frames, Mapping)  # cached frozen-backbone maps {name: (N, V, C, H, W)}
+        precomputed = isinstance(frames, Mapping)  # cached frozen-encoder maps {name: (N, V, C, H, W)}
         n, v = (next(iter(frames.values())) if precomputed else frames).shape[:2]
         device = self.device
         texts = [task for task in tasks for _ in range(v)]  # caption per image
-        maps = tuple(dict.fromkeys((*(self.fpn.config.maps if self.fpn else ()), *extra_maps)))
-        features: dict[str, Any] = {}
+        maps = tuple(dict.fromkeys((*self.read_maps, *extra_maps)))
         if precomputed:
-            backbone_maps = {k: frames[k].to(device).flatten(0, 1).float() for k in maps}  # (N V, C, H, W)
-        elif isinstance(self.backbone, RobotDiftBackbone):
-            if latents:
-                z0 = frames.to(device).flatten(0, 1).float()  # (N V, c, h', w')
-            else:
-                z0 = self.backbone.encode_latents(
-                    preprocess_images(frames.to(device), self.image_size).flatten(0, 1)
-                )
-            text_emb = self.backbone.text_embeddings(texts, z0.shape[0])
-            backbone_maps = self.backbone.forward_latents(z0, maps=maps, text_emb=text_emb)
-            features.update(z0=z0, text_emb=text_emb)
+            out = EncoderOutput(
+                {k: frames[k].to(device).flatten(0, 1).float() for k in maps}
+            )  # (N V, C, H, W)
         else:
-            if latents:
-                raise ValueError(f"{type(self.backbone).__name__} takes images, not cached latents")
-            flat = preprocess_images(frames.to(device), self.image_size).flatten(0, 1)  # (N V, 3, S, S)
-            backbone_maps = self.backbone(flat, texts)
-        features["maps"] = backbone_maps
-        visual = (
-            self.fpn(backbone_maps) if self.fpn is not None else backbone_maps["res4"]
-        )  # M_v (N V, C, H, W)
-        fused = rearrange(visual, "(n v) c h w -> n v c h w", v=v)
-        text_tokens = self.readout_text(list(tasks)).to(fused.dtype)  # (N, N_l, C_l), cached per instruction
-        return self.readout(fused, text_tokens), features  # (N, E)
+            if inputs:
+                x = frames.to(device).flatten(0, 1).float()  # (N V, ...)
+            else:
+                x = self.encoder.encode_inputs(
+                    preprocess_images(frames.to(device), self.encoder.input_size).flatten(0, 1)
+                )
+            noise = self._encoder_noise(x, n, rng, generator)
+            out = self.encoder.forward_inputs(x, texts, maps, noise)
+        fused = rearrange(self.fpn(out.maps), "(n v) c h w -> n v c h w", v=v)  # M_v
+        text_tokens = self.readout_text(list(tasks)).to(device, fused.dtype)  # (N, N_l, C_l), cached
+        return self.readout(fused, text_tokens), out  # (N, E)
 
     def encode_obs(
-        self, obs: Mapping[str, Any], return_features: bool = False, extra_maps: tuple[str, ...] = ()
+        self,
+        obs: Mapping[str, Any],
+        return_features: bool = False,
+        extra_maps: tuple[str, ...] = (),
+        rng: KeyedRandom | None = None,
+        generator: Generators = None,
     ):
         """Observation batch -> global conditioning (B, To*E (+ To*Ds)).
 
-        Uses OBS_LATENTS (cached VAE latents) when present, else OBS_IMAGES. With
-        `return_features`, also returns the backbone features of the one pass over all B*To*V
-        images (so Stage I aligns exactly the maps the policy used).
+        Uses OBS_FEATURES (cached maps) or OBS_LATENTS (cached encoder inputs) when present, else
+        OBS_IMAGES. With `return_features`, also returns the encoder output of the one pass over all
+        B*To*V images (so Stage I aligns exactly the maps the policy used).
         """
         b, t, v = self._check_obs(obs)
-        cached = OBS_LATENTS in obs
         if OBS_FEATURES in obs:
             frames = {k: m.flatten(0, 1) for k, m in obs[OBS_FEATURES].items()}  # {name: (B To, V, C, H, W)}
         else:
-            frames = obs[OBS_LATENTS if cached else OBS_IMAGES].flatten(0, 1)  # (B To, V, ...)
+            frames = obs[OBS_LATENTS if OBS_LATENTS in obs else OBS_IMAGES].flatten(0, 1)  # (B To, V, ...)
         tasks = [task for task in obs[TASK] for _ in range(t)]
-        emb, features = self.encode_frames(frames, tasks, latents=cached, extra_maps=extra_maps)  # (B To, E)
+        if isinstance(generator, Sequence) and not isinstance(generator, torch.Generator):
+            generator = [g for g in generator for _ in range(t)]  # one per row -> one per frame
+        emb, features = self.encode_frames(
+            frames,
+            tasks,
+            inputs=OBS_LATENTS in obs,
+            extra_maps=extra_maps,
+            rng=rng.expand(t) if rng is not None else None,
+            generator=generator,
+        )  # (B To, E)
         state = None
         if self.use_state:
             state = obs[OBS_STATE].to(emb.device).float()  # (B, To, Ds)
-            if state.shape != (b, t, self.config.state_dim) or not torch.isfinite(state).all():
+            if state.shape != (b, t, self.config.state_dim):
                 raise ValueError(
-                    f"{OBS_STATE} must be finite (B={b}, To={t}, Ds={self.config.state_dim}); got {tuple(state.shape)}"
+                    f"{OBS_STATE} must be (B={b}, To={t}, Ds={self.config.state_dim}); got {tuple(state.shape)}"
                 )
+            if state.device.type != "meta" and not torch.isfinite(state).all():
+                raise ValueError(f"{OBS_STATE} must be finite")
         cond = self.conditioning(rearrange(emb, "(b t) e -> b t e", b=b), state)
         return (cond, features) if return_features else cond
 
@@ -353,34 +380,41 @@ class RobotDiftPolicy(nn.Module):
     def compute_loss(
         self,
         batch: Mapping[str, Any],
+        rng: KeyedRandom | None = None,
         generator: torch.Generator | None = None,
         extra_maps: tuple[str, ...] = (),
-    ) -> tuple[torch.Tensor, dict[str, Any]]:
-        """L_policy (epsilon MSE on normalised actions) and the backbone features for alignment."""
+    ) -> tuple[torch.Tensor, EncoderOutput]:
+        """L_policy (epsilon MSE on normalised actions) and the encoder output (for Stage I alignment).
+
+        `rng` (KeyedRandom over the batch's samples) keys every draw - the action noise and diffusion
+        step of each of the k noise samples per observation, and a stochastic encoder's noise - so the
+        loss does not depend on how a global batch is split; without it they come from `generator`.
+        """
         if ACTION not in batch:
             raise KeyError(f"training batch lacks {ACTION!r}")
-        cond, features = self.encode_obs(batch, return_features=True, extra_maps=extra_maps)
+        cond, features = self.encode_obs(batch, True, extra_maps, rng=rng, generator=generator)
         actions = self.normalize_actions(batch[ACTION].to(cond.device).float())  # (B, H, Da)
         if actions.shape[1:] != (self.horizon, self.action_dim):
             raise ValueError(
                 f"{ACTION} must be (B, H={self.horizon}, Da={self.action_dim}); got {tuple(actions.shape)}"
             )
+        noise = timesteps = None
+        if rng is not None:
+            draws = rng.expand(self.head.config.noise_samples_per_obs)  # k noise draws per observation
+            noise = draws.randn((self.horizon, self.action_dim), STREAM_ACTION_NOISE)
+            timesteps = draws.randint(0, self.head.config.num_train_timesteps, STREAM_ACTION_TIMESTEP)
         pad = batch.get(ACTION_IS_PAD)
-        loss = self.head.loss(cond, actions, pad.to(cond.device) if pad is not None else None, generator)
-        return loss, features
+        pad = pad.to(cond.device) if pad is not None else None
+        return self.head.loss(cond, actions, pad, generator, noise, timesteps), features
 
     @torch.no_grad()
-    def predict_trajectory(
-        self, obs: Mapping[str, Any], generator: torch.Generator | None = None
-    ) -> torch.Tensor:
-        """(B, H, Da) raw actions."""
-        cond = self.encode_obs(obs)
+    def predict_trajectory(self, obs: Mapping[str, Any], generator: Generators = None) -> torch.Tensor:
+        """(B, H, Da) raw actions. `generator`: one, or one per batch row (rows then independent)."""
+        cond = self.encode_obs(obs, generator=generator)
         return self.unnormalize_actions(self.head.sample(cond, generator))
 
     @torch.no_grad()
-    def predict_action_chunk(
-        self, obs: Mapping[str, Any], generator: torch.Generator | None = None
-    ) -> torch.Tensor:
+    def predict_action_chunk(self, obs: Mapping[str, Any], generator: Generators = None) -> torch.Tensor:
         """(B, Ta, Da): predicted indices To-1 .. To-1+Ta-1, as Diffusion Policy executes them."""
         start = self.n_obs_steps - 1
         return self.predict_trajectory(obs, generator)[:, start : start + self.n_action_steps]
@@ -388,26 +422,33 @@ class RobotDiftPolicy(nn.Module):
     # -- planning from episode histories (evaluation, serving) -----------------------------------
     @torch.inference_mode()
     def embed_histories(
-        self, histories: Sequence[ObservationHistory], tasks: Sequence[str]
+        self, histories: Sequence[ObservationHistory], tasks: Sequence[str], generator: Generators = None
     ) -> tuple[torch.Tensor, int]:
         """Per-frame embeddings (B, To, E) of B histories, conditioned on each row's instruction, and
         how many frames had to be embedded now: frames embedded by an earlier plan (for the same
-        instruction) are reused, and all new frames of all rows go through the backbone in one pass."""
+        instruction) are reused, and all new frames of all rows go through the encoder in one pass."""
         windows = [h.window for h in histories]
-        todo: dict[tuple[int, str], tuple[Frame, str]] = {}
-        for window, task in zip(windows, tasks, strict=True):
+        per_row = isinstance(generator, Sequence) and not isinstance(generator, torch.Generator)
+        todo: dict[tuple[int, str], tuple[Frame, str, Any]] = {}
+        for row, (window, task) in enumerate(zip(windows, tasks, strict=True)):
             for frame in window:
                 if task not in frame.embeddings:
-                    todo.setdefault((id(frame), task), (frame, task))
+                    todo.setdefault(
+                        (id(frame), task), (frame, task, generator[row] if per_row else generator)
+                    )
         if todo:
-            frames, frame_tasks = zip(*todo.values(), strict=True)
-            emb, _ = self.encode_frames(torch.stack([f.images for f in frames]), list(frame_tasks))  # (M, E)
+            frames, frame_tasks, gens = zip(*todo.values(), strict=True)
+            emb, _ = self.encode_frames(
+                torch.stack([f.images for f in frames]),
+                list(frame_tasks),
+                generator=list(gens) if per_row else generator,
+            )  # (M, E)
             for frame, task, e in zip(frames, frame_tasks, emb, strict=True):
                 frame.embeddings[task] = e
         emb = torch.stack(
             [torch.stack([f.embeddings[t] for f in w]) for w, t in zip(windows, tasks, strict=True)]
-        )  # (B, To, E)
-        return emb, len(todo)
+        )
+        return emb, len(todo)  # (B, To, E)
 
     def history_state(self, histories: Sequence[ObservationHistory]) -> torch.Tensor | None:
         """(B, To, Ds) raw proprioception of the histories' windows (None without proprioception)."""
@@ -417,69 +458,61 @@ class RobotDiftPolicy(nn.Module):
 
     @torch.inference_mode()
     def plan(
-        self,
-        histories: Sequence[ObservationHistory],
-        tasks: Sequence[str],
-        generator: torch.Generator | Sequence[torch.Generator] | None = None,
+        self, histories: Sequence[ObservationHistory], tasks: Sequence[str], generator: Generators = None
     ) -> torch.Tensor:
         """(B, H, Da) raw actions: `predict_trajectory` of the collated histories, each frame embedded once."""
-        emb, _ = self.embed_histories(histories, tasks)
+        emb, _ = self.embed_histories(histories, tasks, generator)
         cond = self.conditioning(emb, self.history_state(histories))
         return self.unnormalize_actions(self.head.sample(cond, generator))
 
     # -- persistence ------------------------------------------------------------------------------
     def _own_state(self) -> dict[str, torch.Tensor]:
-        # a Robot-DIFT backbone is saved as its own diffusers folder; any other backbone goes in here
-        skip = (
-            ("backbone.", "readout_text.")
-            if isinstance(self.backbone, RobotDiftBackbone)
-            else ("readout_text.",)
-        )
+        skip = ("encoder.", "readout_text.")  # saved as their own folders
         return {k: v.detach().contiguous() for k, v in self.state_dict().items() if not k.startswith(skip)}
 
     def save_pretrained(self, path: str | os.PathLike) -> Path:
-        """Whole policy, written atomically: policy_config.json, policy.safetensors, readout_text/,
-        and for Robot-DIFT backbone/ (the deployable backbone folder)."""
+        """The whole policy, written atomically: policy_config.json, policy.safetensors (readout, head,
+        normalisation), encoder/ (the encoder's export folder) and readout_text/."""
         path = Path(path)
         with atomic_dir(path) as tmp:
-            if isinstance(self.backbone, RobotDiftBackbone):
-                self.backbone.save_pretrained(tmp / "backbone")
-            self.readout_text.text_model.save_pretrained(tmp / "readout_text" / "text_encoder")
-            self.readout_text.tokenizer.save_pretrained(tmp / "readout_text" / "tokenizer")
+            self.encoder.save_pretrained(tmp / ENCODER_DIR)
+            self.readout_text.text_model.save_pretrained(tmp / READOUT_TEXT_DIR / "text_encoder")
+            self.readout_text.tokenizer.save_pretrained(tmp / READOUT_TEXT_DIR / "tokenizer")
             save_file(self._own_state(), str(tmp / POLICY_WEIGHTS))
-            config = self.config.to_dict()
-            config.update(
-                backbone_dir=None, sd_source=None, clip_text_source=None
-            )  # resolved to the subfolders
-            (tmp / POLICY_CONFIG).write_text(json.dumps(config, indent=2))
+            config = self.config.replace(
+                encoder=self.config.encoder.replace(source=ENCODER_DIR),
+                clip_text_source=READOUT_TEXT_DIR,
+                init_fpn_from_export=False,
+            )
+            write_json_atomic(tmp / POLICY_CONFIG, config.to_dict())
         return path
 
-    def save_backbone(self, path: str | os.PathLike) -> Path:
-        """The deployable Robot-DIFT backbone: Student (+ VAE, text encoder) and this S2-FPN; no Teacher/heads."""
-        return self.backbone.save_pretrained(path, fpn=self.fpn, fpn_config=asdict(self.config.fpn))
+    def save_encoder_export(self, path: str | os.PathLike) -> Path:
+        """The deployable backbone of a Stage I run: the encoder (no Teacher, no heads) and this S2-FPN."""
+        if isinstance(self.fpn, S2FPN):
+            return self.encoder.save_pretrained(
+                path,
+                extras={"fpn": self.config.fpn.to_dict(), "readout_kind": self.config.readout_kind},
+                tensors={FPN_FILE: self.fpn.state_dict()},
+            )
+        return self.encoder.save_pretrained(path)
 
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike, **config_overrides) -> RobotDiftPolicy:
-        path = Path(path)
-        for name in (POLICY_CONFIG, POLICY_WEIGHTS, "readout_text"):
+    def from_pretrained(cls, source: str | os.PathLike, **config_overrides) -> RobotDiftPolicy:
+        """A saved policy from a folder or a hub id (through huggingface_hub), in eval mode."""
+        path = resolve_source(source, "policy")
+        for name in (POLICY_CONFIG, POLICY_WEIGHTS, READOUT_TEXT_DIR, ENCODER_DIR):
             if not (path / name).exists():
-                raise FileNotFoundError(f"{str(path)!r} is not a saved Robot-DIFT policy: missing {name}")
+                raise FileNotFoundError(f"{str(source)!r} is not a saved policy: missing {name}")
         data = json.loads((path / POLICY_CONFIG).read_text())
+        data["encoder"] = {**data["encoder"], "source": str(path / ENCODER_DIR)}
+        data["clip_text_source"] = str(path / READOUT_TEXT_DIR)
+        data["init_fpn_from_export"] = False
         data.update(config_overrides)
         config = PolicyConfig.from_dict(data)
-        if config.encoder == "robot_dift":
-            if not (path / "backbone").is_dir():
-                raise FileNotFoundError(f"{str(path)!r} is not a saved Robot-DIFT policy: missing backbone/")
-            backbone, _, _ = RobotDiftBackbone.from_pretrained(path / "backbone")
-        else:
-            backbone = None  # built from the config; its weights are in policy.safetensors
-        readout_text = CachedTextEncoder(*load_clip_text(path / "readout_text"))
-        policy = cls(config, backbone=backbone, readout_text=readout_text)
+        policy = cls(config)
         missing, unexpected = policy.load_state_dict(load_file(str(path / POLICY_WEIGHTS)), strict=False)
-        frozen_parts = (
-            ("backbone.", "readout_text.") if config.encoder == "robot_dift" else ("readout_text.",)
-        )
-        missing = [k for k in missing if not k.startswith(frozen_parts)]
+        missing = [k for k in missing if not k.startswith(("encoder.", "readout_text."))]
         if missing or unexpected:
             raise ValueError(
                 f"{path / POLICY_WEIGHTS}: missing tensors {missing[:5]}, unexpected {unexpected[:5]}"

@@ -24,13 +24,14 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
+from robot_dift.config import Config, set_frozen
 from robot_dift.readout.rope2d import RoPE2D, grid_positions
 
 ROPE_MODES = ("keys", "keys_values", "none")
 
 
-@dataclass
-class ReadoutConfig:
+@dataclass(frozen=True)
+class ReadoutConfig(Config):
     width: int = 256  # C
     heads: int = 8
     layers: int = 1  # Transformer blocks after the view max
@@ -42,7 +43,7 @@ class ReadoutConfig:
     dropout: float = 0.0
 
     def __post_init__(self):
-        self.mlp_hidden = tuple(self.mlp_hidden)
+        set_frozen(self, "mlp_hidden", tuple(self.mlp_hidden))
         if self.width % self.heads:
             raise ValueError(f"{self.width=} must be divisible by {self.heads=}")
         if self.rope not in ROPE_MODES:

@@ -23,18 +23,20 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from robot_dift.config import Config, set_frozen
+
 FPNMode = Literal["s2fpn", "single", "concat"]
 
 
-@dataclass
-class FPNConfig:
+@dataclass(frozen=True)
+class FPNConfig(Config):
     maps: tuple[str, ...] = ("us3", "us6", "us8")  # coarse to fine
     width: int = 256  # C
     mode: FPNMode = "s2fpn"
     groups: int = 32  # GroupNorm groups
 
     def __post_init__(self):
-        self.maps = tuple(self.maps)
+        set_frozen(self, "maps", tuple(self.maps))
         if self.mode not in ("s2fpn", "single", "concat"):
             raise ValueError(f"{self.mode=}; allowed: 's2fpn', 'single', 'concat'")
         if not self.maps:

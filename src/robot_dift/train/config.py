@@ -1,0 +1,94 @@
+"""The training job's configuration: what to train (policy, distillation), how (optim), on what (data),
+and how it runs (run). Resolved once from a preset (`robot_dift.presets.resolve_train`) or read
+from a file (`robot-dift train --config cfg.json`); written next to every checkpoint.
+
+    stage1 (teacher-anchored adaptation): L = L_policy + lambda(t) L_align (Eq. 4); the encoder,
+           its projection heads, the readout and the head train; the Teacher is frozen.
+    stage2 (downstream policy learning): the encoder is frozen (unless it trains from scratch);
+           the readout and the diffusion policy train. L = L_policy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from robot_dift.config import Config, set_frozen
+from robot_dift.distill.manifold import DistillConfig
+from robot_dift.encoders import ENCODERS, get_spec
+from robot_dift.policy.policy import PolicyConfig
+from robot_dift.train.runner import RunConfig
+
+Stage = Literal["stage1", "stage2"]
+
+
+@dataclass(frozen=True)
+class OptimConfig(Config):
+    batch_size: int = 32  # effective global batch (256 in the paper)
+    grad_accum: int = 1  # micro-batches per optimiser step (the global batch stays batch_size)
+    lr: float = 1e-4
+    lr_end_factor: float = 0.1  # linear decay to lr * end_factor over T
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    mixed_precision: Literal["no", "bf16"] = "no"  # bf16 autocast, fp32 weights
+    ema_power: float = 0.75
+
+    def __post_init__(self):
+        for name in ("batch_size", "grad_accum"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.mixed_precision not in ("no", "bf16"):
+            raise ValueError(f"mixed_precision={self.mixed_precision!r}; allowed: 'no', 'bf16'")
+        if not self.lr > 0 or not 0 < self.lr_end_factor <= 1:
+            raise ValueError(
+                f"need lr > 0 and 0 < lr_end_factor <= 1; got lr={self.lr}, lr_end_factor={self.lr_end_factor}"
+            )
+        if not self.grad_clip > 0:
+            raise ValueError(f"grad_clip={self.grad_clip} must be > 0")
+
+
+@dataclass(frozen=True)
+class DataConfig(Config):
+    paths: tuple[str, ...]  # robomimic HDF5 files and/or LeRobot v3 folders
+    cameras: tuple[str, ...] | None = None  # None: the first dataset's cameras
+    feature_cache: bool = True  # cache frozen parts per frame: encoder inputs (VAE latents) / frozen maps
+    cache_dir: str | None = None  # default: <out>/cache
+
+    def __post_init__(self):
+        paths = (self.paths,) if isinstance(self.paths, str) else self.paths
+        set_frozen(self, "paths", tuple(str(p) for p in paths))
+        if not self.paths:
+            raise ValueError("no training data: give at least one dataset path")
+        if self.cameras is not None:
+            set_frozen(self, "cameras", tuple(self.cameras))
+
+
+@dataclass(frozen=True)
+class TrainConfig(Config):
+    stage: Stage
+    policy: PolicyConfig
+    data: DataConfig
+    run: RunConfig
+    optim: OptimConfig = OptimConfig()
+    distill: DistillConfig | None = None  # Stage I only; lambda_mode "none": no alignment
+
+    def __post_init__(self):
+        if self.stage not in ("stage1", "stage2"):
+            raise ValueError(f"stage={self.stage!r}; allowed: 'stage1', 'stage2'")
+        spec = get_spec(self.policy.encoder.name)
+        if self.stage == "stage1":
+            if not spec.stage1:
+                raise ValueError(
+                    f"stage1 adapts an encoder against its Teacher; {spec.name!r} has none (with a Teacher: "
+                    f"{', '.join(n for n, s in ENCODERS.items() if s.stage1)})"
+                )
+            if self.distill is None:
+                raise ValueError("stage1 needs a distill config (lambda_mode 'none' for no alignment)")
+            if self.policy.freeze_encoder:
+                raise ValueError("stage1 trains the encoder: policy.freeze_encoder must be False")
+        elif self.distill is not None:
+            raise ValueError("stage2 has no alignment: distill must be None")
+        if self.optim.batch_size % self.optim.grad_accum:
+            raise ValueError(
+                f"batch_size={self.optim.batch_size} must be divisible by grad_accum={self.optim.grad_accum}"
+            )
