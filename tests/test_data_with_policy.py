@@ -21,9 +21,9 @@ pytestmark = pytest.mark.slow
 
 
 def test_windows_and_latent_cache_drive_compute_loss(tmp_path):
-    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
+    from helpers import tiny_policy
 
-    policy = RobotDiftPolicy(PolicyConfig(preset="tiny"))
+    policy = tiny_policy()
     S = policy.image_size
     rng = np.random.default_rng(0)
     eps = [
@@ -50,15 +50,15 @@ def test_windows_and_latent_cache_drive_compute_loss(tmp_path):
     def encode(frames):  # (n, h, w, 3) uint8 as read -> (n, c, h', w'), resized like the windows
         from robot_dift.data.windows import resize_frames
 
-        return policy.encode_latents(resize_frames(frames, (S, S)))
+        return policy.encode_inputs(resize_frames(frames, (S, S)))
 
     cache = FrameFeatureCache(
-        tmp_path / "cache", reader.fingerprint, model_fingerprint(policy.backbone.latents), {"size": S}
+        tmp_path / "cache", reader.fingerprint, model_fingerprint(policy.encoder.latents), {"size": S}
     )
     cache.build(reader, encode, cameras=policy.camera_names, progress=False)
     latent_ds = WindowedDataset(reader, WindowConfig(cameras=policy.camera_names), feature_cache=cache)
     latents = collate_windows([latent_ds[k] for k in (0, 7)])
     with torch.no_grad():
-        direct = policy.encode_latents(images[OBS_IMAGES])  # (B, To, V, c, h', w')
+        direct = policy.encode_inputs(images[OBS_IMAGES])  # (B, To, V, c, h', w')
     torch.testing.assert_close(latents[OBS_LATENTS], direct, atol=1e-4, rtol=1e-4)
     assert torch.isfinite(policy.compute_loss(latents)[0])

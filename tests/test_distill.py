@@ -142,8 +142,12 @@ def test_lambda_schedule_eq4():
         alignment_weight(1, T, mode="cosine")
 
 
-def test_distill_config_validation():
-    with pytest.raises(ValueError, match="us12"):
-        DistillConfig(maps=("us12",))
+def test_distill_config_validation(tiny_components):
+    with pytest.raises(ValueError, match="us12.*do not exist in the Teacher"):
+        ManifoldDistillation.from_student(
+            tiny_components.unet, tiny_components.scheduler, DistillConfig(maps=("us12",))
+        )
+    with pytest.raises(ValueError, match="non-empty and distinct"):
+        DistillConfig(maps=("us3", "us3"))
     with pytest.raises(ValueError, match="lambda_mode"):
         DistillConfig(lambda_mode="linear")

@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 import torch
+from helpers import tiny_policy
 
 from robot_dift.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_IS_PAD, OBS_STATE, TASK
 from robot_dift.policy.history import ObservationHistory, collate
 from robot_dift.policy.inference import plan_trajectories
-from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
 
 CAMS = ("corner", "gripperPOV")
 
@@ -17,7 +17,7 @@ def _cams(value: int, size: int = 64) -> dict:
 @pytest.fixture(scope="module")
 def policy():
     torch.manual_seed(0)
-    p = RobotDiftPolicy(PolicyConfig(preset="tiny", camera_names=CAMS, use_state=True, state_dim=3)).eval()
+    p = tiny_policy(camera_names=CAMS, use_state=True, state_dim=3).eval()
     p.set_normalization([-2.0, -1.0, 0.0, 0.0], [2.0, 1.0, 1.0, 5.0], [-1.0, 0.0, -3.0], [1.0, 2.0, 3.0])
     return p
 

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import tiny_policy
 
 from robot_dift.constants import OBS_IMAGES, OBS_STATE, TASK
 from robot_dift.policy.inference import InferenceSession, prepare_for_inference
-from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
 
 CAMS = ("corner", "gripperPOV")
 
@@ -25,7 +25,7 @@ def _one_thread():
 @pytest.fixture(scope="module")
 def policy():
     torch.manual_seed(0)
-    p = RobotDiftPolicy(PolicyConfig(preset="tiny", camera_names=CAMS, use_state=True, state_dim=3)).eval()
+    p = tiny_policy(camera_names=CAMS, use_state=True, state_dim=3).eval()
     p.set_normalization([-2.0, -1.0, 0.0, 0.0], [2.0, 1.0, 1.0, 5.0], [-1.0, 0.0, -3.0], [1.0, 2.0, 3.0])
     return p
 
@@ -55,43 +55,43 @@ def test_bf16_error_of_features_and_actions_is_bounded(policy):
         emb16, feats16 = fast.encode_frames(frames, tasks)
         act32 = policy.predict_trajectory(obs, torch.Generator().manual_seed(3))
         act16 = fast.predict_trajectory(obs, torch.Generator().manual_seed(3))
-    assert feats16["maps"]["us8"].dtype == torch.bfloat16 and emb16.dtype == torch.float32
+    assert feats16.maps["us8"].dtype == torch.bfloat16 and emb16.dtype == torch.float32
     # measured on the tiny random-weight preset (seeds 0-5): z0 0.9%, maps 4.6-7.7% (us3 worst; the
     # tiny U-Net's one-channel GroupNorm groups amplify rounding), embedding 0.5%, actions 0.15%
-    assert 1e-4 < _rel(feats16["z0"], feats32["z0"]) < 0.02
+    assert 1e-4 < _rel(feats16.inputs, feats32.inputs) < 0.02
     for name in ("us3", "us6", "us8"):
-        assert 1e-3 < _rel(feats16["maps"][name], feats32["maps"][name]) < 0.10, name
+        assert 1e-3 < _rel(feats16.maps[name], feats32.maps[name]) < 0.10, name
     assert 1e-4 < _rel(emb16, emb32) < 0.02
     assert 1e-5 < _rel(act16, act32) < 0.01
 
 
 def test_prepare_keeps_head_normalisation_and_rope_in_fp32(policy):
     fast = prepare_for_inference(copy.deepcopy(policy), "bf16")
-    assert fast.backbone.student.unet.dtype == torch.bfloat16
-    assert fast.backbone.latents.vae.dtype == torch.bfloat16
+    assert fast.encoder.student.unet.dtype == torch.bfloat16
+    assert fast.encoder.latents.vae.dtype == torch.bfloat16
     assert next(fast.readout.parameters()).dtype == torch.bfloat16
     assert all(p.dtype == torch.float32 for p in fast.head.parameters())
     assert fast.action_norm.min.dtype == torch.float32 and fast.state_norm.max.dtype == torch.float32
     assert fast.readout.cross_attn.rope.inv_freq.dtype == torch.float32
-    assert fast.backbone.student.timestep.dtype == torch.float32
+    assert fast.encoder.student.timestep.dtype == torch.float32
     assert not any(p.requires_grad for p in fast.parameters()) and not fast.training
     # re-preparing in fp32 removes the embedding cast hook and casts back
     prepare_for_inference(fast, "fp32")
-    assert fast.backbone.student.unet.dtype == torch.float32 and not fast.readout._forward_hooks
+    assert fast.encoder.student.unet.dtype == torch.float32 and not fast.readout._forward_hooks
 
 
 def test_prepare_sets_sdpa_attention(policy):
     from diffusers.models.attention_processor import AttnProcessor, AttnProcessor2_0
 
     p = copy.deepcopy(policy)
-    p.backbone.student.unet.set_attn_processor(AttnProcessor())
-    p.backbone.text.text_model.set_attn_implementation("eager")
+    p.encoder.student.unet.set_attn_processor(AttnProcessor())
+    p.encoder.text.text_model.set_attn_implementation("eager")
     prepare_for_inference(p, "fp32")
-    procs = list(p.backbone.student.unet.attn_processors.values()) + list(
-        p.backbone.latents.vae.attn_processors.values()
+    procs = list(p.encoder.student.unet.attn_processors.values()) + list(
+        p.encoder.latents.vae.attn_processors.values()
     )
     assert procs and all(isinstance(x, AttnProcessor2_0) for x in procs)
-    assert p.backbone.text.text_model.config._attn_implementation == "sdpa"
+    assert p.encoder.text.text_model.config._attn_implementation == "sdpa"
     assert p.readout_text.text_model.config._attn_implementation == "sdpa"
 
 
@@ -133,7 +133,7 @@ def test_session_equals_predict_trajectory(policy):
 
 def test_history_reuse_runs_the_backbone_once_per_new_frame(policy):
     images_seen = []
-    handle = policy.backbone.student.register_forward_hook(lambda m, i, o: images_seen.append(i[0].shape[0]))
+    handle = policy.encoder.student.register_forward_hook(lambda m, i, o: images_seen.append(i[0].shape[0]))
     try:
         session = InferenceSession(policy)
         frames = _frames(5, seed=2)

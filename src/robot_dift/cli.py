@@ -14,7 +14,8 @@ import sys
 
 # command -> (module exposing register_cli, one-line summary)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "extract": ("robot_dift.backbone.extract", "named Student feature maps of images -> safetensors"),
+    "encoders": ("robot_dift.encoders.cli", "the encoder registry: names, maps, readouts, sources"),
+    "extract": ("robot_dift.encoders.extract", "named feature maps of images (any encoder) -> safetensors"),
     "demos": ("robot_dift.sim.demos", "scripted-expert MetaWorld demonstrations -> robomimic HDF5"),
     "eval": ("robot_dift.eval.rollout", "closed-loop evaluation of a policy on a task suite"),
     "serve": ("robot_dift.serve.server", "websocket policy server (openpi wire convention)"),

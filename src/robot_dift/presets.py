@@ -240,7 +240,7 @@ def resolve_train(
     *,
     data: tuple[str, ...],
     out: str,
-    encoder: str = "robot-dift",
+    encoder: str | None = None,
     encoder_source: str | None = None,
     encoder_fields: dict[str, Any] | None = None,
     readout_kind: str = "s2fpn",
@@ -249,11 +249,15 @@ def resolve_train(
     clip_text: str | None = None,
     overrides: dict[str, Any] | None = None,
 ) -> TrainConfig:
-    """A complete `TrainConfig` for `stage`: the preset's recipe for that stage, the encoder and its
-    readout, then `overrides` (dotted paths such as "optim.lr" or "policy.head.num_inference_steps")."""
+    """A complete `TrainConfig` for `stage`: the preset's recipe for that stage, the encoder (None:
+    the `encoder_source` export's own, else robot-dift) and its readout, then `overrides` (dotted
+    paths such as "optim.lr" or "policy.head.num_inference_steps")."""
     preset = get_preset(preset) if isinstance(preset, str) else preset
     if stage not in ("stage1", "stage2"):
         raise ValueError(f"stage={stage!r}; allowed: 'stage1', 'stage2'")
+    if encoder is None:  # an export names its own encoder; otherwise the paper's
+        exported = export_config(encoder_source) if encoder_source else None
+        encoder = exported.name if exported is not None else "robot-dift"
     spec = get_spec(encoder)
     enc = resolve_encoder(preset, encoder, encoder_source, **(encoder_fields or {}))
     if stage == "stage1" and not spec.stage1:

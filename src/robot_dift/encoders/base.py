@@ -223,7 +223,7 @@ class Encoder(nn.Module, ABC):
                 save_file(
                     {k: v.detach().contiguous() for k, v in group.items()}, str(tmp / f"{name}.safetensors")
                 )
-            write_encoder_json(tmp, self.config.replace(source=None), extras)
+            write_encoder_json(tmp, self.config.replace(source=None, input_size=self.input_size), extras)
         return path
 
     @classmethod

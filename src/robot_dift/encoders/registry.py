@@ -60,11 +60,16 @@ class EncoderSpec:
     reference: str = ""
     notes: str = ""
     channels: Callable[[], dict[str, int]] | None = field(default=None, compare=False)
+    labeller: Callable[[EncoderConfig], str] | None = field(default=None, compare=False)  # name for a config
 
     def __post_init__(self):
         bad = [r for r in self.readouts if r not in READOUTS]
         if bad:
             raise ValueError(f"{self.name}: unknown readouts {bad}; allowed: {READOUTS}")
+
+    def label(self, config: EncoderConfig) -> str:
+        """The table name of one configuration (e.g. a ResNet's width)."""
+        return self.labeller(config) if self.labeller is not None else self.display
 
     def config(self, scale: Literal["paper", "tiny"] = "tiny", **fields: Any) -> EncoderConfig:
         base = self.paper if scale == "paper" else self.tiny
@@ -222,6 +227,9 @@ ENCODERS: dict[str, EncoderSpec] = {
             stage2="train",
             reference="Chi et al. 2023 (Diffusion Policy's encoder; width 32 = ResNet-18/2)",
             channels=lambda: ResNetEncoder(ResNetConfig()).map_channels(),
+            labeller=lambda c: (
+                "DP ResNet-18-GN" + ("" if c.width == 64 else f"/{64 // c.width} (width {c.width})")
+            ),
         ),
     ]
 }

@@ -201,10 +201,8 @@ class RobotDiftPolicy(nn.Module):
 
     @property
     def name(self) -> str:
-        width = getattr(self.config.encoder, "width", 64)
-        suffix = f"/{64 // width} (width {width})" if self.spec.name == "resnet18-gn" and width != 64 else ""
         readout = "" if self.config.readout_kind == "s2fpn" else f" [{self.config.readout_kind}]"
-        return f"{self.spec.display}{suffix}{readout}"
+        return f"{self.spec.label(self.config.encoder)}{readout}"
 
     def reset(self) -> None:
         """No per-episode state: the observation history is passed in each batch."""

@@ -112,12 +112,11 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if not args.data or not args.out:
         raise ValueError("give --data and --out (or --config FILE)")
     encoder = args.encoder
-    if encoder is None:
-        exported = export_config(source) if source else None
-        encoder = exported.name if exported is not None else "robot-dift"
-    spec = get_spec(encoder)
+    if encoder is None and source:
+        exported = export_config(source)
+        encoder = exported.name if exported is not None else None
     fields = _pairs(args.encoder_opt, "--encoder-opt")
-    if args.size is not None and spec.input_follows_frames:
+    if args.size is not None and get_spec(encoder or "robot-dift").input_follows_frames:
         fields.setdefault("input_size", args.size)
     overrides = flag_overrides(args)
     stage1_only = sorted(path.split(".", 1)[1] for path in overrides if path.startswith("distill."))

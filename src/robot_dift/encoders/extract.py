@@ -1,9 +1,12 @@
-"""`robot-dift extract`: named Student feature maps of images, saved as safetensors.
+"""`robot-dift extract`: named feature maps of images from any registry encoder, saved as safetensors.
 
     robot-dift extract img1.png img2.jpg --prompt "press the button" --maps us3,us6,us8 --out feats.safetensors
+    robot-dift extract frame.png --backbone runs/stage1/backbone_ema --out f.safetensors   # a Stage I export
+    robot-dift extract frame.png --encoder dinov2 --preset paper --maps L2,L11 --out f.safetensors
 
 Each image is one batch entry; the file holds one (N, C, H, W) float32 tensor per requested map
-(any of mid, us1 ... us10), plus the image paths and settings in its metadata. The same inputs
+(the encoder's names: mid, us1 ... us10 for the U-Nets, L<i> for ViTs ...), plus the image paths
+and settings in its metadata. The same inputs
 give a byte-identical file (the header's keys are sorted; see `save_safetensors_canonical`).
 """
 
@@ -18,8 +21,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors.torch import save as safetensors_bytes
-
-from robot_dift.constants import UNET_MAP_NAMES
 
 
 def load_images(paths: list[str], size: int) -> torch.Tensor:
@@ -71,40 +72,45 @@ def save_safetensors_canonical(
 
 def parse_maps(text: str) -> tuple[str, ...]:
     maps = tuple(m.strip() for m in text.split(",") if m.strip())
-    bad = [m for m in maps if m not in UNET_MAP_NAMES]
-    if bad or not maps:
-        raise argparse.ArgumentTypeError(
-            f"unknown map(s) {bad or text!r}; choose from {', '.join(UNET_MAP_NAMES)}"
-        )
+    if not maps:
+        raise argparse.ArgumentTypeError(f"no map names in {text!r}; e.g. us3,us6,us8")
     return maps
 
 
-def run(args: argparse.Namespace) -> int:
-    from robot_dift.backbone.robot_dift import RobotDiftBackbone
-    from robot_dift.presets import get_preset, resolve_sd_source
+def build_from_args(args: argparse.Namespace):
+    """The encoder to extract with: an export folder (--backbone), else the registry entry at the preset."""
+    from robot_dift.encoders import build_encoder, load_encoder
+    from robot_dift.presets import resolve_encoder
 
-    t0 = time.perf_counter()
     if args.backbone:
-        backbone, _, _ = RobotDiftBackbone.from_pretrained(args.backbone)
-        source = args.backbone
-        default_size = 256
-    else:
-        preset = get_preset(args.preset)
-        source = resolve_sd_source(preset)
-        backbone = RobotDiftBackbone.from_source(source)
-        default_size = preset.image_size
-    size = args.size or default_size
-    backbone.eval()
+        return load_encoder(args.backbone), args.backbone
+    config = resolve_encoder(args.preset, args.encoder, args.encoder_source)
+    return build_encoder(config), config.source or f"{args.encoder} (random weights, {args.preset} scale)"
+
+
+def run(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    encoder, source = build_from_args(args)
+    encoder.eval()
+    maps = encoder.check_maps(args.maps or encoder.maps)
+    size = args.size or encoder.input_size  # an export records the size it was trained at
     images = load_images(args.images, size)  # (N, 3, S, S) uint8
     with torch.inference_mode():
-        feats = backbone(images, [args.prompt] * len(images), maps=args.maps, input_range="uint8")
+        x = images.float().div(255.0)
+        noise = None
+        if encoder.stochastic:  # e.g. raw DIFT: a fixed seed makes the file reproducible
+            inputs = encoder.encode_inputs(x)
+            g = torch.Generator().manual_seed(args.seed)
+            noise = torch.randn(encoder.noise_shape(inputs), generator=g)
+        feats = encoder(x, [args.prompt] * len(images), maps=maps, noise=noise)
     out = Path(args.out)
     meta = {
         "images": json.dumps(args.images),
         "prompt": args.prompt,
+        "encoder": encoder.config.name,
         "source": str(source),
         "size": str(size),
-        "maps": ",".join(args.maps),
+        "maps": ",".join(maps),
     }
     save_safetensors_canonical({k: v.float().contiguous() for k, v in feats.items()}, out, meta)
     print(f"{'map':<6} {'shape (N, C, H, W)':<24}")
@@ -115,6 +121,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register_cli(subparsers) -> None:
+    from robot_dift.encoders import ENCODERS
+    from robot_dift.presets import PRESETS
+
     p = subparsers.add_parser(
         "extract",
         help=__doc__.splitlines()[0],
@@ -123,29 +132,35 @@ def register_cli(subparsers) -> None:
     )
     p.add_argument("images", nargs="+", help="PNG/JPEG image files; each becomes one batch entry")
     p.add_argument(
-        "--prompt", default="", help="caption conditioning the Student U-Net (default: empty prompt)"
-    )
-    src = p.add_mutually_exclusive_group()
-    src.add_argument(
-        "--preset",
-        default="tiny",
-        choices=["tiny", "paper"],
-        help="fresh Student from the preset's diffusion model (paper = SD2.1 via from_pretrained)",
-    )
-    src.add_argument(
-        "--backbone", metavar="DIR", help="an exported Robot-DIFT backbone folder (Stage I output)"
+        "--prompt", default="", help="caption conditioning text-conditioned encoders (default: empty)"
     )
     p.add_argument(
-        "--maps",
-        type=parse_maps,
-        default=("us3", "us6", "us8"),
-        help=f"comma-separated maps from {', '.join(UNET_MAP_NAMES)} (default us3,us6,us8)",
+        "--encoder",
+        default="robot-dift",
+        choices=list(ENCODERS),
+        help="registry encoder (default robot-dift)",
+    )
+    p.add_argument(
+        "--preset",
+        default="tiny",
+        choices=list(PRESETS),
+        help="scale of a fresh encoder (paper = SD2.1 / hub checkpoints via from_pretrained)",
+    )
+    p.add_argument("--encoder-source", help="the encoder's weights (hub id or folder); default: the preset's")
+    p.add_argument(
+        "--backbone",
+        metavar="DIR",
+        help="an encoder export folder (Stage I's backbone_ema, a policy's encoder/)",
+    )
+    p.add_argument(
+        "--maps", type=parse_maps, default=None, help="comma-separated maps (default: the encoder's)"
     )
     p.add_argument(
         "--size",
         type=int,
         default=None,
-        help="square resize in pixels (default: the preset's, 256 for paper and --backbone, 64 for tiny)",
+        help="square resize in pixels (default: the encoder's input size, as an export records it)",
     )
+    p.add_argument("--seed", type=int, default=0, help="noise seed of stochastic encoders (dift)")
     p.add_argument("--out", required=True, help="output .safetensors file (one tensor per map)")
     p.set_defaults(func=run)
