@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-from robot_dift.quickstart import QuickstartConfig, _paths, _reference_cmd, _stage2_cmd, plan, run_quickstart
+from robot_dift.quickstart import QuickstartConfig, _paths, _train_cmd, plan, run_quickstart, train_config
 
 
 def test_plan_and_dry_run(capsys, tmp_path):
@@ -37,31 +37,33 @@ def test_config_errors():
     assert res.returncode == 2 and "nope-v3" in res.stderr and "Traceback" not in res.stderr
 
 
-def _flags(cmd: list[str]) -> dict[str, str | bool]:
-    out, i = {}, 0
-    while i < len(cmd):
-        if cmd[i].startswith("--"):
-            has_value = i + 1 < len(cmd) and not cmd[i + 1].startswith("--")
-            out[cmd[i]] = cmd[i + 1] if has_value else True
-            i += 2 if has_value else 1
-        else:
-            i += 1
-    return out
-
-
 @pytest.mark.parametrize("use_state", [False, True])
 def test_reference_and_stage2_get_identical_training_settings(tmp_path, use_state):
     """The fairness contract of the table: same data, inputs, budget and policy training for both rows."""
+    from helpers import tiny_policy
+
     cfg = QuickstartConfig(out=str(tmp_path / "qs"), use_state=use_state, policy_lr=3e-4, noise_samples=2)
     paths = _paths(cfg)
-    ours, ref = _flags(_stage2_cmd(cfg, paths)), _flags(_reference_cmd(cfg, paths))
-    only_ours, only_ref = {"--backbone"}, {"--encoder", "--resnet-width"}
-    assert set(ours) - only_ours == set(ref) - only_ref
-    for flag in set(ours) - only_ours - {"--out"}:
-        assert ours[flag] == ref[flag], flag
-    assert ours["--lr"] == "0.0003" and ours["--noise-samples"] == "2"
-    assert ("--state" in ours) == use_state
-    assert ours["--out"] != ref["--out"]
+    tiny_policy().save_encoder_export(paths["stage1"] / "backbone_ema")  # what Stage I leaves behind
+    ours, ref = train_config(cfg, paths, "stage2"), train_config(cfg, paths, "reference")
+    assert ours.stage == ref.stage == "stage2"
+    assert ours.optim == ref.optim and ours.data == ref.data
+    assert ours.run == ref.run.replace(out=ours.run.out) and ours.run.out != ref.run.out
+    encoder_side = {"encoder", "readout_kind", "fpn", "freeze_encoder", "init_fpn_from_export"}
+    mine, theirs = ours.policy.to_dict(), ref.policy.to_dict()
+    assert {k for k in mine if mine[k] != theirs[k]} <= encoder_side
+    assert ours.policy.head == ref.policy.head and ours.policy.readout == ref.policy.readout
+    assert ours.optim.lr == 3e-4 and ours.policy.head.noise_samples_per_obs == 2
+    assert ours.policy.use_state == use_state and ours.data.cameras == cfg.cameras
+    assert ours.policy.encoder.name == "robot-dift" and ours.policy.freeze_encoder
+    assert ref.policy.encoder.name == "resnet18-gn" and ref.policy.encoder.width == cfg.reference_width
+    assert not ref.policy.freeze_encoder  # Diffusion Policy's encoder trains from scratch
+    # the lanes are handed these configs, not argv strings
+    cmd = _train_cmd(ours, paths["stage2"])
+    from robot_dift.config import load_config
+    from robot_dift.train.config import TrainConfig
+
+    assert load_config(TrainConfig, cmd[cmd.index("--config") + 1]) == ours
 
 
 @pytest.mark.slow

@@ -171,3 +171,22 @@ def test_unavailable_simulators_say_what_is_missing(monkeypatch, task, module, w
         make_env(EnvConfig(task))
     for word in words:
         assert word in str(err.value)
+
+
+def test_reset_frame_shows_the_new_layout():
+    """MetaWorld moves the objects after its last mj_forward: the first frame must show the new layout."""
+    import mujoco
+
+    from robot_dift.sim.base import EnvConfig
+    from robot_dift.sim.metaworld_env import MetaWorldEnv
+
+    env = MetaWorldEnv(EnvConfig("peg-insert-side-v3", cameras=("corner",), image_size=64, split="eval"))
+    try:
+        for episode in (0, 1):
+            obs, _ = env.reset(options={"episode": episode})
+            before = env.mujoco_data.geom_xpos.copy()
+            mujoco.mj_forward(env.mujoco_model, env.mujoco_data)
+            assert np.allclose(before, env.mujoco_data.geom_xpos)  # nothing left to update
+            assert np.array_equal(obs["images"]["corner"], env.render_camera("corner"))
+    finally:
+        env.close()

@@ -28,7 +28,9 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from robot_dift.config import save_config
 from robot_dift.io_utils import write_json_atomic
+from robot_dift.train.config import TrainConfig
 
 PRETRAIN_TASKS = ("drawer-open-v3", "button-press-v3", "door-open-v3", "window-open-v3")
 TARGET_TASKS = ("button-press-topdown-v3", "peg-insert-side-v3")
@@ -112,6 +114,7 @@ def _paths(cfg: QuickstartConfig) -> dict[str, Path]:
         "pretrain_demos": out / "demos" / "pretrain.hdf5",
         "target_demos": out / "demos" / "target.hdf5",
         "teacher": out / "teacher",
+        "teacher_folder": Path(cfg.sd_source) if cfg.sd_source else out / "teacher",  # Stage I's Teacher
         "stage1": out / "stage1",
         "stage2": out / "stage2",
         "reference": out / "reference",
@@ -123,54 +126,67 @@ def _log(msg: str) -> None:
     print(f"[quickstart {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def _train_cmd(
-    cfg: QuickstartConfig,
-    stage: str,
-    data: Path,
-    out: Path,
-    steps: int,
-    batch: int,
-    budget: float,
-    threads: int,
-    extra: list[str],
-) -> list[str]:
+def train_config(cfg: QuickstartConfig, paths: dict, name: str) -> TrainConfig:
+    """The complete config of one training lane ("stage1", "stage2", "reference").
+
+    Stage II and the reference share everything but the encoder and its readout: the same data,
+    inputs, step and time budget, optimiser and policy head (the fairness contract of the table).
+    Stage I's config needs the teacher folder and Stage II's the Stage I export, so each is
+    resolved when its lane starts."""
+    from robot_dift.presets import resolve_train
+
+    stage1 = name == "stage1"
+    overrides = {
+        "run.steps": cfg.stage1_steps if stage1 else cfg.stage2_steps,
+        "optim.batch_size": cfg.stage1_batch if stage1 else cfg.stage2_batch,
+        "run.time_budget_s": cfg.stage1_budget_s if stage1 else cfg.stage2_budget_s,
+        "run.seed": cfg.seed,
+        "run.num_threads": 1,  # two lanes share the two cores without contention
+        "run.log_every": 10,
+        "run.save_every": 250,
+        "data.cameras": cfg.cameras,
+        "policy.image_size": cfg.image_size,
+        "policy.use_state": cfg.use_state,
+        "policy.head.num_inference_steps": cfg.ddim_steps,
+    }
+    data = (str(paths["target_demos"]),)
+    if stage1:
+        data = (str(paths["pretrain_demos"]), *map(str, cfg.extra_data))
+        kwargs = {"encoder": "robot-dift", "encoder_source": str(paths["teacher_folder"])}
+    else:
+        overrides.update({"optim.lr": cfg.policy_lr, "policy.head.noise_samples_per_obs": cfg.noise_samples})
+        if name == "stage2":
+            kwargs = {"encoder_source": str(paths["stage1"] / "backbone_ema")}
+        else:
+            kwargs = {
+                "encoder": "resnet18-gn",
+                "encoder_fields": {"width": cfg.reference_width},
+                "readout_kind": "native",
+            }
+    return resolve_train(
+        "stage1" if stage1 else "stage2",
+        cfg.preset,
+        data=data,
+        out=str(paths[name]),
+        overrides=overrides,
+        **kwargs,
+    )
+
+
+def _train_cmd(config: TrainConfig, out: Path) -> list[str]:
+    """Write the lane's config next to its run folder and the command that trains from it."""
+    config_file = out.with_suffix(".train_config.json")
+    save_config(config, config_file)
     cmd = [
         sys.executable,
         "-m",
         "robot_dift.cli",
         "train",
-        stage,
-        "--data",
-        str(data),
-        "--out",
-        str(out),
-        "--preset",
-        cfg.preset,
-        "--steps",
-        str(steps),
-        "--batch-size",
-        str(batch),
-        "--time-budget",
-        str(budget),
-        "--size",
-        str(cfg.image_size),
-        "--cameras",
-        ",".join(cfg.cameras),
-        "--seed",
-        str(cfg.seed),
-        "--ddim-steps",
-        str(cfg.ddim_steps),
-        "--threads",
-        str(threads),
-        "--log-every",
-        "10",
-        "--save-every",
-        "250",
+        config.stage,
+        "--config",
+        str(config_file),
         "--quiet",
-        *extra,
     ]
-    if cfg.use_state:
-        cmd.append("--state")
     if (out / "checkpoints").is_dir():
         cmd.append("--resume")
     return cmd
@@ -253,54 +269,8 @@ def step_teacher(cfg: QuickstartConfig, paths: dict) -> str:
     return str(paths["teacher"])
 
 
-def _stage1_cmd(cfg: QuickstartConfig, paths: dict, teacher: str) -> list[str]:
-    cmd = _train_cmd(
-        cfg,
-        "stage1",
-        paths["pretrain_demos"],
-        paths["stage1"],
-        cfg.stage1_steps,
-        cfg.stage1_batch,
-        cfg.stage1_budget_s,
-        threads=1,
-        extra=["--sd-source", teacher],
-    )
-    for extra in cfg.extra_data:
-        cmd += ["--data", str(extra)]
-    return cmd
-
-
-def _policy_args(cfg: QuickstartConfig) -> list[str]:
-    """Identical policy-training settings for Stage II and the reference."""
-    return ["--lr", str(cfg.policy_lr), "--noise-samples", str(cfg.noise_samples)]
-
-
-def _stage2_cmd(cfg: QuickstartConfig, paths: dict) -> list[str]:
-    return _train_cmd(
-        cfg,
-        "stage2",
-        paths["target_demos"],
-        paths["stage2"],
-        cfg.stage2_steps,
-        cfg.stage2_batch,
-        cfg.stage2_budget_s,
-        1,
-        ["--backbone", str(paths["stage1"] / "backbone_ema"), *_policy_args(cfg)],
-    )
-
-
-def _reference_cmd(cfg: QuickstartConfig, paths: dict) -> list[str]:
-    return _train_cmd(
-        cfg,
-        "stage2",
-        paths["target_demos"],
-        paths["reference"],
-        cfg.stage2_steps,
-        cfg.stage2_batch,
-        cfg.stage2_budget_s,
-        1,
-        ["--encoder", "dp_resnet", "--resnet-width", str(cfg.reference_width), *_policy_args(cfg)],
-    )
+def _lane_cmd(cfg: QuickstartConfig, paths: dict, name: str) -> list[str]:
+    return _train_cmd(train_config(cfg, paths, name), paths[name])
 
 
 class _Job:
@@ -534,11 +504,11 @@ def run_quickstart(cfg: QuickstartConfig, dry_run: bool = False) -> dict | None:
     torch.set_num_threads(1)  # every lane runs one thread: two lanes share the two cores without contention
     timed("demos", step_demos, cfg, paths)
     # lane A: teacher -> Stage I -> Stage II -> eval;  lane B: reference training -> reference eval
-    reference = _Job("reference", _reference_cmd(cfg, paths), paths, wall)
-    teacher = timed("teacher", step_teacher, cfg, paths)
-    stage1 = _Job("stage1", _stage1_cmd(cfg, paths, teacher), paths, wall)
+    reference = _Job("reference", _lane_cmd(cfg, paths, "reference"), paths, wall)
+    paths["teacher_folder"] = Path(timed("teacher", step_teacher, cfg, paths))
+    stage1 = _Job("stage1", _lane_cmd(cfg, paths, "stage1"), paths, wall)
     stage1.wait()
-    stage2 = _Job("stage2", _stage2_cmd(cfg, paths), paths, wall)
+    stage2 = _Job("stage2", _lane_cmd(cfg, paths, "stage2"), paths, wall)
     reference.wait()
     names = policy_names(cfg)
     results = {names["reference"]: timed("eval_reference", step_eval, cfg, paths, "reference", 1)}

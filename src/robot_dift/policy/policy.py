@@ -93,8 +93,8 @@ class PolicyConfig(Config):
                 f"executed slice [To-1, To-1+Ta) = [{self.n_obs_steps - 1}, "
                 f"{self.n_obs_steps - 1 + self.n_action_steps}) exceeds {self.horizon=}"
             )
-        if self.use_state and self.state_dim <= 0:
-            raise ValueError(f"use_state=True needs state_dim > 0; got {self.state_dim=}")
+        if self.state_dim < 0:
+            raise ValueError(f"{self.state_dim=} must be >= 0 (0 with use_state: the training data decides)")
         if self.action_dim <= 0:
             raise ValueError(f"{self.action_dim=} must be > 0")
         if self.image_size < 8:
@@ -140,6 +140,8 @@ class RobotDiftPolicy(nn.Module):
         readout_text: CachedTextEncoder | None = None,
     ):
         super().__init__()
+        if config.use_state and config.state_dim <= 0:
+            raise ValueError(f"use_state=True needs state_dim > 0; got state_dim={config.state_dim}")
         self.spec = get_spec(config.encoder.name)
         self.encoder = encoder if encoder is not None else build_encoder(config.encoder)
         if config.freeze_encoder:

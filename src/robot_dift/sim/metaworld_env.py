@@ -28,6 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from typing import Any  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from robot_dift.sim.base import EnvConfig  # noqa: E402
@@ -213,6 +214,10 @@ class MetaWorldEnv(gym.Env):
     def _observation(self) -> dict[str, Any]:
         images = {}
         if self._renderer is not None:
+            # MetaWorld places the layout's objects (body_pos / qpos) after its last mj_forward, so
+            # without this the reset frame shows the previous layout's geoms (up to 12 cm off for
+            # the peg's box); after a step it makes the frame show the state in qpos exactly.
+            mujoco.mj_forward(self._env.model, self._env.data)
             images = {cam: self._renderer.render(self._env.data, cam) for cam in self.camera_names}
         return {
             "images": images,
