@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pretrain-teacher": ("robot_dift.train.teacher_pretrain", "train the tiny LDM teacher (tiny preset)"),
     "train": ("robot_dift.train.cli", "two-stage training: stage1 / stage2"),
     "quickstart": ("robot_dift.quickstart", "the whole method at CPU scale, end to end"),
+    "diagnose": ("robot_dift.diagnose.cli", "correspondence diagnostics with simulator ground truth"),
 }
 
 

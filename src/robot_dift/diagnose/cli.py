@@ -1,0 +1,269 @@
+"""`robot-dift diagnose KIND|all`: correspondence diagnostics with simulator ground truth.
+
+    robot-dift diagnose correspondence --encoders pixels,random,policy:runs/q/policy --out runs/diag
+    robot-dift diagnose all --encoders pixels,random --tasks button-press-v3,peg-insert-side-v3 --out runs/diag
+
+Each kind writes DIR/KIND.json ({"kind", "config", "encoders": {name: {metric: value, "maps":
+{map: {metric: value}}}}, ...}) and DIR/KIND.png; `all` runs every kind and writes DIR/summary.md.
+Encoders: `pixels` and `random[:SEED]` (always worth including: raw pixels and a frozen random
+network are the reference rows), `policy:PATH` (a saved policy folder) and `backbone:PATH` (an
+exported Robot-DIFT backbone, with its S2-FPN when it has one). Every frame and point set follows
+from the options (layouts: --split/--episodes/--layout-seed; points: --seed), all recorded in the
+JSON's "config". Progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from robot_dift.diagnose import KINDS
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float(t) for t in _csv(text))
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(t) for t in _csv(text))
+
+
+def register_cli(subparsers: argparse._SubParsersAction) -> None:
+    from robot_dift.diagnose.config import DiagnoseConfig
+
+    d = DiagnoseConfig()
+    p = subparsers.add_parser(
+        "diagnose",
+        help="correspondence diagnostics with simulator ground truth",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("kind", choices=[*KINDS, "all"], help="which diagnostic; 'all' runs every kind")
+    p.add_argument(
+        "--encoders",
+        type=_csv,
+        default=("pixels", "random"),
+        help="comma-separated feature sources: pixels, random[:SEED], policy:PATH, backbone:PATH (default: pixels,random)",
+    )
+    p.add_argument(
+        "--tasks",
+        type=_csv,
+        default=d.tasks,
+        help=f"comma-separated MetaWorld tasks (default: {','.join(d.tasks)})",
+    )
+    p.add_argument(
+        "--out", required=True, type=Path, help="output folder for KIND.json / KIND.png (/ summary.md)"
+    )
+    p.add_argument(
+        "--size", type=int, default=d.size, help=f"square render side in pixels (default {d.size})"
+    )
+    p.add_argument("--camera", default=d.camera, help=f"camera every kind renders (default {d.camera})")
+    p.add_argument(
+        "--episodes",
+        type=_ints,
+        default=d.episodes,
+        help="comma-separated layout indices; sensitivity's two scenes are the first two (default 0,1,2)",
+    )
+    p.add_argument("--split", default=d.split, choices=("train", "eval"), help="which layouts (default eval)")
+    p.add_argument(
+        "--layout-seed",
+        type=int,
+        default=d.layout_seed,
+        help="base seed hashed into layout seeds (default 0)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=d.seed, help="surface-point sampling and probe draws (default 0)"
+    )
+    p.add_argument(
+        "--points",
+        type=int,
+        default=d.points,
+        help=f"correspondence points per frame pair (default {d.points})",
+    )
+    p.add_argument(
+        "--sensitivity-points",
+        type=int,
+        default=d.sensitivity_points,
+        help="points per sensitivity matrix (default 5)",
+    )
+    p.add_argument(
+        "--pairs", type=_csv, default=d.pairs, help="correspondence pairs: moved,camera,time (default all)"
+    )
+    p.add_argument(
+        "--pair-camera",
+        default=d.pair_camera,
+        help=f"second camera of the 'camera' pair (default {d.pair_camera})",
+    )
+    p.add_argument(
+        "--move-mm",
+        type=_floats,
+        default=d.move_mm,
+        help="'moved' pair: x,y,z translation in mm (default 30,20,0)",
+    )
+    p.add_argument(
+        "--move-deg", type=float, default=d.move_deg, help="'moved' pair: turn about world z (default 15)"
+    )
+    p.add_argument(
+        "--demo-steps",
+        type=int,
+        default=d.demo_steps,
+        help="'time' pairs: expert rollout length (default 120)",
+    )
+    p.add_argument("--time-stride", type=int, default=d.time_stride, help="'time' pairs: frame gap in steps")
+    p.add_argument(
+        "--grid", type=int, default=d.grid, help="common grid for CKA / energy cosine (default 16)"
+    )
+    p.add_argument(
+        "--perturb-mm",
+        type=_floats,
+        default=d.perturb_mm,
+        help="translations per axis, mm (default 1,2,5,10)",
+    )
+    p.add_argument(
+        "--perturb-deg",
+        type=_floats,
+        default=d.perturb_deg,
+        help="rotations per axis, degrees (default 1,2,5)",
+    )
+    p.add_argument(
+        "--probe-samples",
+        type=int,
+        default=d.probe_samples,
+        help="ridge-probe frames (75%% train) (default 48)",
+    )
+    p.add_argument(
+        "--wrong-task", default=None, help="caption: whose instruction is the wrong one (default: next task)"
+    )
+    p.set_defaults(func=main)
+
+
+def _config(args: argparse.Namespace):
+    from robot_dift.diagnose.config import DiagnoseConfig
+
+    return DiagnoseConfig(
+        tasks=args.tasks,
+        camera=args.camera,
+        size=args.size,
+        episodes=args.episodes,
+        split=args.split,
+        layout_seed=args.layout_seed,
+        seed=args.seed,
+        points=args.points,
+        sensitivity_points=args.sensitivity_points,
+        pairs=args.pairs,
+        pair_camera=args.pair_camera,
+        move_mm=args.move_mm,
+        move_deg=args.move_deg,
+        demo_steps=args.demo_steps,
+        time_stride=args.time_stride,
+        grid=args.grid,
+        perturb_mm=args.perturb_mm,
+        perturb_deg=args.perturb_deg,
+        probe_samples=args.probe_samples,
+        wrong_task=args.wrong_task,
+        extra={"encoders": list(args.encoders)},
+    )
+
+
+def run_kinds(kinds, sources, config, out: Path) -> dict[str, dict]:
+    """Run kinds, writing OUT/KIND.json (atomically) and OUT/KIND.png; returns the in-memory results."""
+    from robot_dift.diagnose import kind_functions
+    from robot_dift.diagnose.config import json_ready, log
+    from robot_dift.io_utils import write_json_atomic
+
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for kind in kinds:
+        run, plot, _ = kind_functions(kind)
+        log(kind, f"start: encoders {', '.join(s.name for s in sources)}; tasks {', '.join(config.tasks)}")
+        result = run(sources, config)
+        write_json_atomic(out / f"{kind}.json", json_ready(result))
+        plot(result, out / f"{kind}.png")
+        log(kind, f"wrote {out / f'{kind}.json'} and {kind}.png")
+        results[kind] = result
+    return results
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.3f}"
+    return "–" if value is None else str(value)
+
+
+def summary_markdown(results: dict[str, dict]) -> str:
+    """One table per kind: encoders in rows, the kind's headline metrics (primary map) in columns."""
+    from robot_dift.diagnose import kind_functions
+
+    lines = ["# Diagnostics summary", ""]
+    first = next(iter(results.values()))
+    cfg = first["config"]
+    lines += [
+        f"Tasks {', '.join(cfg['tasks'])}; camera {cfg['camera']} at {cfg['size']} px; layouts {cfg['split']} "
+        f"episodes {list(cfg['episodes'])} (base seed {cfg['layout_seed']}); point seed {cfg['seed']}.",
+        "Metrics are each encoder's primary map (the fused S2-FPN map when it has one). Full tables: KIND.json.",
+        "",
+    ]
+    for kind, result in results.items():
+        _, _, headline = kind_functions(kind)
+        lines += [
+            f"## {kind}",
+            "",
+            "| encoder | map | " + " | ".join(headline) + " |",
+            "|---|---|" + "---|" * len(headline),
+        ]
+        for name, entry in result["encoders"].items():
+            lines.append(
+                f"| {name} | {entry['primary_map']} | "
+                + " | ".join(_fmt(entry.get(k)) for k in headline)
+                + " |"
+            )
+        for key, pair in result.get("pairs", {}).items():
+            metric = "cka" if kind == "cka" else "energy_cosine"
+            lines.append(
+                f"| {key.replace('|', ' vs ')} | primary vs primary | {metric} {_fmt(pair.get(metric))} |"
+                + " |" * (len(headline) - 1)
+            )
+        notes = [n for e in result["encoders"].values() for n in e.get("notes", [])] + result.get("notes", [])
+        if kind == "perturbation":
+            for task, gt in result["ground_truth"].items():
+                notes.append(
+                    f"{task}: {gt['px_per_mm']:.3f} px per mm of translation at this camera and size"
+                )
+        if kind == "correspondence":
+            for task, gt in result["ground_truth"].items():
+                for p in gt["pairs"]:
+                    ident = (
+                        f", no-motion guess pck@2 {_fmt(p.get('identity_pck@2'))}"
+                        if "identity_pck@2" in p
+                        else ""
+                    )
+                    notes.append(
+                        f"{task} {p['pair']}: {p['n_visible_both']}/{p['n_points']} points visible in both, "
+                        f"median motion {_fmt(p['motion_px'])} px{ident}"
+                    )
+        lines += [""] + [f"- {n}" for n in notes] + [""]
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    from robot_dift.diagnose.features import load_source
+    from robot_dift.diagnose.spatial import clear_cache
+
+    config = _config(args)
+    sources = [load_source(spec) for spec in args.encoders]
+    kinds = list(KINDS) if args.kind == "all" else [args.kind]
+    results = run_kinds(kinds, sources, config, args.out)
+    clear_cache()
+    if args.kind == "all":
+        text = summary_markdown(results)
+        tmp = args.out / ".summary.md.tmp"
+        tmp.write_text(text)
+        tmp.replace(args.out / "summary.md")
+        print(f"wrote {args.out / 'summary.md'}")
+    for kind in kinds:
+        print(f"wrote {args.out / f'{kind}.json'} and {args.out / f'{kind}.png'}")
+    return 0
