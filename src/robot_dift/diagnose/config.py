@@ -73,6 +73,10 @@ class DiagnoseConfig:
             setattr(self, name, tuple(value))
         if not self.tasks:
             raise ValueError("DiagnoseConfig.tasks is empty; give at least one task")
+        from robot_dift.diagnose.groundtruth import object_body_of
+
+        for task in self.tasks:
+            object_body_of(task)  # KeyError naming the task (and a close match) before any work starts
         for cam in (self.camera, self.pair_camera):
             if cam not in METAWORLD_CAMERAS:
                 raise ValueError(f"unknown camera {cam!r}; valid cameras: {', '.join(METAWORLD_CAMERAS)}")
