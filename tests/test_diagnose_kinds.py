@@ -163,3 +163,10 @@ def test_cli_errors_name_the_bad_input(tmp_path, capsys):
     assert "unknown camera 'nope'" in capsys.readouterr().err
     assert main(["diagnose", "cka", "--encoders", "dino", "--out", str(tmp_path)]) == 2
     assert "unknown feature source 'dino'" in capsys.readouterr().err
+
+
+def test_cli_always_adds_the_reference_rows():
+    from robot_dift.diagnose.cli import with_references
+
+    assert with_references(["policy:/x"]) == ["pixels", "random", "policy:/x"]
+    assert with_references(["random:3", "pixels"]) == ["random:3", "pixels"]

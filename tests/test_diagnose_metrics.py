@@ -106,6 +106,20 @@ def test_ridge_probe_recovers_a_linear_map_and_beats_chance():
     assert noise["r2"] < 0.3
 
 
+def test_ridge_leave_one_out_shortcut_equals_refitting():
+    g = torch.Generator().manual_seed(3)
+    x, y = torch.randn(12, 40, generator=g), torch.randn(12, 2, generator=g)  # n < d: the dual form
+    out = metrics.ridge_probe(x, y, x[:2], y[:2])
+    keep = lambda i: [j for j in range(12) if j != i]  # noqa: E731
+    brute = [
+        float((metrics.ridge_predict(x[keep(i)], y[keep(i)], x[i : i + 1], out["lambda"]) - y[i]).norm())
+        for i in range(12)
+    ]
+    assert out["loo_error"] == pytest.approx(float(np.mean(brute)), rel=1e-6)
+    pred = metrics.ridge_predict(x, y, x[:2], out["lambda"])
+    assert out["error"] == pytest.approx(float((pred - y[:2]).norm(dim=1).mean()), rel=1e-6)
+
+
 def test_spearman_hand_case():
     assert list(rankdata([10, 20, 20, 5])) == [2.0, 3.5, 3.5, 1.0]
     metric = {"a": 0.1, "b": 0.4, "c": 0.3, "d": 0.9}

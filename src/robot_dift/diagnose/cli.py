@@ -5,9 +5,9 @@
 
 Each kind writes DIR/KIND.json ({"kind", "config", "encoders": {name: {metric: value, "maps":
 {map: {metric: value}}}}, ...}) and DIR/KIND.png; `all` runs every kind and writes DIR/summary.md.
-Encoders: `pixels` and `random[:SEED]` (always worth including: raw pixels and a frozen random
-network are the reference rows), `policy:PATH` (a saved policy folder) and `backbone:PATH` (an
-exported Robot-DIFT backbone, with its S2-FPN when it has one). Every frame and point set follows
+Encoders: `pixels` and `random[:SEED]` (the reference rows: raw pixels and a frozen random
+network; they are always added when absent), `policy:PATH` (a saved policy folder) and
+`backbone:PATH` (an exported Robot-DIFT backbone, with its S2-FPN when it has one). Every frame and point set follows
 from the options (layouts: --split/--episodes/--layout-seed; points: --seed), all recorded in the
 JSON's "config". Progress goes to stderr.
 """
@@ -47,7 +47,8 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "--encoders",
         type=_csv,
         default=("pixels", "random"),
-        help="comma-separated feature sources: pixels, random[:SEED], policy:PATH, backbone:PATH (default: pixels,random)",
+        help="comma-separated feature sources: pixels, random[:SEED], policy:PATH, backbone:PATH; "
+        "pixels and random are always added as reference rows (default: pixels,random)",
     )
     p.add_argument(
         "--tasks",
@@ -249,10 +250,21 @@ def summary_markdown(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+REFERENCES = ("pixels", "random")
+
+
+def with_references(specs) -> list[str]:
+    """The encoder specs with the reference rows (raw pixels, a frozen random net) first, added if absent."""
+    specs = list(dict.fromkeys(specs))
+    present = {s.partition(":")[0] for s in specs}
+    return [r for r in REFERENCES if r not in present] + specs
+
+
 def main(args: argparse.Namespace) -> int:
     from robot_dift.diagnose.features import load_source
     from robot_dift.diagnose.spatial import clear_cache
 
+    args.encoders = with_references(args.encoders)
     config = _config(args)
     sources = [load_source(spec) for spec in args.encoders]
     kinds = list(KINDS) if args.kind == "all" else [args.kind]

@@ -11,7 +11,6 @@ image size holds at that pixel (borders clamp, `padding_mode="border"`).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -193,17 +192,30 @@ def pck(pred: np.ndarray | torch.Tensor, true: np.ndarray | torch.Tensor, thresh
 # ---------------------------------------------------------------------------- linear probe
 
 
+def ridge_predict(
+    x_train: torch.Tensor, y_train: torch.Tensor, x_test: torch.Tensor, lam: float
+) -> torch.Tensor:
+    """Ridge with an unpenalised intercept, dual closed form: (n_test, d_y) predictions."""
+    xtr, xte = x_train.double().flatten(1), x_test.double().flatten(1)
+    ytr = y_train.double().reshape(len(xtr), -1)
+    mx, my = xtr.mean(0, keepdim=True), ytr.mean(0, keepdim=True)
+    xc = xtr - mx
+    dual = torch.linalg.solve(xc @ xc.T + lam * torch.eye(len(xtr), dtype=xc.dtype), ytr - my)
+    return (xte - mx) @ (xc.T @ dual) + my
+
+
 def ridge_probe(
     x_train: torch.Tensor,
     y_train: torch.Tensor,
     x_test: torch.Tensor,
     y_test: torch.Tensor,
-    alphas: Sequence[float] = tuple(10.0**k for k in range(-6, 3)),
+    alphas: Sequence[float] = tuple(10.0**k for k in range(-6, 5)),
 ) -> dict:
     """Closed-form ridge regression y ~ x, ridge strength chosen by exact leave-one-out on the training set.
 
     Dual form (n x n kernel K = Xc Xc^T, eigendecomposed once): for lambda = alpha * tr(K) / n,
-    coef = Xc^T (K + lambda I)^-1 Yc; LOO residuals (y - H y) / (1 - diag H), H = K (K + lambda I)^-1.
+    coef = Xc^T (K + lambda I)^-1 Yc with a fitted intercept (the training means); exact LOO residuals
+    (y - y_hat) / (1 - h_ii), h_ii = 1/n + diag(K (K + lambda I)^-1) (the intercept's leverage included).
     Returns the held-out mean Euclidean error, the same for predicting the training mean ("chance"),
     the chosen alpha and the held-out R^2 (pooled over output dims).
     """
@@ -223,12 +235,12 @@ def ridge_probe(
         lam = alpha * scale
         shrink = evals / (evals + lam)  # eigenvalues of H
         fitted = evecs @ (shrink[:, None] * uty)  # H y
-        h_diag = (evecs.pow(2) * shrink).sum(1)
-        loo = (yc - fitted) / (1 - h_diag).clamp_min(1e-9)[:, None]
+        h_diag = (evecs.pow(2) * shrink).sum(1) + 1.0 / len(xtr)  # + the fitted intercept's leverage
+        loo = (yc - fitted) / (1 - h_diag).clamp_min(1e-12)[:, None]
         loo_err = float(loo.norm(dim=1).mean())
         if best is None or loo_err < best[0]:
             best = (loo_err, alpha, lam)
-    _, alpha, lam = best
+    loo_err, alpha, lam = best
     dual = evecs @ ((1.0 / (evals + lam))[:, None] * uty)  # (K + lam I)^-1 Yc
     pred = (xte - mx) @ (xc.T @ dual) + my  # (n_test, d_y)
     err = (pred - yte).norm(dim=1)
@@ -239,11 +251,8 @@ def ridge_probe(
         "chance_error": float(chance.mean()),
         "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else float("nan"),
         "alpha": float(alpha),
+        "lambda": float(lam),
+        "loo_error": loo_err,
         "n_train": len(xtr),
         "n_test": len(xte),
     }
-
-
-def finite_or_none(value: float) -> float | None:
-    """JSON-safe float: NaN / inf become None."""
-    return None if value is None or not math.isfinite(value) else float(value)
