@@ -12,7 +12,7 @@ from robot_dift.cli import main
 from robot_dift.constants import OBS_IMAGES, OBS_IS_PAD, OBS_STATE, TASK
 from robot_dift.eval import rollout
 from robot_dift.eval.expert_policy import ScriptedExpertPolicy
-from robot_dift.eval.rollout import build_obs_batch, evaluate, read_records
+from robot_dift.eval.rollout import evaluate, read_records
 
 TASK_NAME = "handle-press-v3"  # the expert needs ~30 steps
 
@@ -32,41 +32,13 @@ class ConstantPolicy:
         pass
 
     def predict_trajectory(self, obs, generator=None):
-        return torch.full((1, self.horizon, self.action_dim), self.value)
-
-    def predict_action_chunk(self, obs, generator=None):
         self.calls += 1
         self.batches.append(obs)
+        return torch.full((len(obs[TASK]), self.horizon, self.action_dim), self.value)
+
+    def predict_action_chunk(self, obs, generator=None):
         start = self.n_obs_steps - 1
         return self.predict_trajectory(obs)[:, start : start + self.n_action_steps]
-
-
-def _obs(value, state):
-    return {
-        "obs": {
-            "images": {
-                "corner": np.full((4, 4, 3), value, np.uint8),
-                "gripperPOV": np.zeros((4, 4, 3), np.uint8),
-            },
-            "state": np.full(4, state, np.float32),
-        },
-        "env_state": None,
-    }
-
-
-def test_obs_batch_orders_views_and_pads_the_first_step():
-    policy = ConstantPolicy()
-    first = _obs(7, 1.0)
-    batch = build_obs_batch([first, first], 1, policy, "do it")
-    assert batch[OBS_IMAGES].shape == (1, 2, 2, 3, 4, 4) and batch[OBS_IMAGES].dtype == torch.uint8
-    assert (
-        batch[OBS_IMAGES][0, :, 1].eq(7).all() and batch[OBS_IMAGES][0, :, 0].eq(0).all()
-    )  # policy's view order
-    assert batch[OBS_IS_PAD].tolist() == [[True, False]]
-    assert batch[OBS_STATE].shape == (1, 2, 4) and batch[TASK] == ["do it"]
-    batch = build_obs_batch([first, _obs(9, 2.0)], 2, policy, "do it")
-    assert batch[OBS_IS_PAD].tolist() == [[False, False]]
-    assert batch[OBS_STATE][0, :, 0].tolist() == [1.0, 2.0]  # oldest first
 
 
 def test_failing_policy_runs_to_max_steps_in_chunks(tmp_path):
@@ -119,7 +91,7 @@ def test_video_and_bad_chunks(tmp_path):
     with av.open(str(tmp_path / rec["video"])) as container:
         frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
     assert len(frames) == rec["steps"] + 1 and frames[0].shape == (32, 64, 3)
-    with pytest.raises(ValueError, match=r"returned shape \(1, 4, 7\)"):
+    with pytest.raises(ValueError, match=r"planned shape \(8, 7\) per episode"):
         evaluate(
             lambda: ConstantPolicy(action_dim=7),
             [TASK_NAME],
@@ -133,7 +105,7 @@ def test_cli_rejects_unknown_suite_and_missing_policy(tmp_path, capsys):
     assert main(["eval", "--policy", "scripted-expert", "--suite", "mw-42", "--out", str(tmp_path)]) == 2
     assert "unknown suite 'mw-42'" in capsys.readouterr().err
     assert main(["eval", "--policy", str(tmp_path / "nope"), "--out", str(tmp_path)]) == 2
-    assert "is not a directory" in capsys.readouterr().err
+    assert "does not exist" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -185,3 +157,53 @@ def test_torchrun_two_ranks_share_and_merge(tmp_path):
     merged = [json.loads(x)["episode"] for x in (tmp_path / "episodes.jsonl").read_text().splitlines()]
     assert sorted(merged) == [0, 1, 2]
     assert json.loads((tmp_path / "results.json").read_text())["run"]["world_size"] == 2
+
+
+def test_batched_episodes_render_only_the_frames_a_plan_reads(tmp_path):
+    policy = ConstantPolicy(n_obs_steps=2, n_action_steps=4)
+    evaluate(lambda: policy, [TASK_NAME], episodes=3, out_dir=tmp_path, max_steps=10, batch_episodes=3, progress=False)
+    records = read_records(tmp_path)
+    assert [(r["steps"], r["policy_calls"]) for r in records] == [(10, 3)] * 3
+    assert [len(b[TASK]) for b in policy.batches] == [3, 3, 3]  # one call plans for all three episodes
+    for b in policy.batches[1:]:  # after 4 steps the window holds the frames of steps 3 and 4: both rendered
+        assert b[OBS_IS_PAD].tolist() == [[False, False]] * 3
+        assert not torch.equal(b[OBS_IMAGES][:, 0], b[OBS_IMAGES][:, 1])
+
+
+def test_an_episode_does_not_depend_on_its_batch(tmp_path, monkeypatch):
+    """Same seed, same result, whatever else shares the batch (tiny Robot-DIFT policy, per-episode noise):
+    the executed actions agree to float rounding and the records are identical."""
+    from helpers import tiny_policy
+
+    from robot_dift.sim.metaworld_env import MetaWorldEnv
+
+    executed: dict = {}
+    real_step = MetaWorldEnv.step
+
+    def step(self, action):
+        executed.setdefault(self._run_name, {}).setdefault((self.task, self.episode), []).append(action.copy())
+        return real_step(self, action)
+
+    monkeypatch.setattr(MetaWorldEnv, "step", step)
+
+    policy = tiny_policy(camera_names=("corner", "gripperPOV")).eval()
+    policy.save_pretrained(tmp_path / "policy")
+    from robot_dift.policy import load_policy
+
+    factory = functools.partial(load_policy, str(tmp_path / "policy"))
+    kw = dict(episodes=3, max_steps=24, progress=False)
+    tasks = [TASK_NAME, "button-press-topdown-v3"]
+    for name, batch in (("one", 1), ("six", 6)):
+        monkeypatch.setattr(MetaWorldEnv, "_run_name", name, raising=False)
+        evaluate(factory, tasks, out_dir=tmp_path / name, batch_episodes=batch, **kw)
+    assert set(executed["one"]) == set(executed["six"]) and len(executed["one"]) == 6
+    for key in executed["one"]:
+        a, b = np.stack(executed["one"][key]), np.stack(executed["six"][key])
+        assert a.shape == b.shape == (24, 4)
+        # the first plan differs only by the rounding of a batch-6 vs batch-1 forward; later plans see
+        # frames that rounding moved through the closed loop (measured: up to ~3e-5 by step 24)
+        np.testing.assert_allclose(a[:8], b[:8], atol=1e-5, rtol=0)
+        np.testing.assert_allclose(a, b, atol=1e-3, rtol=0)
+    key = lambda r: (r["task"], r["episode"], r["success"], r["steps"], r["policy_calls"], r["layout_seed"])  # noqa: E731
+    one, six = sorted(map(key, read_records(tmp_path / "one"))), sorted(map(key, read_records(tmp_path / "six")))
+    assert one == six and len(one) == 6

@@ -17,7 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "encoders": ("robot_dift.encoders.cli", "the encoder registry: names, maps, readouts, sources"),
     "extract": ("robot_dift.encoders.extract", "named feature maps of images (any encoder) -> safetensors"),
     "demos": ("robot_dift.sim.demos", "scripted-expert MetaWorld demonstrations -> robomimic HDF5"),
-    "eval": ("robot_dift.eval.rollout", "closed-loop evaluation of a policy on a task suite"),
+    "eval": ("robot_dift.eval.cli", "closed-loop evaluation of a policy on a task suite"),
     "serve": ("robot_dift.serve.server", "websocket policy server (openpi wire convention)"),
     "bench": ("robot_dift.bench.cli", "benchmarks (latency, simulator speed, server load)"),
     "pretrain-teacher": ("robot_dift.train.teacher_pretrain", "train the tiny LDM teacher (tiny preset)"),

@@ -90,6 +90,7 @@ class MetaWorldEnv(gym.Env):
         )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self._full_obs: np.ndarray | None = None
+        self._render_next = True
         self._steps = 0
         self._next_episode = 0
         self.episode: int | None = None
@@ -125,6 +126,7 @@ class MetaWorldEnv(gym.Env):
         self._env.seed(self.layout_seed)
         full_obs, _ = self._env.reset()
         self._full_obs = full_obs
+        self._render_next = True
         self._steps = 0
         info = {
             "success": False,
@@ -211,9 +213,14 @@ class MetaWorldEnv(gym.Env):
             raise RuntimeError("this env was built with render_images=False")
         return self._renderer.render(self._env.data, camera)
 
+    def set_render(self, on: bool) -> None:
+        """Whether the next observations carry images (closed-loop evaluation skips the frames no
+        plan will read; `images` is then an empty dict). Resets always render."""
+        self._render_next = bool(on)
+
     def _observation(self) -> dict[str, Any]:
         images = {}
-        if self._renderer is not None:
+        if self._renderer is not None and self._render_next:
             # MetaWorld places the layout's objects (body_pos / qpos) after its last mj_forward, so
             # without this the reset frame shows the previous layout's geoms (up to 12 cm off for
             # the peg's box); after a step it makes the frame show the state in qpos exactly.
