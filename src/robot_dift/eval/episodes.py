@@ -68,6 +68,7 @@ class EpisodeSettings:
     seed: int
     max_steps: Callable[[str], int]  # per task
     n_action_steps: int | None  # actions executed per plan; None: the policy's Ta
+    render_all: bool = False  # render every frame (the unoptimised path; videos always do)
 
 
 @dataclass(eq=False)
@@ -191,7 +192,7 @@ def run_episodes(
             run = running[slot]
             action = run.queue.popleft()
             # this step's frame is in the window of the next plan only if <= To-1 actions remain after it
-            _set_render(run.env, run.record_video or len(run.queue) < to)
+            _set_render(run.env, run.record_video or settings.render_all or len(run.queue) < to)
             obs, _, _, truncated, info = run.env.step(action)
             run.steps += 1
             if info["success"]:

@@ -78,6 +78,7 @@ class EvalConfig:
     workers: int = 1
     batch_episodes: int = 8  # episodes a worker runs at once, planned in one policy call
     dtype: str = "fp32"  # the deployed path's precision (cast once)
+    render: str = "needed"  # "needed": only frames a plan reads; "all": every frame (the unoptimised path)
     image_size: int | None = None  # render size; None: the policy's image_size
     max_steps: int | None = None  # None: DEFAULT_MAX_STEPS of the task's simulator
     n_action_steps: int | None = None  # actions executed per chunk; None: the policy's Ta
@@ -102,6 +103,8 @@ class EvalConfig:
             raise ValueError(f"seed must be >= 0, got {self.seed=}")
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype={self.dtype!r}; allowed: {', '.join(DTYPES)}")
+        if self.render not in ("needed", "all"):
+            raise ValueError(f"render={self.render!r}; allowed: 'needed', 'all'")
 
     def max_steps_for(self, task: str) -> int:
         return self.max_steps if self.max_steps is not None else DEFAULT_MAX_STEPS[backend_of(task)]
@@ -195,7 +198,7 @@ def run_jobs(jobs: Sequence[tuple[str, int]], config: EvalConfig) -> list[tuple[
     from robot_dift.eval.video import write_mp4
 
     policy = _WORKER["policy"]
-    settings = EpisodeSettings(config.seed, config.max_steps_for, config.n_action_steps)
+    settings = EpisodeSettings(config.seed, config.max_steps_for, config.n_action_steps, config.render == "all")
     out = []
     for record, frames in run_episodes(
         policy,
@@ -250,6 +253,7 @@ def evaluate(
     workers: int = 1,
     batch_episodes: int = 8,
     dtype: str = "fp32",
+    render: str = "needed",
     image_size: int | None = None,
     max_steps: int | None = None,
     n_action_steps: int | None = None,
@@ -275,6 +279,7 @@ def evaluate(
         workers=workers,
         batch_episodes=batch_episodes,
         dtype=dtype,
+        render=render,
         image_size=image_size,
         max_steps=max_steps,
         n_action_steps=n_action_steps,

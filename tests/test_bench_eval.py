@@ -1,0 +1,22 @@
+import json
+
+from helpers import tiny_policy
+
+from robot_dift.cli import main
+
+
+def test_bench_eval_rows_ratios_and_identical_records(tmp_path, capsys):
+    tiny_policy().save_pretrained(tmp_path / "policy")
+    out = tmp_path / "eval_speed.json"
+    argv = ["bench", "eval", "--policy", str(tmp_path / "policy"), "--tasks", "handle-press-v3"]
+    argv += ["--episodes", "2", "--workers", "1", "--batches", "2", "--max-steps", "16", "--out", str(out)]
+    assert main(argv) == 0
+    result = json.loads(out.read_text())
+    for name in ("policy", "scripted-expert"):
+        rows = result["results"][name]
+        assert list(rows) == ["baseline", "batch=1", "batch=2"]
+        assert rows["baseline"]["speedup_vs_baseline"] == 1.0
+        assert all(r["episodes"] == 2 and r["episodes_per_minute"] > 0 for r in rows.values())
+        assert all(r["episodes_differing_from_baseline"] == 0 for r in rows.values())
+    assert rows["batch=2"]["policy_calls"] == rows["baseline"]["policy_calls"]
+    assert "| scripted-expert | batch=2 |" in out.with_suffix(".md").read_text()
