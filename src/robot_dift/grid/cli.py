@@ -1,0 +1,109 @@
+"""`robot-dift grid --spec FILE`: the paper's controlled comparisons as one resumable command.
+
+    robot-dift grid --spec cpu-table1 --dry-run          # the plan and its estimated time
+    robot-dift grid --spec cpu-table1 --out runs/grid    # run (re-run the same command to resume)
+    robot-dift grid --spec cpu-table1 --out runs/grid --report --latency docs/measured/latency_paper_cpu.json
+    robot-dift grid --spec my_grid.toml --lanes 8        # on a bigger machine
+
+`--spec` takes a TOML file or the name of a shipped spec (table1, table2 at paper scale;
+cpu-table1, cpu-table2, cpu-pilot at CPU scale; see robot_dift/grid/specs/). Several specs may
+share one `--out` root: jobs they have in common (demonstrations, stand-ins, Stage I runs, even
+whole arms) are built once. Finished jobs are never recomputed; deleting a cell's folder
+(`<out>/eval/<arm>/seed<k>/<task>`) recomputes only that cell.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from collections import Counter
+from pathlib import Path
+
+from robot_dift.grid.plan import GridPlan
+from robot_dift.grid.report import write_report
+from robot_dift.grid.runner import GridRunner, write_status
+from robot_dift.grid.spec import GridSpec, SpecError, load_spec
+from robot_dift.io_utils import write_json_atomic
+
+# spec sections whose change would make finished jobs mean something else
+_FROZEN = ("preset", "data", "standins", "budgets", "eval")
+
+
+def _frozen(spec: GridSpec) -> dict:
+    d = dataclasses.asdict(spec)
+    return {k: d[k] for k in _FROZEN} | {"pretrain": list(spec.tasks.pretrain)}
+
+
+def check_root(spec: GridSpec, root: Path) -> None:
+    """A root's finished jobs were made with one setting of data, budgets and evaluation; refuse others."""
+    record = root / "grid_settings.json"
+    want = json.loads(json.dumps(_frozen(spec), default=list))
+    if record.is_file():
+        have = json.loads(record.read_text())
+        diff = sorted(k for k in want if have.get(k) != want[k])
+        if diff:
+            raise SpecError(
+                f"{root} holds jobs made with other {', '.join(diff)} settings than spec {spec.name!r}; "
+                f"use another --out or the original settings"
+            )
+    else:
+        write_json_atomic(record, want)
+
+
+def print_plan(plan: GridPlan, lanes: int) -> None:
+    spec = plan.spec
+    pending = plan.pending()
+    kinds = Counter(j.kind for j in plan.jobs.values())
+    todo = Counter(j.kind for j in pending)
+    print(f"grid {spec.name} -> {plan.root}  ({spec.preset} preset)")
+    print(f"  arms ({len(spec.arms)}): {', '.join(a.name for a in spec.arms)}; reference: {spec.reference}")
+    print(f"  tasks ({len(spec.target_tasks)}): {', '.join(spec.target_tasks)}")
+    print(f"  seeds: {list(spec.seeds)}; {spec.eval.episodes} episodes per (arm, task, seed)")
+    for kind in ("demos", "teacher", "dino", "train", "eval"):
+        if kinds[kind]:
+            est = sum(j.estimate_s for j in pending if j.kind == kind)
+            print(f"  {kind:<8} {kinds[kind]:>4} jobs, {todo[kind]:>4} to run  ~{est / 60:7.1f} lane-min")
+    e = plan.estimate(lanes)
+    print(f"  total    {e['jobs']} jobs to run: ~{e['wall_seconds_estimate'] / 3600:.1f} h in {lanes} lane(s)")
+
+
+def run(args: argparse.Namespace) -> int:
+    spec = load_spec(args.spec)
+    root = Path(args.out or Path("runs/grid") / spec.name)
+    plan = GridPlan(spec, root)
+    if args.dry_run:
+        print_plan(plan, args.lanes)
+        return 0
+    if args.report:
+        result = write_report(plan, args.latency)
+        print((root / "results.md").read_text())
+        return 0 if not result["missing_cells"] else 0
+    root.mkdir(parents=True, exist_ok=True)
+    check_root(spec, root)
+    print_plan(plan, args.lanes)
+    runner = GridRunner(plan, args.lanes, on_cell=lambda: write_report(plan, args.latency))
+    status = runner.run()
+    write_status(root, {"spec": spec.name, **status})
+    write_report(plan, args.latency)
+    print((root / "results.md").read_text())
+    if status["failed"]:
+        print(f"{len(status['failed'])} job(s) failed: {', '.join(status['failed'])}; see {root / 'logs'}")
+        return 1
+    return 0
+
+
+def register_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "grid",
+        help=__doc__.splitlines()[0],
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--spec", required=True, help="a grid TOML file or a shipped spec name (e.g. cpu-table1)")
+    p.add_argument("--out", help="grid root (default runs/grid/<spec name>); specs may share one")
+    p.add_argument("--lanes", type=int, default=2, help="jobs run in parallel, one core each (default 2)")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and its estimated time, run nothing")
+    p.add_argument("--report", action="store_true", help="rebuild the tables from the records on disk, run nothing")
+    p.add_argument("--latency", help="a `robot-dift bench latency` JSON for the latency column")
+    p.set_defaults(func=run)

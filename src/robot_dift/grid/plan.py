@@ -1,0 +1,287 @@
+"""A grid spec -> the jobs that make its cells, each built once however many arms need it.
+
+Jobs, in dependency order (each writes one folder under the grid's root):
+
+    demos/{pretrain,target}-<h>        scripted-expert demonstrations (the same for every arm)
+    standins/teacher-<h>               the tiny latent diffusion teacher (CPU stand-in for SD2.1)
+    standins/dino-<h>                  the DINO stand-in (CPU stand-in for DINOv2)
+    stage1/<encoder>-<mode>-<h>/seed<k>  one Stage I per (encoder, alignment mode, seed), shared by arms
+    train/<arm>-<h>/seed<k>            Stage II (frozen encoder) or direct fine-tuning: one policy per
+                                       (arm, seed) over all target tasks
+    eval/<arm>-<h>/seed<k>/<task>      closed-loop evaluation: a cell (arm, task, seed)
+
+<h> is a short hash of everything the job's output depends on (its parameters and, through them,
+its inputs), so specs sharing one root share exactly the jobs that are the same, and never a job
+that only has the same name.
+
+Every training job is a complete `TrainConfig` (resolved here, once, from the spec and the
+preset); every arm trains on the same demonstrations, inputs and budget and is evaluated on the
+same held-out layouts (`eval.seed`), so a difference between arms comes from the arm. A job is
+done when its output is complete (`Job.done`), so a re-run recomputes nothing and deleting one
+cell's folder recomputes only that cell.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from robot_dift.encoders import get_spec
+from robot_dift.grid.spec import Arm, GridSpec
+
+_EST_DEMO_S = 1.6  # per demo episode (64 px, two cameras), measured by the quickstart
+_EST_EPISODE_S = 2.0  # per evaluation episode at batch 8, one core (bench eval)
+_EST_CACHE_S = 200.0  # building a frozen encoder's feature cache
+
+
+@dataclass
+class Job:
+    name: str  # unique, also its folder under the root
+    kind: str  # demos | teacher | dino | train | eval
+    params: dict[str, Any]
+    deps: tuple[str, ...] = ()
+    lanes: int = 1  # cores it occupies
+    estimate_s: float = 0.0
+    cells: tuple[tuple[str, str, int], ...] = field(default_factory=tuple)  # (arm, task, seed) it produces
+
+    def out(self, root: Path) -> Path:
+        return root / self.name
+
+    def done(self, root: Path) -> bool:
+        out = self.out(root)
+        if self.kind == "demos":
+            return Path(self.params["out"]).is_file()  # written last, atomically
+        if self.kind == "teacher":
+            return (out / "robot_dift_source.json").is_file()
+        if self.kind == "dino":
+            return (out / "encoder.json").is_file()
+        if self.kind == "train":
+            return (out / ("backbone_ema" if self.params["export"] == "backbone" else "policy")).is_dir()
+        if self.kind == "eval":
+            results = out / "results.json"
+            if not results.is_file():
+                return False
+            data = json.loads(results.read_text())
+            return bool(data.get("complete")) and data.get("episodes_found") == self.params["episodes"]
+        raise ValueError(f"unknown job kind {self.kind!r}")
+
+
+def _hash(obj: Any) -> str:
+    return hashlib.blake2b(json.dumps(obj, sort_keys=True, default=str).encode(), digest_size=4).hexdigest()
+
+
+def stage1_key(arm: Arm) -> str:
+    """Arms with the same encoder, encoder options and alignment mode share their Stage I."""
+    opts = f"-{_hash(arm.encoder_options)}" if arm.encoder_options else ""
+    return f"{arm.encoder}-{arm.stage1}{opts}"
+
+
+class GridPlan:
+    """The jobs of a spec, rooted at `root`."""
+
+    def __init__(self, spec: GridSpec, root: str | Path):
+        self.spec, self.root = spec, Path(root)
+        self.jobs: dict[str, Job] = {}
+        self._build()
+
+    # -- paths ------------------------------------------------------------------------------------
+    def path(self, name: str) -> Path:
+        return self.root / name
+
+    def demos_job(self, split: str) -> str:
+        return self._demo_names[split]
+
+    def _add(self, job: Job) -> Job:
+        self.jobs.setdefault(job.name, job)
+        return self.jobs[job.name]
+
+    # -- the graph --------------------------------------------------------------------------------
+    def _build(self) -> None:
+        spec = self.spec
+        d = spec.data
+        needs_sd = any(get_spec(a.encoder).needs_sd_source for a in spec.arms)
+        needs_dino = any(a.encoder in ("dinov2", "robot-dino") for a in spec.arms)
+        needs_pretrain = needs_sd and spec.standins.sd_source is None or needs_dino and spec.standins.dino_source is None
+        needs_pretrain = needs_pretrain or any(a.stage1 != "none" and a.training == "stage2" for a in spec.arms)
+        self._demo_names: dict[str, str] = {}
+        self.demos: dict[str, Path] = {}
+        for split, tasks, n, seed in (
+            ("target", spec.target_tasks, d.target_episodes, 1),
+            ("pretrain", spec.tasks.pretrain, d.pretrain_episodes, 0),
+        ):
+            if split == "pretrain" and not (needs_pretrain and tasks):
+                continue
+            params = {
+                "tasks": list(tasks),
+                "episodes": n,
+                "image_size": d.image_size,
+                "cameras": list(d.cameras),
+                "seed": seed,
+            }
+            name = f"demos/{split}-{_hash(params)}"
+            self._demo_names[split] = name
+            self.demos[split] = self.path(name) / "demos.hdf5"
+            params = {**params, "out": str(self.demos[split]), "workers": 2}
+            self._add(Job(name, "demos", params, lanes=2, estimate_s=len(tasks) * n * _EST_DEMO_S / 2))
+        self._standins: dict[str, str] = {}
+        for kind, needed, budget in (
+            ("teacher", needs_sd and spec.standins.sd_source is None, spec.standins.teacher_budget_s),
+            ("dino", needs_dino and spec.standins.dino_source is None, spec.standins.dino_budget_s),
+        ):
+            if not needed:
+                continue
+            if "pretrain" not in self.demos:
+                raise ValueError(f"the {kind} stand-in trains on the pretraining demos: give tasks.pretrain")
+            params = {
+                "datasets": [str(self.demos["pretrain"])],
+                "image_size": d.image_size,
+                "random_layout_frames": spec.standins.random_frames,
+                "time_budget_s": budget,
+                "seed": 0,
+            }
+            name = f"standins/{kind}-{_hash(params)}"
+            self._standins[kind] = name
+            self._add(Job(name, kind, params, deps=(self.demos_job("pretrain"),), estimate_s=budget))
+        for seed in spec.seeds:  # seed-major: a complete seed lands before the next starts
+            for arm in spec.arms:
+                self._arm_jobs(arm, seed)
+
+    def sd_source(self) -> tuple[str, tuple[str, ...]]:
+        if self.spec.standins.sd_source is not None:
+            return self.spec.standins.sd_source, ()
+        name = self._standins["teacher"]
+        return str(self.path(name)), (name,)
+
+    def dino_source(self) -> tuple[str, tuple[str, ...]]:
+        if self.spec.standins.dino_source is not None:
+            return self.spec.standins.dino_source, ()
+        name = self._standins["dino"]
+        return str(self.path(name)), (name,)
+
+    def _encoder_source(self, arm: Arm) -> tuple[str | None, tuple[str, ...]]:
+        spec = get_spec(arm.encoder)
+        if spec.needs_sd_source:
+            return self.sd_source()
+        if arm.encoder in ("dinov2", "robot-dino"):
+            return self.dino_source()
+        return None, ()  # random init (from scratch) or the preset's hub weights
+
+    def _common_overrides(self, stage1: bool) -> dict[str, Any]:
+        spec, b, d = self.spec, self.spec.budgets, self.spec.data
+        return {
+            "run.steps": b.stage1_steps if stage1 else b.stage2_steps,
+            "optim.batch_size": b.stage1_batch if stage1 else b.stage2_batch,
+            "run.time_budget_s": b.stage1_budget_s if stage1 else b.stage2_budget_s,
+            "run.num_threads": 1,
+            "run.log_every": 10,
+            "run.save_every": 250,
+            "run.tracker": "none",
+            "data.cameras": d.cameras,
+            "policy.image_size": d.image_size,
+            "policy.use_state": d.use_state,
+            "policy.head.num_inference_steps": b.ddim_steps,
+            **({} if stage1 else {"optim.lr": b.policy_lr, "policy.head.noise_samples_per_obs": b.noise_samples}),
+        }
+
+    def _encoder_fields(self, arm: Arm) -> dict[str, Any]:
+        fields = dict(arm.encoder_options)
+        if get_spec(arm.encoder).input_follows_frames:
+            fields.setdefault("input_size", self.spec.data.image_size)
+        return fields
+
+    def _stage1_job(self, arm: Arm, seed: int, data: Path, name: str, deps: tuple[str, ...], finetune: bool) -> Job:
+        source, src_deps = self._encoder_source(arm)
+        overrides = self._common_overrides(stage1=not finetune)
+        overrides["run.seed"] = seed
+        overrides["distill.lambda_mode"] = {"no-align": "none"}.get(arm.stage1, arm.stage1)
+        b = self.spec.budgets
+        if finetune:  # the Stage I recipe on the target data, the Stage II step count and data
+            overrides["run.time_budget_s"] = b.finetune_budget_s
+            overrides["optim.lr"] = b.policy_lr
+            overrides["policy.head.noise_samples_per_obs"] = b.noise_samples
+        params = {
+            "stage": "stage1",
+            "preset": self.spec.preset,
+            "data": [str(data)],
+            "encoder": arm.encoder,
+            "encoder_source": source,
+            "encoder_fields": self._encoder_fields(arm),
+            "readout_kind": arm.readout if finetune else "s2fpn",
+            "fpn_maps": list(arm.maps) if (finetune and arm.maps) else None,
+            "overrides": overrides,
+            "export": "policy" if finetune else "backbone",
+        }
+        steps = overrides["run.steps"]
+        est = (overrides["run.time_budget_s"] or steps * 2.0) + 80.0
+        head, _, seed_part = name.rpartition("/")
+        name = f"{head}-{_hash({k: v for k, v in params.items()} | {'seed': None})}/{seed_part}"
+        return self._add(Job(name, "train", params, deps=(*deps, *src_deps), estimate_s=est))
+
+    def _arm_jobs(self, arm: Arm, seed: int) -> None:
+        spec = self.spec
+        target = (self.demos_job("target"),)
+        if arm.training == "finetune":
+            train = self._stage1_job(arm, seed, self.demos["target"], f"train/{arm.name}/seed{seed}", target, True)
+        else:
+            deps: tuple[str, ...] = target
+            source, src_deps = self._encoder_source(arm)
+            init_fpn = False
+            if arm.stage1 != "none":
+                s1 = self._stage1_job(
+                    arm,
+                    seed,
+                    self.demos["pretrain"],
+                    f"stage1/{stage1_key(arm)}/seed{seed}",
+                    (self.demos_job("pretrain"),),
+                    False,
+                )
+                source, src_deps = str(self.path(s1.name) / "backbone_ema"), (s1.name,)
+                init_fpn = arm.readout == "s2fpn" and arm.maps is None  # continue Stage I's S2-FPN as built
+            overrides = {**self._common_overrides(stage1=False), "run.seed": seed}
+            params = {
+                "stage": "stage2",
+                "preset": spec.preset,
+                "data": [str(self.demos["target"])],
+                "encoder": arm.encoder,
+                "encoder_source": source,
+                "encoder_fields": {} if arm.stage1 != "none" else self._encoder_fields(arm),
+                "readout_kind": arm.readout,
+                "fpn_maps": list(arm.maps) if arm.maps else None,
+                "init_fpn_from_export": init_fpn,
+                "overrides": overrides,
+                "export": "policy",
+            }
+            est = (spec.budgets.stage2_budget_s or spec.budgets.stage2_steps * 0.3) + _EST_CACHE_S
+            name = f"train/{arm.name}-{_hash(params | {'overrides': {**overrides, 'run.seed': None}})}/seed{seed}"
+            train = self._add(Job(name, "train", params, deps=(*deps, *src_deps), estimate_s=est))
+        for task in spec.target_tasks:
+            self._add(
+                Job(
+                    "eval/" + train.name.removeprefix("train/") + f"/{task}",
+                    "eval",
+                    {
+                        "policy": str(self.path(train.name) / "policy"),
+                        "task": task,
+                        "episodes": spec.eval.episodes,
+                        "seed": spec.eval.seed,
+                        "max_steps": spec.eval.max_steps,
+                        "batch_episodes": spec.eval.batch_episodes,
+                        "policy_name": arm.name,
+                    },
+                    deps=(train.name,),
+                    estimate_s=spec.eval.episodes * _EST_EPISODE_S,
+                    cells=((arm.name, task, seed),),
+                )
+            )
+
+    # -- views ------------------------------------------------------------------------------------
+    def pending(self) -> list[Job]:
+        return [j for j in self.jobs.values() if not j.done(self.root)]
+
+    def estimate(self, lanes: int) -> dict[str, float]:
+        todo = self.pending()
+        lane_s = sum(j.estimate_s * j.lanes for j in todo)
+        return {"jobs": len(todo), "lane_seconds": lane_s, "wall_seconds_estimate": lane_s / max(1, lanes)}

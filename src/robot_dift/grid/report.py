@@ -1,0 +1,236 @@
+"""A grid's results, rebuilt from the records on disk: JSON, tables in the paper's layouts, a forest plot.
+
+results.json:
+    cells     one row per (arm, task, seed): {"arm", "task", "seed", "successes", "episodes",
+              "rate", "ci95": [lo, hi]} (Wilson)
+    arm_task  per (arm, task): the pooled rate over seeds and its Wilson interval, and the mean and
+              standard deviation of the per-seed rates
+    arms      per arm: the task-weighted average and the contact-sensitive average (buttons +
+              insertion, as Table 1 / Table S3 define it), and the paired difference from the
+              reference arm with a bootstrap 95% interval over seeds and layouts (stratified by
+              task) - on the average and on the contact-sensitive average
+results.md: the Table 1 layout (arms as columns, tasks / categories as rows) and the Table 2
+layout (arms as rows, the difference from the reference with its interval; ** marks a difference
+whose interval excludes 0). forest.png: each arm's difference with its interval.
+Only complete cells count; incomplete ones are listed. No number here is written by hand.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot_dift.eval.records import read_records
+from robot_dift.grid.plan import GridPlan
+from robot_dift.grid.stats import paired_bootstrap, wilson
+from robot_dift.io_utils import write_json_atomic, write_text_atomic
+from robot_dift.sim.suites import CONTACT_SENSITIVE_CATEGORIES, task_category
+
+# bench latency rows of each encoder (robot-dift bench latency), for the latency column
+LATENCY_ROWS = {
+    "robot-dift": "robot_dift",
+    "dift": "dift_n1",
+    "dift-clean": "robot_dift_maps",
+    "dinov2": "dinov2_b14",
+    "robot-dino": "dinov2_b14",
+    "clip": "clip_b16",
+    "siglip": "siglip_b16",
+}
+
+
+def _cell_records(plan: GridPlan, arm: str, task: str, seed: int) -> list[dict] | None:
+    folder = plan.path(f"eval/{arm}/seed{seed}/{task}")
+    if not (folder / "results.json").is_file():
+        return None
+    wanted = plan.spec.eval.episodes
+    recs = [r for r in read_records(folder) if r["task"] == task and r["episode"] < wanted]
+    return sorted(recs, key=lambda r: r["episode"]) if len(recs) == wanted else None
+
+
+def collect(plan: GridPlan, latency: dict | None = None, resamples: int = 10_000) -> dict[str, Any]:
+    spec = plan.spec
+    tasks = spec.target_tasks
+    cells, missing = [], []
+    success: dict[tuple[str, str, int], np.ndarray] = {}
+    for arm in spec.arms:
+        for seed in spec.seeds:
+            for task in tasks:
+                recs = _cell_records(plan, arm.name, task, seed)
+                if recs is None:
+                    missing.append({"arm": arm.name, "task": task, "seed": seed})
+                    continue
+                s = np.array([bool(r["success"]) for r in recs])
+                success[(arm.name, task, seed)] = s
+                k, n = int(s.sum()), len(s)
+                cells.append(
+                    {"arm": arm.name, "task": task, "seed": seed, "successes": k, "episodes": n, "rate": k / n, "ci95": list(wilson(k, n))}
+                )
+    arm_task, arms = [], {}
+    contact_tasks = [t for t in tasks if task_category(t) in CONTACT_SENSITIVE_CATEGORIES]
+    for arm in spec.arms:
+        rates = {}
+        for task in tasks:
+            per_seed = [success[(arm.name, task, s)] for s in spec.seeds if (arm.name, task, s) in success]
+            if not per_seed:
+                continue
+            k, n = int(sum(x.sum() for x in per_seed)), int(sum(len(x) for x in per_seed))
+            seed_rates = [float(x.mean()) for x in per_seed]
+            rates[task] = k / n
+            arm_task.append(
+                {
+                    "arm": arm.name,
+                    "task": task,
+                    "seeds": len(per_seed),
+                    "successes": k,
+                    "episodes": n,
+                    "rate": k / n,
+                    "ci95": list(wilson(k, n)),
+                    "seed_mean": float(np.mean(seed_rates)),
+                    "seed_std": float(np.std(seed_rates, ddof=1)) if len(seed_rates) > 1 else None,
+                }
+            )
+        complete = len(rates) == len(tasks)
+        arms[arm.name] = {
+            "encoder": arm.encoder,
+            "readout": arm.readout,
+            "stage1": arm.stage1,
+            "training": arm.training,
+            "tasks_complete": complete,
+            "average": float(np.mean(list(rates.values()))) if complete else None,
+            "contact_sensitive_average": float(np.mean([rates[t] for t in contact_tasks]))
+            if complete and contact_tasks
+            else None,
+        }
+        if latency is not None:
+            row = LATENCY_ROWS.get(arm.encoder)
+            arms[arm.name]["latency_ms"] = latency.get(row) if row else None
+    ref = spec.reference
+    for arm in spec.arms:
+        if ref is None or arm.name == ref:
+            continue
+        arms[arm.name]["vs_reference"] = _paired(success, arm.name, ref, spec.seeds, tasks, contact_tasks, resamples)
+    return {
+        "grid": spec.name,
+        "reference": ref,
+        "tasks": list(tasks),
+        "contact_sensitive_tasks": contact_tasks,
+        "seeds": list(spec.seeds),
+        "episodes_per_cell": spec.eval.episodes,
+        "cells": cells,
+        "arm_task": arm_task,
+        "arms": arms,
+        "missing_cells": missing,
+    }
+
+
+def _paired(success, a: str, b: str, seeds, tasks, contact_tasks, resamples: int) -> dict[str, Any]:
+    both = [s for s in seeds if all((x, t, s) in success for x in (a, b) for t in tasks)]
+    if not both:
+        return {"seeds": 0, "note": "no seed is complete for both arms yet"}
+    out: dict[str, Any] = {"seeds": len(both)}
+    for key, subset in (("average", tasks), ("contact_sensitive_average", contact_tasks)):
+        if not subset:
+            continue
+        xa = np.stack([np.concatenate([success[(a, t, s)] for t in subset]) for s in both])  # (S, L)
+        xb = np.stack([np.concatenate([success[(b, t, s)] for t in subset]) for s in both])
+        strata = np.concatenate([[t] * len(success[(a, t, both[0])]) for t in subset])
+        out[key] = paired_bootstrap(xa, xb, resamples=resamples, strata=strata)
+    return out
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
+def markdown(result: dict) -> str:
+    tasks, arms = result["tasks"], result["arms"]
+    names = list(arms)
+    rate = {(r["arm"], r["task"]): r for r in result["arm_task"]}
+    lines = [
+        f"# Grid {result['grid']}: success rates",
+        "",
+        f"{len(result['seeds'])} training seeds x {result['episodes_per_cell']} held-out layouts per task "
+        f"(the same layouts for every arm). Pooled rate [Wilson 95%]; reference arm: {result['reference']}.",
+        "",
+        "## Table 1 layout (arms as columns)",
+        "",
+        "| task | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    for task in tasks:
+        row = [
+            f"{_fmt(rate[(n, task)]['rate'])} [{rate[(n, task)]['ci95'][0]:.2f}, {rate[(n, task)]['ci95'][1]:.2f}]"
+            if (n, task) in rate
+            else "-"
+            for n in names
+        ]
+        lines.append(f"| {task} ({task_category(task)}) | " + " | ".join(row) + " |")
+    lines.append("| **Average** | " + " | ".join(_fmt(arms[n]["average"]) for n in names) + " |")
+    lines.append("| **Contact-sensitive average** | " + " | ".join(_fmt(arms[n]["contact_sensitive_average"]) for n in names) + " |")
+    if any("latency_ms" in arms[n] for n in names):
+        lines.append("| backbone latency (ms) | " + " | ".join(_fmt(arms[n].get("latency_ms")) for n in names) + " |")
+    lines += [
+        "",
+        "## Table 2 layout (difference from the reference, paired bootstrap 95% over seeds and layouts)",
+        "",
+        "| arm | encoder | readout | stage I | training | average | diff [95%] | contact avg | diff [95%] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for n in names:
+        a = arms[n]
+        cols = []
+        for key in ("average", "contact_sensitive_average"):
+            d = a.get("vs_reference", {}).get(key)
+            if d is None:
+                cols.append("-")
+            else:
+                mark = "**" if d["excludes_zero"] else ""
+                cols.append(f"{mark}{d['diff']:+.2f} [{d['ci95'][0]:+.2f}, {d['ci95'][1]:+.2f}]{mark}")
+        lines.append(
+            f"| {n} | {a['encoder']} | {a['readout']} | {a['stage1']} | {a['training']} | {_fmt(a['average'])} | "
+            f"{cols[0]} | {_fmt(a['contact_sensitive_average'])} | {cols[1]} |"
+        )
+    if result["missing_cells"]:
+        lines += ["", f"{len(result['missing_cells'])} cells not complete yet (not counted)."]
+    return "\n".join(lines) + "\n"
+
+
+def forest_plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(n, a["vs_reference"]) for n, a in result["arms"].items() if "vs_reference" in a and "average" in a["vs_reference"]]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 0.5 * max(len(rows), 2) + 1.5), sharey=True)
+    for ax, key, title in zip(axes, ("average", "contact_sensitive_average"), ("average", "contact-sensitive average"), strict=True):
+        for i, (name, d) in enumerate(rows):
+            if key not in d:
+                continue
+            lo, hi = d[key]["ci95"]
+            color = "tab:red" if d[key]["excludes_zero"] else "tab:gray"
+            ax.plot([lo, hi], [i, i], color=color, lw=2)
+            ax.plot(d[key]["diff"], i, "o", color=color)
+        ax.axvline(0, color="k", lw=0.8)
+        ax.set_title(f"{title}: difference from {result['reference']}")
+        ax.set_xlabel("success-rate difference (paired bootstrap 95%)")
+    axes[0].set_yticks(range(len(rows)), [n for n, _ in rows])
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(plan: GridPlan, latency_file: str | None = None) -> dict:
+    latency = None
+    if latency_file:
+        data = json.loads(Path(latency_file).read_text())
+        latency = {r["model"]: r.get("median_ms") for r in data.get("rows", []) if r.get("views") == 2}
+    result = collect(plan, latency)
+    write_json_atomic(plan.root / "results.json", result)
+    write_text_atomic(plan.root / "results.md", markdown(result))
+    forest_plot(result, plan.root / "forest.png")
+    return result

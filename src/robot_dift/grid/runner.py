@@ -1,0 +1,125 @@
+"""Run a grid plan in parallel lanes, resumably: finished jobs are never recomputed.
+
+Each job runs in its own process (`python -m robot_dift.grid.jobs`), one torch thread per lane, its
+output in `<root>/logs/<job>.log`. A job starts when its dependencies are done and enough lanes
+are free (demonstrations take two: their two simulator workers). A failed job is reported with
+its log's tail; the jobs that need it are skipped, every other job still runs. The report is
+rebuilt from the records on disk each time a cell finishes, so a long run shows results as they
+land. One runner per root at a time (a lock file).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+from robot_dift.grid.plan import GridPlan, Job
+from robot_dift.io_utils import write_json_atomic
+
+
+class GridLockedError(RuntimeError):
+    """Another grid runner holds this root."""
+
+
+def _log(msg: str) -> None:
+    print(f"[grid {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+class GridRunner:
+    def __init__(self, plan: GridPlan, lanes: int = 2, on_cell: Callable[[], None] | None = None, poll_s: float = 2.0):
+        if lanes < 1:
+            raise ValueError(f"lanes={lanes} must be >= 1")
+        self.plan, self.lanes, self.on_cell, self.poll_s = plan, lanes, on_cell, poll_s
+        self.root = plan.root
+        self.failed: dict[str, str] = {}
+
+    def _launch(self, job: Job) -> subprocess.Popen:
+        spec_file = self.root / "jobs" / f"{job.name.replace('/', '__')}.json"
+        write_json_atomic(spec_file, {"name": job.name, "kind": job.kind, "params": job.params, "out": str(job.out(self.root))})
+        log = self.root / "logs" / f"{job.name.replace('/', '__')}.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "LP_NUM_THREADS": "1"}
+        f = open(log, "a")  # noqa: SIM115 - closed when the process ends
+        f.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} start {job.name}\n")
+        f.flush()
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "robot_dift.grid.jobs", str(spec_file)], stdout=f, stderr=subprocess.STDOUT, env=env
+        )
+        proc._log = (f, log)  # type: ignore[attr-defined]
+        return proc
+
+    def run(self) -> dict:
+        self.root.mkdir(parents=True, exist_ok=True)
+        lock = open(self.root / ".lock", "w")  # noqa: SIM115
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise GridLockedError(f"another grid runner is using {self.root}; wait for it or use another --out") from None
+        try:
+            return self._run()
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+            lock.close()
+
+    def _run(self) -> dict:
+        jobs = self.plan.jobs
+        done = {name for name, job in jobs.items() if job.done(self.root)}
+        todo = [name for name in jobs if name not in done]
+        _log(f"{len(done)} of {len(jobs)} jobs already done, {len(todo)} to run in {self.lanes} lane(s)")
+        running: dict[str, tuple[subprocess.Popen, float]] = {}
+        blocked: set[str] = set()
+        t0 = time.perf_counter()
+        while todo or running:
+            for name, (proc, started) in list(running.items()):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                f, log = proc._log  # type: ignore[attr-defined]
+                f.close()
+                del running[name]
+                job = jobs[name]
+                if rc == 0 and job.done(self.root):
+                    done.add(name)
+                    _log(f"done {name} in {time.perf_counter() - started:.0f} s ({len(done)}/{len(jobs)})")
+                    if job.cells and self.on_cell is not None:
+                        self.on_cell()
+                else:
+                    tail = log.read_text()[-2000:] if log.exists() else ""
+                    self.failed[name] = f"exit {rc}: {tail}"
+                    _log(f"FAILED {name} (exit {rc}); log {log}\n{tail[-800:]}")
+            for name in list(todo):
+                if any(dep in self.failed or dep in blocked for dep in jobs[name].deps):
+                    blocked.add(name)
+                    todo.remove(name)
+            busy = sum(jobs[n].lanes for n in running)
+            for name in list(todo):
+                job = jobs[name]
+                if all(dep in done for dep in job.deps) and busy + min(job.lanes, self.lanes) <= self.lanes:
+                    todo.remove(name)
+                    running[name] = (self._launch(job), time.perf_counter())
+                    busy += min(job.lanes, self.lanes)
+                    _log(f"start {name}")
+            if todo and not running and not any(all(d in done for d in jobs[n].deps) for n in todo):
+                raise RuntimeError(f"grid cannot progress: {todo[:5]} wait on jobs that will not finish")
+            time.sleep(self.poll_s)
+        return {
+            "jobs": len(jobs),
+            "done": len(done),
+            "failed": dict(self.failed),
+            "skipped": sorted(blocked),
+            "wall_seconds": time.perf_counter() - t0,
+        }
+
+
+def write_status(root: Path, status: dict) -> None:
+    write_json_atomic(root / "run_status.json", {**status, "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")})
+
+
+def load_json(path: Path) -> dict:
+    return json.loads(path.read_text())

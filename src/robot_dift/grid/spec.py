@@ -1,0 +1,268 @@
+"""A comparison grid's specification (TOML): the arms, the tasks, the seeds, the episodes, the budgets.
+
+    name = "cpu-table1"
+    preset = "tiny"
+    seeds = [0, 1, 2]                  # training seeds: one policy per (arm, seed)
+    reference = "resnet18-gn"          # paired differences are measured from this arm
+    [tasks]
+    target = ["button-press-topdown-v3", "coffee-button-v3", ...]   # or suite = "mw-24-contact"
+    pretrain = ["drawer-close-v3", ...]                             # Stage I's data (the DROID stand-in)
+    [data]      image_size, cameras, use_state, pretrain_episodes, target_episodes
+    [standins]  teacher_budget_s, dino_budget_s, random_frames  (CPU scale: the project's own teachers)
+    [budgets]   stage1_steps, stage1_batch, stage1_budget_s, stage2_steps, stage2_batch, stage2_budget_s,
+                finetune_budget_s, policy_lr, noise_samples, ddim_steps
+    [eval]      episodes, max_steps, seed, batch_episodes
+    [[arms]]
+    name = "robot-dift"                # the row label
+    encoder = "robot-dift"             # a registry name (robot-dift encoders)
+    readout = "s2fpn"                  # s2fpn | concat | single | native
+    maps = ["us3", "us6", "us8"]       # readout maps (optional; the encoder's defaults)
+    stage1 = "anneal"                  # none | anneal | constant | no-align   (encoders with a Teacher)
+    training = "stage2"                # stage2: Stage I then frozen | finetune: direct fine-tuning on the target data
+    encoder_options = { ensemble_size = 8 }                     # encoder config fields
+
+Every error (an unknown encoder, task or field; a readout the encoder cannot feed; a Stage I for
+an encoder without a Teacher) is raised while loading, before any work, naming the field.
+"""
+
+from __future__ import annotations
+
+import difflib
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from robot_dift.encoders import ENCODERS, get_spec
+from robot_dift.readout.build import READOUT_KINDS
+from robot_dift.sim.suites import check_task, get_suite
+
+STAGE1_MODES = ("none", "anneal", "constant", "no-align")
+TRAININGS = ("stage2", "finetune")
+SPECS_DIR = Path(__file__).parent / "specs"
+
+
+class SpecError(ValueError):
+    """A grid spec that cannot run; the message names the field."""
+
+
+def _check_keys(where: str, data: dict, allowed: list[str]) -> None:
+    for key in data:
+        if key not in allowed:
+            hint = difflib.get_close_matches(key, allowed, n=1)
+            raise SpecError(
+                f"{where}: unknown field {key!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                + f"; allowed: {', '.join(allowed)}"
+            )
+
+
+def _build(cls, where: str, data: dict):
+    _check_keys(where, data, [f.name for f in fields(cls)])
+    try:
+        return cls(**data)
+    except TypeError as err:
+        raise SpecError(f"{where}: {err}") from None
+
+
+@dataclass(frozen=True)
+class Arm:
+    name: str
+    encoder: str
+    readout: str = "s2fpn"
+    maps: tuple[str, ...] | None = None
+    stage1: str = "none"
+    training: str = "stage2"
+    encoder_options: dict[str, Any] = field(default_factory=dict)
+    description: str = ""
+
+    def check(self, where: str) -> None:
+        if self.encoder not in ENCODERS:
+            hint = difflib.get_close_matches(self.encoder, ENCODERS, n=1)
+            raise SpecError(
+                f"{where}.encoder: unknown encoder {self.encoder!r}"
+                + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                + f"; known: {', '.join(ENCODERS)}"
+            )
+        spec = get_spec(self.encoder)
+        if self.readout not in READOUT_KINDS:
+            raise SpecError(f"{where}.readout: {self.readout!r}; allowed: {', '.join(READOUT_KINDS)}")
+        if self.readout not in spec.readouts:
+            raise SpecError(
+                f"{where}.readout: encoder {self.encoder!r} cannot feed {self.readout!r}; it supports "
+                f"{', '.join(spec.readouts)}"
+            )
+        if self.readout == "single" and (self.maps is None or len(self.maps) != 1):
+            raise SpecError(f"{where}.maps: readout 'single' reads exactly one map; give maps = [\"us6\"] or similar")
+        if self.stage1 not in STAGE1_MODES:
+            raise SpecError(f"{where}.stage1: {self.stage1!r}; allowed: {', '.join(STAGE1_MODES)}")
+        if self.stage1 != "none" and not spec.stage1:
+            raise SpecError(
+                f"{where}.stage1: encoder {self.encoder!r} has no Teacher, so no Stage I; use stage1 = \"none\""
+            )
+        if spec.stage1 and self.stage1 == "none" and self.training == "stage2":
+            raise SpecError(
+                f"{where}.stage1: {self.encoder!r} is adapted in Stage I before Stage II; give stage1 = "
+                f"\"anneal\", \"constant\" or \"no-align\" (for the encoder before Stage I use "
+                f"{'dift-clean' if self.encoder == 'robot-dift' else 'dinov2'})"
+            )
+        if self.training not in TRAININGS:
+            raise SpecError(f"{where}.training: {self.training!r}; allowed: {', '.join(TRAININGS)}")
+        if self.training == "finetune" and not spec.stage1:
+            raise SpecError(f"{where}.training: direct fine-tuning trains an encoder with a Teacher; {self.encoder!r} has none")
+        if self.training == "finetune" and self.stage1 == "none":
+            raise SpecError(f"{where}.stage1: direct fine-tuning runs the Stage I recipe; give its alignment mode")
+        known = {f.name for f in fields(spec.config_class)} - {"name", "source"}
+        _check_keys(f"{where}.encoder_options", self.encoder_options, sorted(known))
+
+
+@dataclass(frozen=True)
+class Tasks:
+    target: tuple[str, ...] = ()
+    suite: str | None = None
+    pretrain: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Data:
+    image_size: int = 64
+    cameras: tuple[str, ...] = ("corner", "gripperPOV")
+    use_state: bool = True
+    pretrain_episodes: int = 8
+    target_episodes: int = 25
+
+
+@dataclass(frozen=True)
+class Standins:
+    teacher_budget_s: float = 420.0
+    dino_budget_s: float = 420.0
+    random_frames: int = 600
+    sd_source: str | None = None  # paper scale: SD2.1 (no teacher is trained)
+    dino_source: str | None = None  # paper scale: DINOv2 weights (no stand-in is trained)
+
+
+@dataclass(frozen=True)
+class Budgets:
+    stage1_steps: int = 150
+    stage1_batch: int = 16
+    stage1_budget_s: float | None = 240.0
+    stage2_steps: int = 2000
+    stage2_batch: int = 32
+    stage2_budget_s: float | None = None  # None: the step count alone (the same for every arm)
+    finetune_budget_s: float | None = None  # direct fine-tuning: None = Stage I + Stage II of the arm's time
+    policy_lr: float = 1e-3
+    noise_samples: int = 4
+    ddim_steps: int = 8
+
+
+@dataclass(frozen=True)
+class Eval:
+    episodes: int = 50
+    max_steps: int = 250
+    seed: int = 0  # the evaluation layouts: the same for every arm (paired)
+    batch_episodes: int = 8
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    name: str
+    arms: tuple[Arm, ...]
+    tasks: Tasks
+    seeds: tuple[int, ...] = (0, 1, 2)
+    preset: str = "tiny"
+    reference: str | None = None
+    data: Data = Data()
+    standins: Standins = Standins()
+    budgets: Budgets = Budgets()
+    eval: Eval = Eval()
+    description: str = ""
+    notes: str = ""
+
+    @property
+    def target_tasks(self) -> tuple[str, ...]:
+        return self.tasks.target or tuple(get_suite(self.tasks.suite).tasks)
+
+    def arm(self, name: str) -> Arm:
+        for arm in self.arms:
+            if arm.name == name:
+                return arm
+        raise KeyError(f"no arm {name!r} in grid {self.name!r}; arms: {', '.join(a.name for a in self.arms)}")
+
+
+def _tuple_fields(data: dict, names: tuple[str, ...]) -> dict:
+    return {k: tuple(v) if k in names and isinstance(v, list) else v for k, v in data.items()}
+
+
+def parse_spec(data: dict, where: str = "spec") -> GridSpec:
+    top = ["name", "description", "notes", "preset", "seeds", "reference", "tasks", "data", "standins", "budgets", "eval", "arms"]
+    _check_keys(where, data, top)
+    for key in ("name", "arms", "tasks"):
+        if key not in data:
+            raise SpecError(f"{where}: missing field {key!r}")
+    tasks = _build(Tasks, f"{where}.tasks", _tuple_fields(dict(data["tasks"]), ("target", "pretrain")))
+    if bool(tasks.target) == bool(tasks.suite):
+        raise SpecError(f"{where}.tasks: give exactly one of target = [...] or suite = \"...\"")
+    try:
+        targets = tasks.target or tuple(get_suite(tasks.suite).tasks)
+        for i, task in enumerate(targets):
+            check_task(task)
+        for i, task in enumerate(tasks.pretrain):
+            check_task(task)
+    except (KeyError, ValueError) as err:
+        raise SpecError(f"{where}.tasks: {err.args[0] if err.args else err}") from None
+    overlap = set(targets) & set(tasks.pretrain)
+    if overlap:
+        raise SpecError(f"{where}.tasks: pretrain and target tasks must be disjoint; both hold {sorted(overlap)}")
+    arms = []
+    for i, raw in enumerate(data["arms"]):
+        w = f"{where}.arms[{i}]"
+        if "name" not in raw or "encoder" not in raw:
+            raise SpecError(f"{w}: an arm needs 'name' and 'encoder'")
+        arm = _build(Arm, w, _tuple_fields(dict(raw), ("maps",)))
+        arm.check(f"{w} ({arm.name})")
+        arms.append(arm)
+    names = [a.name for a in arms]
+    if len(set(names)) != len(names):
+        raise SpecError(f"{where}.arms: arm names repeat: {sorted({n for n in names if names.count(n) > 1})}")
+    spec = GridSpec(
+        name=data["name"],
+        arms=tuple(arms),
+        tasks=tasks,
+        seeds=tuple(data.get("seeds", (0, 1, 2))),
+        preset=data.get("preset", "tiny"),
+        reference=data.get("reference"),
+        data=_build(Data, f"{where}.data", _tuple_fields(dict(data.get("data", {})), ("cameras",))),
+        standins=_build(Standins, f"{where}.standins", dict(data.get("standins", {}))),
+        budgets=_build(Budgets, f"{where}.budgets", dict(data.get("budgets", {}))),
+        eval=_build(Eval, f"{where}.eval", dict(data.get("eval", {}))),
+        description=data.get("description", ""),
+        notes=data.get("notes", ""),
+    )
+    if spec.reference is not None and spec.reference not in names:
+        raise SpecError(f"{where}.reference: {spec.reference!r} is not an arm; arms: {', '.join(names)}")
+    if not spec.seeds or len(set(spec.seeds)) != len(spec.seeds):
+        raise SpecError(f"{where}.seeds: {spec.seeds} must be distinct training seeds")
+    if spec.preset not in ("tiny", "paper"):
+        raise SpecError(f"{where}.preset: {spec.preset!r}; allowed: 'tiny', 'paper'")
+    needs_pretrain = any(a.stage1 != "none" and a.training == "stage2" for a in arms)
+    if needs_pretrain and not tasks.pretrain:
+        raise SpecError(f"{where}.tasks.pretrain: arms with a Stage I need pretraining tasks (the DROID stand-in)")
+    for name, value in (("eval.episodes", spec.eval.episodes), ("budgets.stage2_steps", spec.budgets.stage2_steps)):
+        if value < 1:
+            raise SpecError(f"{where}.{name}: {value} must be >= 1")
+    return spec
+
+
+def load_spec(path_or_name: str | Path) -> GridSpec:
+    """A spec file, or the name of one shipped with the project (table1, table2, cpu-table1, ...)."""
+    path = Path(path_or_name)
+    if not path.is_file():
+        shipped = SPECS_DIR / f"{path_or_name}.toml"
+        if not shipped.is_file():
+            names = sorted(p.stem for p in SPECS_DIR.glob("*.toml"))
+            raise SpecError(f"spec {str(path_or_name)!r} is neither a file nor a shipped spec ({', '.join(names)})")
+        path = shipped
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise SpecError(f"{path}: not valid TOML ({err})") from None
+    return parse_spec(data, where=str(path))
