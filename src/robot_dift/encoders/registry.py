@@ -26,6 +26,9 @@ from robot_dift.encoders.base import READOUTS, Encoder, EncoderConfig, read_enco
 from robot_dift.encoders.dift import DiftConfig, DiftEncoder
 from robot_dift.encoders.resnet import ResNetConfig, ResNetEncoder
 from robot_dift.encoders.robot_dift import RobotDiftConfig, RobotDiftEncoder
+from robot_dift.encoders.sit import DIFT_SNR_TIME, SIT_CHECKPOINT, SIT_VAE, TINY_SIT, SiTConfig, SiTEncoder
+from robot_dift.encoders.vggt import DPT_LAYERS, VGGTConfig, VGGTEncoder
+from robot_dift.encoders.vggt import FAMILIES as VGGT_FAMILIES
 from robot_dift.encoders.vit import FAMILIES, ViTConfig, ViTEncoder
 from robot_dift.hub import resolve_source
 
@@ -35,6 +38,8 @@ TINY_VIT = dict(
     hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, patch_size=8
 )
 TINY_DINO = {**TINY_VIT, "num_hidden_layers": 12}
+# VGGT's aggregator at CPU width: conv patch embed (no DINOv2 trunk), 24 blocks so A4..A23 exist
+TINY_VGGT = dict(embed_dim=32, depth=24, num_heads=2, patch_embed="conv", patch_size=8)
 
 
 @dataclass(frozen=True)
@@ -134,6 +139,20 @@ ENCODERS: dict[str, EncoderSpec] = {
             channels=_sd_channels,
         ),
         EncoderSpec(
+            "sit",
+            "SiT",
+            "Generative",
+            SiTEncoder,
+            SiTConfig,
+            default_maps=("B5", "B12", "B20", "B27"),
+            input_follows_frames=True,
+            paper={"source": SIT_CHECKPOINT, "vae_source": SIT_VAE, "input_size": 256, "time": DIFT_SNR_TIME},
+            tiny={"arch": TINY_SIT, "input_size": 64, "maps": ("B1", "B2", "B3")},
+            reference="Ma et al. 2024 (SiT-XL/2, linear interpolant at t = 0.58, null class; DiT layout)",
+            notes="source: SiT's .pt checkpoint (+ vae_source) or a transformer/ + vae/ folder",
+            channels=lambda: {f"B{i}": 1152 for i in range(28)},
+        ),
+        EncoderSpec(
             "dinov2",
             "DINOv2",
             "Self-supervised",
@@ -193,6 +212,32 @@ ENCODERS: dict[str, EncoderSpec] = {
             tiny={"arch": TINY_VIT, "input_size": 64},
             reference="Tschannen et al. 2025 (fixed-resolution B/16, SigLIP's architecture)",
             channels=_vit_channels("siglip2"),
+        ),
+        EncoderSpec(
+            "vggt",
+            "VGGT",
+            "Geometry",
+            VGGTEncoder,
+            VGGTConfig,
+            default_maps=tuple(f"A{k}" for k in DPT_LAYERS),
+            paper={"source": VGGT_FAMILIES["vggt"].default_source, "input_size": 518},
+            tiny={"arch": TINY_VGGT, "input_size": 64},
+            requires=f"vggt ({VGGT_FAMILIES['vggt'].install})",
+            reference="Wang et al. 2025 (VGGT-1B aggregator tokens, frame+global, at the DPT layers)",
+            channels=lambda: {f"A{k}": 2048 for k in range(24)},
+        ),
+        EncoderSpec(
+            "fastvggt",
+            "FastVGGT",
+            "Geometry",
+            VGGTEncoder,
+            VGGTConfig,
+            default_maps=tuple(f"A{k}" for k in DPT_LAYERS),
+            paper={"source": VGGT_FAMILIES["fastvggt"].default_source, "input_size": 518, "merging": 0},
+            tiny={"arch": TINY_VGGT, "input_size": 64},
+            requires=f"FastVGGT's vggt ({VGGT_FAMILIES['fastvggt'].install}); CUDA only",
+            reference="Shen et al. 2025 (VGGT with token merging in global attention; its 4 DPT layers)",
+            channels=lambda: {f"A{k}": 2048 for k in DPT_LAYERS},
         ),
         EncoderSpec(
             "robot-dino",
