@@ -213,11 +213,15 @@ class VGGTEncoder(Encoder):
                 kwargs = {k: init.get(k, v) for k, v in VGGT_1B_AGGREGATOR.items()}
             aggregator = Aggregator(**kwargs, **extra)
         if state is not None:
-            missing, unexpected = aggregator.load_state_dict(state, strict=False)
+            try:
+                missing, unexpected = aggregator.load_state_dict(state, strict=False)
+                problem = f"missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}"
+            except RuntimeError as err:  # shape mismatches
+                missing, problem = True, str(err).splitlines()[-1].strip()[:300]
             if missing or unexpected:
                 raise ValueError(
                     f"{config.source}: the weights do not fit {config.family.display}'s aggregator "
-                    f"(missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]})"
+                    f"{kwargs} ({problem})"
                 )
         if torch_dtype is not None:
             aggregator = aggregator.to(torch_dtype)
