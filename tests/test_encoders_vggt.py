@@ -89,7 +89,7 @@ class FakeFastAggregator(FakeAggregator):
         assert (self.attn.patch_width, self.attn.patch_height) == (g, g), (
             "update_patch_dimensions not applied"
         )
-        out = self.run(images)
+        out = self.run(images.to(torch.bfloat16))  # FastVGGT computes in bf16 whatever it is given
         return [out[k] for k in DPT_LAYERS], self.patch_start_idx
 
 
@@ -226,14 +226,20 @@ def test_checkpoint_errors(fake_vggt, tmp_path):
 
 
 def test_fastvggt_exposes_its_dpt_layers(fake_fastvggt):
-    encoder = _tiny("fastvggt", merging=2)
+    encoder = _tiny("fastvggt", merging=2, sequence_length=2)
     assert encoder.aggregator.merging == 2 and encoder.aggregator.attn.patch_width == 8
+    assert encoder.aggregator.camera_token.dtype == torch.bfloat16  # FastVGGT computes in bf16
     assert encoder.map_channels() == {f"A{k}": 64 for k in DPT_LAYERS}
     x = encoder.encode_inputs(_images())
     out = encoder.forward_inputs(x).maps
-    tokens, start = encoder.aggregator(x[:, None])
-    assert list(out) == ["A4", "A11", "A17", "A23"]
-    assert torch.equal(out["A11"], tokens[1][:, 0, start:].reshape(4, 8, 8, 64).permute(0, 3, 1, 2))
+    tokens, start = encoder.aggregator(x.view(2, 2, 3, 64, 64))
+    assert list(out) == ["A4", "A11", "A17", "A23"] and out["A11"].dtype == torch.float32
+    expected = tokens[1][:, :, start:].reshape(4, 8, 8, 64).permute(0, 3, 1, 2)
+    assert torch.equal(out["A11"], expected.float())
+    with pytest.raises(ValueError, match="merging=0 needs sequences of >= 2 images"):
+        VGGTConfig(name="fastvggt", merging=0)
+    with pytest.raises(ValueError, match="FastVGGT's option"):
+        VGGTConfig(name="vggt", merging=0)
     with pytest.raises(ValueError, match="A5"):
         encoder.forward_inputs(x, maps=("A5",))
 

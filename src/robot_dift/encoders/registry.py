@@ -233,7 +233,7 @@ ENCODERS: dict[str, EncoderSpec] = {
             VGGTEncoder,
             VGGTConfig,
             default_maps=tuple(f"A{k}" for k in DPT_LAYERS),
-            paper={"source": VGGT_FAMILIES["fastvggt"].default_source, "input_size": 518, "merging": 0},
+            paper={"source": VGGT_FAMILIES["fastvggt"].default_source, "input_size": 518},
             tiny={"arch": TINY_VGGT, "input_size": 64},
             requires=f"FastVGGT's vggt ({VGGT_FAMILIES['fastvggt'].install}); CUDA only",
             reference="Shen et al. 2025 (VGGT with token merging in global attention; its 4 DPT layers)",

@@ -23,7 +23,8 @@ Installation (neither is on PyPI; both install the Python module `vggt`, so one 
 
     vggt      pip install git+https://github.com/facebookresearch/vggt
     fastvggt  git clone https://github.com/mystorm16/FastVGGT && export PYTHONPATH=$PWD/FastVGGT
-              (no packaging; its aggregator runs in bf16 with tensors on "cuda": GPU only)
+              (no packaging; its aggregator computes in bf16 with tensors on "cuda": GPU only;
+              the adapter casts its weights to bf16 and returns float32 maps)
 
 Without the package, building raises `EncoderUnavailableError` (an ImportError) naming the command.
 
@@ -102,12 +103,20 @@ class VGGTConfig(EncoderConfig):
     name: str = "vggt"
     arch: dict[str, Any] | None = None  # Aggregator keyword arguments for random weights (source None)
     sequence_length: int = 1  # consecutive images aggregated as one multi-view sequence
-    merging: int | None = 0  # fastvggt: first block whose global attention merges tokens (None: off)
+    merging: int | None = None  # fastvggt: first block whose global attention merges tokens (None: off)
 
     def __post_init__(self):
         super().__post_init__()
         if self.sequence_length < 1:
             raise ValueError(f"sequence_length={self.sequence_length} must be >= 1")
+        if self.merging is not None and self.name != "fastvggt":
+            raise ValueError(f"merging={self.merging} is FastVGGT's option; {self.name} has no token merging")
+        if self.merging is not None and self.sequence_length < 2:
+            # FastVGGT merges the other frames' tokens towards the first frame's: one frame has none to merge
+            raise ValueError(
+                f"merging={self.merging} needs sequences of >= 2 images (FastVGGT merges the other frames' "
+                f"tokens); set sequence_length (e.g. the number of camera views) or merging=None"
+            )
         if self.maps is not None:
             bad = [m for m in self.maps if not re.fullmatch(r"A\d+", m)]
             if bad:
@@ -164,9 +173,16 @@ def read_vggt_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict[str,
 
 
 class VGGTEncoder(Encoder):
-    def __init__(self, aggregator: nn.Module, aggregator_kwargs: dict[str, Any], config: VGGTConfig):
+    def __init__(
+        self,
+        aggregator: nn.Module,
+        aggregator_kwargs: dict[str, Any],
+        config: VGGTConfig,
+        output_dtype: torch.dtype = torch.float32,
+    ):
         super().__init__()
         self.config, self.family = config, config.family
+        self.output_dtype = output_dtype  # the maps' dtype, whatever the aggregator computes in
         self.aggregator = aggregator.eval().requires_grad_(False)
         self.aggregator_kwargs = dict(aggregator_kwargs)
         self.patch_size = int(aggregator.patch_size)
@@ -223,9 +239,11 @@ class VGGTEncoder(Encoder):
                     f"{config.source}: the weights do not fit {config.family.display}'s aggregator "
                     f"{kwargs} ({problem})"
                 )
-        if torch_dtype is not None:
-            aggregator = aggregator.to(torch_dtype)
-        return cls(aggregator, kwargs, config)
+        # FastVGGT's aggregator casts its tokens to bf16 itself, so its weights must be bf16 too
+        compute_dtype = torch.bfloat16 if config.family.fast else torch_dtype
+        if compute_dtype is not None:
+            aggregator = aggregator.to(compute_dtype)
+        return cls(aggregator, kwargs, config, torch_dtype or torch.float32)
 
     def save_weights(self, path: Path) -> None:
         state = {k: v.detach().contiguous() for k, v in self.aggregator.state_dict().items()}
@@ -274,7 +292,7 @@ class VGGTEncoder(Encoder):
                 f"the installed {self.family.display} aggregator returned {len(tokens)} layers; expected "
                 f"{len(self.layers)} (blocks {self.layers[0]}..{self.layers[-1]})"
             )
-        g, dtype = self.grid_size, self.aggregator.camera_token.dtype
+        g, dtype = self.grid_size, self.output_dtype
         out = {}
         for name in maps:
             layer = tokens[self.layers.index(int(name[1:]))][:, :, start:]  # (B, L, g g, 2C), prefix dropped
