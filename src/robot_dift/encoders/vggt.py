@@ -112,7 +112,7 @@ class VGGTConfig(EncoderConfig):
         if self.merging is not None and self.name != "fastvggt":
             raise ValueError(f"merging={self.merging} is FastVGGT's option; {self.name} has no token merging")
         if self.merging is not None and self.sequence_length < 2:
-            # FastVGGT merges the other frames' tokens towards the first frame's: one frame has none to merge
+            # FastVGGT keeps the first frame's tokens as merge targets: a single frame has nothing to merge
             raise ValueError(
                 f"merging={self.merging} needs sequences of >= 2 images (FastVGGT merges the other frames' "
                 f"tokens); set sequence_length (e.g. the number of camera views) or merging=None"
