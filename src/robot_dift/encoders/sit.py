@@ -380,20 +380,20 @@ class SiTEncoder(Encoder):
                     f"sit needs noise of shape {self.noise_shape(z0)} (N, n, c, h, w); got "
                     f"{None if noise is None else tuple(noise.shape)}"
                 )
-            t = self.config.time
+            t = self.config.time  # x_t = alpha_t z0 + sigma_t eps, alpha_t = t, sigma_t = 1 - t
             x = t * z0.repeat_interleave(n, 0) + (1 - t) * noise.to(z0).flatten(0, 1)  # (N n, c, h, w)
         else:
-            x = z0
+            x = z0  # t = 1: the data end
         dtype = self.transformer.dtype
-        t = torch.full((b * n,), self.config.time, device=z0.device, dtype=torch.float32)
-        y = torch.full((b * n,), self.label, device=z0.device, dtype=torch.long)
+        timestep = torch.full((b * n,), self.config.time, device=z0.device, dtype=torch.float32)  # (N n,)
+        label = torch.full((b * n,), self.label, device=z0.device, dtype=torch.long)  # (N n,) null: 1000
         deepest = max(int(m[1:]) for m in maps) if self.config.early_stop else self.depth - 1
         g = x.shape[-1] // self.patch_size
         out: dict[str, torch.Tensor] = {}
         with torch.no_grad():
             tokens = self.transformer.pos_embed(x.to(dtype))  # (N n, T, C), + fixed sin-cos positions
             for i, block in enumerate(self.transformer.transformer_blocks[: deepest + 1]):
-                tokens = block(tokens, timestep=t, class_labels=y)  # (N n, T, C)
+                tokens = block(tokens, timestep=timestep, class_labels=label)  # (N n, T, C)
                 if f"B{i}" in maps:
                     out[f"B{i}"] = rearrange(tokens, "(b n) (h w) c -> b n c h w", n=n, w=g).mean(1)
         return EncoderOutput({m: out[m] for m in maps}, inputs=z0)
