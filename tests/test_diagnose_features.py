@@ -52,6 +52,7 @@ def test_random_source_is_fixed_by_its_seed_and_leaves_the_global_rng_alone(imag
 
 def test_backbone_source_with_s2fpn(images):
     from robot_dift.backbone.robot_dift import RobotDiftBackbone
+
     from robot_dift.presets import get_preset, resolve_sd_source
     from robot_dift.readout.s2fpn import S2FPN, FPNConfig
 

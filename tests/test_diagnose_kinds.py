@@ -32,6 +32,7 @@ TINY = dict(
 @pytest.fixture(scope="module")
 def sources():
     from robot_dift.backbone.robot_dift import RobotDiftBackbone
+
     from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
     from robot_dift.presets import get_preset, resolve_sd_source
     from robot_dift.readout.s2fpn import S2FPN, FPNConfig

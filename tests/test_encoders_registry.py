@@ -15,14 +15,10 @@ from robot_dift.readout.s2fpn import S2FPN, FPNConfig
 
 NAMES = list(ENCODERS)
 NEEDS_PACKAGE = [n for n in NAMES if ENCODERS[n].requires]
-# ResNet's stages are listed fine to coarse (res1 at stride 4 ... res4 at stride 32) and its registry
-# default S2-FPN maps (res2, res3, res4) follow; S2-FPN needs coarse to fine. Flagged, not fixed here
-# (encoders/resnet.py and its registry line are outside this change).
-RESNET_ORDER = pytest.mark.xfail(strict=True, reason="resnet18-gn lists its maps fine to coarse")
 
 
-def _names(xfail_resnet=False):
-    return [pytest.param(n, marks=RESNET_ORDER) if xfail_resnet and n == "resnet18-gn" else n for n in NAMES]
+def _names():
+    return list(NAMES)
 
 
 def _config(name, tiny_folder, monkeypatch=None):
@@ -62,7 +58,7 @@ def test_builds_at_tiny_scale_with_the_maps_it_declares(name, tiny_folder, monke
     assert native.shape[1] == channels[encoder.native_map]
 
 
-@pytest.mark.parametrize("name", _names(xfail_resnet=True))
+@pytest.mark.parametrize("name", _names())
 def test_maps_are_listed_coarse_to_fine_and_feed_the_s2fpn(name, tiny_folder, monkeypatch):
     encoder = build_encoder(_config(name, tiny_folder, monkeypatch))
     out = _run(encoder, tuple(encoder.map_channels()))  # every map, in the declared order

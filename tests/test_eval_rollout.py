@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from robot_dift.cli import main
-from robot_dift.constants import OBS_IMAGES, OBS_IS_PAD, OBS_STATE, TASK
+from robot_dift.constants import OBS_IMAGES, OBS_IS_PAD, TASK
 from robot_dift.eval import rollout
 from robot_dift.eval.expert_policy import ScriptedExpertPolicy
 from robot_dift.eval.rollout import evaluate, read_records
@@ -161,7 +161,15 @@ def test_torchrun_two_ranks_share_and_merge(tmp_path):
 
 def test_batched_episodes_render_only_the_frames_a_plan_reads(tmp_path):
     policy = ConstantPolicy(n_obs_steps=2, n_action_steps=4)
-    evaluate(lambda: policy, [TASK_NAME], episodes=3, out_dir=tmp_path, max_steps=10, batch_episodes=3, progress=False)
+    evaluate(
+        lambda: policy,
+        [TASK_NAME],
+        episodes=3,
+        out_dir=tmp_path,
+        max_steps=10,
+        batch_episodes=3,
+        progress=False,
+    )
     records = read_records(tmp_path)
     assert [(r["steps"], r["policy_calls"]) for r in records] == [(10, 3)] * 3
     assert [len(b[TASK]) for b in policy.batches] == [3, 3, 3]  # one call plans for all three episodes
@@ -181,7 +189,9 @@ def test_an_episode_does_not_depend_on_its_batch(tmp_path, monkeypatch):
     real_step = MetaWorldEnv.step
 
     def step(self, action):
-        executed.setdefault(self._run_name, {}).setdefault((self.task, self.episode), []).append(action.copy())
+        executed.setdefault(self._run_name, {}).setdefault((self.task, self.episode), []).append(
+            action.copy()
+        )
         return real_step(self, action)
 
     monkeypatch.setattr(MetaWorldEnv, "step", step)
@@ -205,5 +215,8 @@ def test_an_episode_does_not_depend_on_its_batch(tmp_path, monkeypatch):
         np.testing.assert_allclose(a[:8], b[:8], atol=1e-5, rtol=0)
         np.testing.assert_allclose(a, b, atol=1e-3, rtol=0)
     key = lambda r: (r["task"], r["episode"], r["success"], r["steps"], r["policy_calls"], r["layout_seed"])  # noqa: E731
-    one, six = sorted(map(key, read_records(tmp_path / "one"))), sorted(map(key, read_records(tmp_path / "six")))
+    one, six = (
+        sorted(map(key, read_records(tmp_path / "one"))),
+        sorted(map(key, read_records(tmp_path / "six"))),
+    )
     assert one == six and len(one) == 6

@@ -28,7 +28,9 @@ def demo_file(tmp_path_factory):
     eps = [
         Episode(
             actions=rng.uniform(-1, 1, (20, 4)).astype(np.float32),
-            images={c: rng.integers(0, 256, (20, 64, 64, 3), dtype=np.uint8) for c in ("corner", "gripperPOV")},
+            images={
+                c: rng.integers(0, 256, (20, 64, 64, 3), dtype=np.uint8) for c in ("corner", "gripperPOV")
+            },
             instruction="press the button",
         )
         for _ in range(2)
@@ -40,7 +42,12 @@ def demo_file(tmp_path_factory):
 def _cfg(demo_file, out, stage, **kw):
     from robot_dift.presets import resolve_train
 
-    overrides = {"run.steps": 1, "optim.batch_size": 4, "run.tracker": "none", "optim.mixed_precision": "bf16"}
+    overrides = {
+        "run.steps": 1,
+        "optim.batch_size": 4,
+        "run.tracker": "none",
+        "optim.mixed_precision": "bf16",
+    }
     if stage == "stage1":
         overrides["distill.maps"] = ("us3", "us6", "us8")
     return resolve_train(stage, "tiny", data=(demo_file,), out=str(out), overrides=overrides, **kw)

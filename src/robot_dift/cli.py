@@ -23,6 +23,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pretrain-teacher": ("robot_dift.train.teacher_pretrain", "train the tiny LDM teacher (tiny preset)"),
     "train": ("robot_dift.train.cli", "two-stage training: stage1 / stage2"),
     "quickstart": ("robot_dift.quickstart", "the whole method at CPU scale, end to end"),
+    "grid": (
+        "robot_dift.grid.cli",
+        "the paper's controlled comparisons: a resumable grid of arms x tasks x seeds",
+    ),
     "diagnose": ("robot_dift.diagnose.cli", "correspondence diagnostics with simulator ground truth"),
 }
 

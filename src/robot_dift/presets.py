@@ -19,12 +19,11 @@ from __future__ import annotations
 
 import difflib
 import json
-import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from robot_dift.backbone.sd import cache_dir, tiny_random_folder  # noqa: F401  (re-exported)
 from robot_dift.config import apply_overrides
 from robot_dift.distill.manifold import DistillConfig
 from robot_dift.encoders import EncoderConfig, export_config, export_extras, get_spec
@@ -108,30 +107,6 @@ def get_preset(name: str) -> Preset:
             f"choose from {', '.join(PRESETS)}"
         )
     return PRESETS[name]
-
-
-# -- the tiny preset's random components -----------------------------------------------------------
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("ROBOT_DIFT_CACHE", Path.home() / ".cache" / "robot_dift"))
-
-
-def tiny_random_folder(seed: int = 0) -> Path:
-    """The tiny random-weight component folder (written once, atomically, then reused)."""
-    from robot_dift.backbone.sd import write_tiny_folder
-
-    path = cache_dir() / f"tiny-random-seed{seed}"
-    if not (path / "robot_dift_source.json").is_file():
-        shutil.rmtree(path, ignore_errors=True)  # an incomplete folder from an interrupted write
-        tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-        write_tiny_folder(tmp, seed)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.replace(tmp, path)
-        except OSError:  # another process won the race; its folder is identical
-            shutil.rmtree(tmp, ignore_errors=True)
-    return path
 
 
 def sd_source(preset: Preset, override: str | None = None) -> str:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -326,3 +327,26 @@ def build_random_sd_components(
             text_config = CLIPTextConfig(**(text_config or SD21_TEXT_CONFIG))
         text = CLIPTextModel(text_config)
     return SDComponents(unet, vae, text, tokenizer or byte_tokenizer(), DDPMScheduler(**SD_SCHEDULER_CONFIG))
+
+
+# ---------------------------------------------------------------------------------------------
+# The tiny preset's random components, written once into a local folder.
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("ROBOT_DIFT_CACHE", Path.home() / ".cache" / "robot_dift"))
+
+
+def tiny_random_folder(seed: int = 0) -> Path:
+    """The tiny random-weight component folder (written once, atomically, then reused)."""
+    path = cache_dir() / f"tiny-random-seed{seed}"
+    if not (path / "robot_dift_source.json").is_file():
+        shutil.rmtree(path, ignore_errors=True)  # an incomplete folder from an interrupted write
+        tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+        write_tiny_folder(tmp, seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.replace(tmp, path)
+        except OSError:  # another process won the race; its folder is identical
+            shutil.rmtree(tmp, ignore_errors=True)
+    return path

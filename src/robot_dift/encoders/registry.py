@@ -264,7 +264,7 @@ ENCODERS: dict[str, EncoderSpec] = {
             "From scratch",
             ResNetEncoder,
             ResNetConfig,
-            default_maps=("res2", "res3", "res4"),
+            default_maps=("res4", "res3", "res2"),
             input_follows_frames=True,
             paper={"width": 64, "input_size": 256},
             tiny={"width": 64, "input_size": 64},

@@ -3,7 +3,8 @@
 ResNet-18's layout (2-2-2-2 BasicBlocks) with BatchNorm replaced by GroupNorm (channels // 16
 groups), as Diffusion Policy (Chi et al.) and robomimic's ResNet18Conv use it. `width` 64 is
 ResNet-18; a smaller width is "a narrower ResNet of the same design" (ResNet-18/2 at 32). Maps
-`res1..res4` are the outputs of the four stages (strides 4, 8, 16, 32); its native readout is
+`res4, res3, res2, res1` (coarse to fine, as S2-FPN reads them) are the outputs of the four stages
+(strides 32, 16, 8, 4); its native readout is
 Diffusion Policy's spatial softmax over `res4` (`robot_dift.readout.spatial_softmax`). It has no
 pretrained weights and no Teacher: Stage II trains it with the policy (it is never frozen).
 """
@@ -104,7 +105,7 @@ class ResNetEncoder(Encoder):
 
     def map_channels(self) -> dict[str, int]:
         w = self.config.width
-        return {"res1": w, "res2": 2 * w, "res3": 4 * w, "res4": 8 * w}
+        return {"res4": 8 * w, "res3": 4 * w, "res2": 2 * w, "res1": w}  # coarse (stride 32) to fine (4)
 
     def encode_inputs(self, images: torch.Tensor) -> torch.Tensor:
         check_images_unit(images)

@@ -271,7 +271,7 @@ def _check_dit_folder(path: Path) -> None:
 
 def _tiny_vae_source() -> str:
     # CPU scale: the same tiny random VAE as the other latent encoders (robot-dift, dift)
-    from robot_dift.presets import tiny_random_folder
+    from robot_dift.backbone.sd import tiny_random_folder
 
     return str(tiny_random_folder() / VAE_DIR)
 

@@ -65,7 +65,9 @@ def print_plan(plan: GridPlan, lanes: int) -> None:
             est = sum(j.estimate_s for j in pending if j.kind == kind)
             print(f"  {kind:<8} {kinds[kind]:>4} jobs, {todo[kind]:>4} to run  ~{est / 60:7.1f} lane-min")
     e = plan.estimate(lanes)
-    print(f"  total    {e['jobs']} jobs to run: ~{e['wall_seconds_estimate'] / 3600:.1f} h in {lanes} lane(s)")
+    print(
+        f"  total    {e['jobs']} jobs to run: ~{e['wall_seconds_estimate'] / 3600:.1f} h in {lanes} lane(s)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -103,7 +105,11 @@ def register_cli(subparsers) -> None:
     p.add_argument("--spec", required=True, help="a grid TOML file or a shipped spec name (e.g. cpu-table1)")
     p.add_argument("--out", help="grid root (default runs/grid/<spec name>); specs may share one")
     p.add_argument("--lanes", type=int, default=2, help="jobs run in parallel, one core each (default 2)")
-    p.add_argument("--dry-run", action="store_true", help="print the plan and its estimated time, run nothing")
-    p.add_argument("--report", action="store_true", help="rebuild the tables from the records on disk, run nothing")
+    p.add_argument(
+        "--dry-run", action="store_true", help="print the plan and its estimated time, run nothing"
+    )
+    p.add_argument(
+        "--report", action="store_true", help="rebuild the tables from the records on disk, run nothing"
+    )
     p.add_argument("--latency", help="a `robot-dift bench latency` JSON for the latency column")
     p.set_defaults(func=run)

@@ -43,10 +43,24 @@ def run_teacher(params: dict[str, Any], out: Path) -> None:
 
 
 def run_dino(params: dict[str, Any], out: Path) -> None:
-    cmd = [sys.executable, "-m", "robot_dift.cli", "pretrain-encoder", "--objective", "dino", "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "robot_dift.cli",
+        "pretrain-encoder",
+        "--objective",
+        "dino",
+        "--out",
+        str(out),
+    ]
     for dataset in params["datasets"]:
         cmd += ["--data", dataset]
-    cmd += ["--random-frames", str(params["random_layout_frames"]), "--time-budget", str(params["time_budget_s"])]
+    cmd += [
+        "--random-frames",
+        str(params["random_layout_frames"]),
+        "--time-budget",
+        str(params["time_budget_s"]),
+    ]
     cmd += ["--size", str(params["image_size"]), "--seed", str(params["seed"])]
     subprocess.run(cmd, check=True)
 

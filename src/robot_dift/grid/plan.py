@@ -91,8 +91,10 @@ class GridPlan:
     def path(self, name: str) -> Path:
         return self.root / name
 
-    def demos_job(self, split: str) -> str:
-        return self._demo_names[split]
+    def demos_job(self, split: str) -> tuple[str, ...]:
+        """The job that makes a split's demonstrations (none for a dataset the spec names)."""
+        name = self._demo_names[split]
+        return (name,) if name else ()
 
     def _add(self, job: Job) -> Job:
         self.jobs.setdefault(job.name, job)
@@ -104,14 +106,22 @@ class GridPlan:
         d = spec.data
         needs_sd = any(get_spec(a.encoder).needs_sd_source for a in spec.arms)
         needs_dino = any(a.encoder in ("dinov2", "robot-dino") for a in spec.arms)
-        needs_pretrain = needs_sd and spec.standins.sd_source is None or needs_dino and spec.standins.dino_source is None
-        needs_pretrain = needs_pretrain or any(a.stage1 != "none" and a.training == "stage2" for a in spec.arms)
+        needs_pretrain = (
+            needs_sd and spec.standins.sd_source is None or needs_dino and spec.standins.dino_source is None
+        )
+        needs_pretrain = needs_pretrain or any(
+            a.stage1 != "none" and a.training == "stage2" for a in spec.arms
+        )
         self._demo_names: dict[str, str] = {}
         self.demos: dict[str, Path] = {}
         for split, tasks, n, seed in (
             ("target", spec.target_tasks, d.target_episodes, 1),
             ("pretrain", spec.tasks.pretrain, d.pretrain_episodes, 0),
         ):
+            given = d.pretrain_dataset if split == "pretrain" else d.target_dataset
+            if given is not None:  # a dataset the user has: no job, nothing to wait for
+                self._demo_names[split], self.demos[split] = None, Path(given)
+                continue
             if split == "pretrain" and not (needs_pretrain and tasks):
                 continue
             params = {
@@ -144,7 +154,7 @@ class GridPlan:
             }
             name = f"standins/{kind}-{_hash(params)}"
             self._standins[kind] = name
-            self._add(Job(name, kind, params, deps=(self.demos_job("pretrain"),), estimate_s=budget))
+            self._add(Job(name, kind, params, deps=self.demos_job("pretrain"), estimate_s=budget))
         for seed in spec.seeds:  # seed-major: a complete seed lands before the next starts
             for arm in spec.arms:
                 self._arm_jobs(arm, seed)
@@ -170,7 +180,7 @@ class GridPlan:
         return None, ()  # random init (from scratch) or the preset's hub weights
 
     def _common_overrides(self, stage1: bool) -> dict[str, Any]:
-        spec, b, d = self.spec, self.spec.budgets, self.spec.data
+        b, d = self.spec.budgets, self.spec.data
         return {
             "run.steps": b.stage1_steps if stage1 else b.stage2_steps,
             "optim.batch_size": b.stage1_batch if stage1 else b.stage2_batch,
@@ -183,7 +193,11 @@ class GridPlan:
             "policy.image_size": d.image_size,
             "policy.use_state": d.use_state,
             "policy.head.num_inference_steps": b.ddim_steps,
-            **({} if stage1 else {"optim.lr": b.policy_lr, "policy.head.noise_samples_per_obs": b.noise_samples}),
+            **(
+                {}
+                if stage1
+                else {"optim.lr": b.policy_lr, "policy.head.noise_samples_per_obs": b.noise_samples}
+            ),
         }
 
     def _encoder_fields(self, arm: Arm) -> dict[str, Any]:
@@ -192,7 +206,9 @@ class GridPlan:
             fields.setdefault("input_size", self.spec.data.image_size)
         return fields
 
-    def _stage1_job(self, arm: Arm, seed: int, data: Path, name: str, deps: tuple[str, ...], finetune: bool) -> Job:
+    def _stage1_job(
+        self, arm: Arm, seed: int, data: Path, name: str, deps: tuple[str, ...], finetune: bool
+    ) -> Job:
         source, src_deps = self._encoder_source(arm)
         overrides = self._common_overrides(stage1=not finetune)
         overrides["run.seed"] = seed
@@ -222,9 +238,11 @@ class GridPlan:
 
     def _arm_jobs(self, arm: Arm, seed: int) -> None:
         spec = self.spec
-        target = (self.demos_job("target"),)
+        target = self.demos_job("target")
         if arm.training == "finetune":
-            train = self._stage1_job(arm, seed, self.demos["target"], f"train/{arm.name}/seed{seed}", target, True)
+            train = self._stage1_job(
+                arm, seed, self.demos["target"], f"train/{arm.name}/seed{seed}", target, True
+            )
         else:
             deps: tuple[str, ...] = target
             source, src_deps = self._encoder_source(arm)
@@ -235,7 +253,7 @@ class GridPlan:
                     seed,
                     self.demos["pretrain"],
                     f"stage1/{stage1_key(arm)}/seed{seed}",
-                    (self.demos_job("pretrain"),),
+                    self.demos_job("pretrain"),
                     False,
                 )
                 source, src_deps = str(self.path(s1.name) / "backbone_ema"), (s1.name,)

@@ -41,8 +41,11 @@ LATENCY_ROWS = {
 }
 
 
-def _cell_records(plan: GridPlan, arm: str, task: str, seed: int) -> list[dict] | None:
-    folder = plan.path(f"eval/{arm}/seed{seed}/{task}")
+def _cell_folders(plan: GridPlan) -> dict[tuple[str, str, int], Path]:
+    return {cell: job.out(plan.root) for job in plan.jobs.values() for cell in job.cells}
+
+
+def _cell_records(folder: Path, task: str, plan: GridPlan) -> list[dict] | None:
     if not (folder / "results.json").is_file():
         return None
     wanted = plan.spec.eval.episodes
@@ -55,10 +58,11 @@ def collect(plan: GridPlan, latency: dict | None = None, resamples: int = 10_000
     tasks = spec.target_tasks
     cells, missing = [], []
     success: dict[tuple[str, str, int], np.ndarray] = {}
+    folders = _cell_folders(plan)
     for arm in spec.arms:
         for seed in spec.seeds:
             for task in tasks:
-                recs = _cell_records(plan, arm.name, task, seed)
+                recs = _cell_records(folders[(arm.name, task, seed)], task, plan)
                 if recs is None:
                     missing.append({"arm": arm.name, "task": task, "seed": seed})
                     continue
@@ -66,7 +70,15 @@ def collect(plan: GridPlan, latency: dict | None = None, resamples: int = 10_000
                 success[(arm.name, task, seed)] = s
                 k, n = int(s.sum()), len(s)
                 cells.append(
-                    {"arm": arm.name, "task": task, "seed": seed, "successes": k, "episodes": n, "rate": k / n, "ci95": list(wilson(k, n))}
+                    {
+                        "arm": arm.name,
+                        "task": task,
+                        "seed": seed,
+                        "successes": k,
+                        "episodes": n,
+                        "rate": k / n,
+                        "ci95": list(wilson(k, n)),
+                    }
                 )
     arm_task, arms = [], {}
     contact_tasks = [t for t in tasks if task_category(t) in CONTACT_SENSITIVE_CATEGORIES]
@@ -111,7 +123,9 @@ def collect(plan: GridPlan, latency: dict | None = None, resamples: int = 10_000
     for arm in spec.arms:
         if ref is None or arm.name == ref:
             continue
-        arms[arm.name]["vs_reference"] = _paired(success, arm.name, ref, spec.seeds, tasks, contact_tasks, resamples)
+        arms[arm.name]["vs_reference"] = _paired(
+            success, arm.name, ref, spec.seeds, tasks, contact_tasks, resamples
+        )
     return {
         "grid": spec.name,
         "reference": ref,
@@ -169,9 +183,15 @@ def markdown(result: dict) -> str:
         ]
         lines.append(f"| {task} ({task_category(task)}) | " + " | ".join(row) + " |")
     lines.append("| **Average** | " + " | ".join(_fmt(arms[n]["average"]) for n in names) + " |")
-    lines.append("| **Contact-sensitive average** | " + " | ".join(_fmt(arms[n]["contact_sensitive_average"]) for n in names) + " |")
+    lines.append(
+        "| **Contact-sensitive average** | "
+        + " | ".join(_fmt(arms[n]["contact_sensitive_average"]) for n in names)
+        + " |"
+    )
     if any("latency_ms" in arms[n] for n in names):
-        lines.append("| backbone latency (ms) | " + " | ".join(_fmt(arms[n].get("latency_ms")) for n in names) + " |")
+        lines.append(
+            "| backbone latency (ms) | " + " | ".join(_fmt(arms[n].get("latency_ms")) for n in names) + " |"
+        )
     lines += [
         "",
         "## Table 2 layout (difference from the reference, paired bootstrap 95% over seeds and layouts)",
@@ -204,10 +224,16 @@ def forest_plot(result: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [(n, a["vs_reference"]) for n, a in result["arms"].items() if "vs_reference" in a and "average" in a["vs_reference"]]
+    rows = [
+        (n, a["vs_reference"])
+        for n, a in result["arms"].items()
+        if "vs_reference" in a and "average" in a["vs_reference"]
+    ]
     fig, axes = plt.subplots(1, 2, figsize=(11, 0.5 * max(len(rows), 2) + 1.5), sharey=True)
-    for ax, key, title in zip(axes, ("average", "contact_sensitive_average"), ("average", "contact-sensitive average"), strict=True):
-        for i, (name, d) in enumerate(rows):
+    for ax, key, title in zip(
+        axes, ("average", "contact_sensitive_average"), ("average", "contact-sensitive average"), strict=True
+    ):
+        for i, (_, d) in enumerate(rows):
             if key not in d:
                 continue
             lo, hi = d[key]["ci95"]

@@ -16,8 +16,8 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from robot_dift.grid.plan import GridPlan, Job
 from robot_dift.io_utils import write_json_atomic
@@ -32,7 +32,9 @@ def _log(msg: str) -> None:
 
 
 class GridRunner:
-    def __init__(self, plan: GridPlan, lanes: int = 2, on_cell: Callable[[], None] | None = None, poll_s: float = 2.0):
+    def __init__(
+        self, plan: GridPlan, lanes: int = 2, on_cell: Callable[[], None] | None = None, poll_s: float = 2.0
+    ):
         if lanes < 1:
             raise ValueError(f"lanes={lanes} must be >= 1")
         self.plan, self.lanes, self.on_cell, self.poll_s = plan, lanes, on_cell, poll_s
@@ -41,7 +43,10 @@ class GridRunner:
 
     def _launch(self, job: Job) -> subprocess.Popen:
         spec_file = self.root / "jobs" / f"{job.name.replace('/', '__')}.json"
-        write_json_atomic(spec_file, {"name": job.name, "kind": job.kind, "params": job.params, "out": str(job.out(self.root))})
+        write_json_atomic(
+            spec_file,
+            {"name": job.name, "kind": job.kind, "params": job.params, "out": str(job.out(self.root))},
+        )
         log = self.root / "logs" / f"{job.name.replace('/', '__')}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "LP_NUM_THREADS": "1"}
@@ -49,7 +54,10 @@ class GridRunner:
         f.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} start {job.name}\n")
         f.flush()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "robot_dift.grid.jobs", str(spec_file)], stdout=f, stderr=subprocess.STDOUT, env=env
+            [sys.executable, "-m", "robot_dift.grid.jobs", str(spec_file)],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            env=env,
         )
         proc._log = (f, log)  # type: ignore[attr-defined]
         return proc
@@ -60,7 +68,9 @@ class GridRunner:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise GridLockedError(f"another grid runner is using {self.root}; wait for it or use another --out") from None
+            raise GridLockedError(
+                f"another grid runner is using {self.root}; wait for it or use another --out"
+            ) from None
         try:
             return self._run()
         finally:

@@ -51,7 +51,8 @@ def _check_keys(where: str, data: dict, allowed: list[str]) -> None:
         if key not in allowed:
             hint = difflib.get_close_matches(key, allowed, n=1)
             raise SpecError(
-                f"{where}: unknown field {key!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                f"{where}: unknown field {key!r}"
+                + (f" (did you mean {hint[0]!r}?)" if hint else "")
                 + f"; allowed: {', '.join(allowed)}"
             )
 
@@ -92,25 +93,31 @@ class Arm:
                 f"{', '.join(spec.readouts)}"
             )
         if self.readout == "single" and (self.maps is None or len(self.maps) != 1):
-            raise SpecError(f"{where}.maps: readout 'single' reads exactly one map; give maps = [\"us6\"] or similar")
+            raise SpecError(
+                f"{where}.maps: readout 'single' reads exactly one map; give maps = [\"us6\"] or similar"
+            )
         if self.stage1 not in STAGE1_MODES:
             raise SpecError(f"{where}.stage1: {self.stage1!r}; allowed: {', '.join(STAGE1_MODES)}")
         if self.stage1 != "none" and not spec.stage1:
             raise SpecError(
-                f"{where}.stage1: encoder {self.encoder!r} has no Teacher, so no Stage I; use stage1 = \"none\""
+                f'{where}.stage1: encoder {self.encoder!r} has no Teacher, so no Stage I; use stage1 = "none"'
             )
         if spec.stage1 and self.stage1 == "none" and self.training == "stage2":
             raise SpecError(
                 f"{where}.stage1: {self.encoder!r} is adapted in Stage I before Stage II; give stage1 = "
-                f"\"anneal\", \"constant\" or \"no-align\" (for the encoder before Stage I use "
+                f'"anneal", "constant" or "no-align" (for the encoder before Stage I use '
                 f"{'dift-clean' if self.encoder == 'robot-dift' else 'dinov2'})"
             )
         if self.training not in TRAININGS:
             raise SpecError(f"{where}.training: {self.training!r}; allowed: {', '.join(TRAININGS)}")
         if self.training == "finetune" and not spec.stage1:
-            raise SpecError(f"{where}.training: direct fine-tuning trains an encoder with a Teacher; {self.encoder!r} has none")
+            raise SpecError(
+                f"{where}.training: direct fine-tuning trains an encoder with a Teacher; {self.encoder!r} has none"
+            )
         if self.training == "finetune" and self.stage1 == "none":
-            raise SpecError(f"{where}.stage1: direct fine-tuning runs the Stage I recipe; give its alignment mode")
+            raise SpecError(
+                f"{where}.stage1: direct fine-tuning runs the Stage I recipe; give its alignment mode"
+            )
         known = {f.name for f in fields(spec.config_class)} - {"name", "source"}
         _check_keys(f"{where}.encoder_options", self.encoder_options, sorted(known))
 
@@ -129,6 +136,10 @@ class Data:
     use_state: bool = True
     pretrain_episodes: int = 8
     target_episodes: int = 25
+    # paper scale: datasets the user has (a LeRobot v3 folder such as DROID, robomimic HDF5) in place
+    # of generated MetaWorld demonstrations
+    pretrain_dataset: str | None = None
+    target_dataset: str | None = None
 
 
 @dataclass(frozen=True)
@@ -193,25 +204,38 @@ def _tuple_fields(data: dict, names: tuple[str, ...]) -> dict:
 
 
 def parse_spec(data: dict, where: str = "spec") -> GridSpec:
-    top = ["name", "description", "notes", "preset", "seeds", "reference", "tasks", "data", "standins", "budgets", "eval", "arms"]
+    top = [
+        "name",
+        "description",
+        "notes",
+        "preset",
+        "seeds",
+        "reference",
+        "tasks",
+        "data",
+        "standins",
+        "budgets",
+        "eval",
+        "arms",
+    ]
     _check_keys(where, data, top)
     for key in ("name", "arms", "tasks"):
         if key not in data:
             raise SpecError(f"{where}: missing field {key!r}")
     tasks = _build(Tasks, f"{where}.tasks", _tuple_fields(dict(data["tasks"]), ("target", "pretrain")))
     if bool(tasks.target) == bool(tasks.suite):
-        raise SpecError(f"{where}.tasks: give exactly one of target = [...] or suite = \"...\"")
+        raise SpecError(f'{where}.tasks: give exactly one of target = [...] or suite = "..."')
     try:
         targets = tasks.target or tuple(get_suite(tasks.suite).tasks)
-        for i, task in enumerate(targets):
-            check_task(task)
-        for i, task in enumerate(tasks.pretrain):
+        for task in (*targets, *tasks.pretrain):
             check_task(task)
     except (KeyError, ValueError) as err:
         raise SpecError(f"{where}.tasks: {err.args[0] if err.args else err}") from None
     overlap = set(targets) & set(tasks.pretrain)
     if overlap:
-        raise SpecError(f"{where}.tasks: pretrain and target tasks must be disjoint; both hold {sorted(overlap)}")
+        raise SpecError(
+            f"{where}.tasks: pretrain and target tasks must be disjoint; both hold {sorted(overlap)}"
+        )
     arms = []
     for i, raw in enumerate(data["arms"]):
         w = f"{where}.arms[{i}]"
@@ -244,9 +268,15 @@ def parse_spec(data: dict, where: str = "spec") -> GridSpec:
     if spec.preset not in ("tiny", "paper"):
         raise SpecError(f"{where}.preset: {spec.preset!r}; allowed: 'tiny', 'paper'")
     needs_pretrain = any(a.stage1 != "none" and a.training == "stage2" for a in arms)
-    if needs_pretrain and not tasks.pretrain:
-        raise SpecError(f"{where}.tasks.pretrain: arms with a Stage I need pretraining tasks (the DROID stand-in)")
-    for name, value in (("eval.episodes", spec.eval.episodes), ("budgets.stage2_steps", spec.budgets.stage2_steps)):
+    if needs_pretrain and not tasks.pretrain and spec.data.pretrain_dataset is None:
+        raise SpecError(
+            f"{where}.tasks.pretrain: arms with a Stage I need pretraining data: tasks.pretrain (MetaWorld "
+            f"demonstrations, the DROID stand-in) or data.pretrain_dataset (e.g. DROID as LeRobot v3)"
+        )
+    for name, value in (
+        ("eval.episodes", spec.eval.episodes),
+        ("budgets.stage2_steps", spec.budgets.stage2_steps),
+    ):
         if value < 1:
             raise SpecError(f"{where}.{name}: {value} must be >= 1")
     return spec
@@ -259,7 +289,9 @@ def load_spec(path_or_name: str | Path) -> GridSpec:
         shipped = SPECS_DIR / f"{path_or_name}.toml"
         if not shipped.is_file():
             names = sorted(p.stem for p in SPECS_DIR.glob("*.toml"))
-            raise SpecError(f"spec {str(path_or_name)!r} is neither a file nor a shipped spec ({', '.join(names)})")
+            raise SpecError(
+                f"spec {str(path_or_name)!r} is neither a file nor a shipped spec ({', '.join(names)})"
+            )
         path = shipped
     try:
         data = tomllib.loads(path.read_text())

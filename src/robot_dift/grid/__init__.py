@@ -1,0 +1,1 @@
+"""The comparison grid: specs (TOML), the job plan, the lane runner, the statistics and the report."""

@@ -1,0 +1,158 @@
+"""The comparison grid: statistics against hand-computed cases, spec errors before any work, and a tiny
+grid run end to end (slow) that resumes without recomputing and recomputes only a deleted cell."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from robot_dift.grid.plan import GridPlan
+from robot_dift.grid.spec import SpecError, load_spec, parse_spec
+from robot_dift.grid.stats import paired_bootstrap, wilson
+
+
+def test_wilson_hand_computed():
+    lo, hi = wilson(12, 20)
+    assert (round(lo, 3), round(hi, 3)) == (0.387, 0.781)
+    assert wilson(0, 10) == (0.0, pytest.approx(0.2775, abs=1e-4))
+    assert wilson(10, 10)[1] == 1.0 and wilson(10, 10)[0] == pytest.approx(0.7225, abs=1e-4)
+    assert wilson(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="successes <= n"):
+        wilson(3, 2)
+
+
+def test_paired_bootstrap_cases():
+    ones, zeros = np.ones((3, 40)), np.zeros((3, 40))
+    d = paired_bootstrap(ones, zeros, resamples=500)
+    assert d["diff"] == 1.0 and d["ci95"] == [1.0, 1.0] and d["excludes_zero"]
+    same = paired_bootstrap(ones, ones, resamples=500)
+    assert same["diff"] == 0.0 and same["ci95"] == [0.0, 0.0] and not same["excludes_zero"]
+    # a by-hand reference: resample (seed, layout) indices with the same generator, average, take quantiles
+    rng = np.random.default_rng(1)
+    a = rng.random((3, 20)) < 0.6
+    b = rng.random((3, 20)) < 0.4
+    got = paired_bootstrap(a, b, resamples=2000, seed=7)
+    g = np.random.default_rng(7)
+    seeds = g.integers(0, 3, size=(2000, 3))
+    layouts = g.integers(0, 20, size=(2000, 20))
+    diff = a.astype(float) - b
+    boot = [diff[np.ix_(seeds[r], layouts[r])].mean() for r in range(2000)]
+    assert got["diff"] == pytest.approx(diff.mean())
+    assert got["ci95"] == pytest.approx(list(np.quantile(boot, [0.025, 0.975])))
+    # stratified: each task keeps its share of layouts in every resample
+    strata = np.array(["a"] * 10 + ["b"] * 10)
+    st = paired_bootstrap(a, b, resamples=500, strata=strata)
+    assert st["ci95"][0] <= st["diff"] <= st["ci95"][1]
+    with pytest.raises(ValueError, match="one shape"):
+        paired_bootstrap(ones, np.ones((2, 40)))
+
+
+BASE = {
+    "name": "t",
+    "seeds": [0, 1],
+    "reference": "resnet",
+    "tasks": {"target": ["handle-press-v3"]},
+    "arms": [
+        {"name": "resnet", "encoder": "resnet18-gn", "readout": "native", "encoder_options": {"width": 16}},
+        {"name": "clip", "encoder": "clip"},
+    ],
+}
+
+
+def _spec(**changes):
+    return {**json.loads(json.dumps(BASE)), **changes}
+
+
+def test_spec_errors_name_the_field_before_any_work():
+    cases = [
+        (
+            {"arms": [{"name": "x", "encoder": "dinov9"}]},
+            "arms\\[0\\] \\(x\\).encoder: unknown encoder 'dinov9'",
+        ),
+        ({"tasks": {"target": ["peg-insert-sid-v3"]}}, "tasks.*peg-insert-sid-v3"),
+        (
+            {"arms": [{"name": "x", "encoder": "clip", "readout": "spatial"}]},
+            "arms\\[0\\] \\(x\\).readout: 'spatial'",
+        ),
+        ({"arms": [{"name": "x", "encoder": "clip", "stage1": "anneal"}]}, "encoder 'clip' has no Teacher"),
+        (
+            {"arms": [{"name": "x", "encoder": "dift", "readout": "single"}]},
+            "maps: readout 'single' reads exactly one",
+        ),
+        (
+            {"arms": [{"name": "x", "encoder": "dift", "encoder_options": {"ensembel_size": 8}}]},
+            "did you mean 'ensemble_size'",
+        ),
+        ({"arms": [{"name": "x", "encoder": "robot-dift"}]}, "adapted in Stage I"),
+        ({"reference": "nope"}, "reference: 'nope' is not an arm"),
+        (
+            {"budgets": {"stage2_step": 5}},
+            "budgets: unknown field 'stage2_step' \\(did you mean 'stage2_steps'\\?\\)",
+        ),
+        ({"tasks": {"target": ["handle-press-v3"], "pretrain": ["handle-press-v3"]}}, "disjoint"),
+    ]
+    for changes, match in cases:
+        with pytest.raises(SpecError, match=match):
+            parse_spec(_spec(**changes))
+
+
+def test_shipped_specs_parse_and_plan(tmp_path):
+    for name in ("cpu-pilot", "cpu-table1", "cpu-table2", "table1", "table2", "table2b"):
+        spec = load_spec(name)
+        plan = GridPlan(spec, tmp_path / name)
+        evals = [j for j in plan.jobs.values() if j.kind == "eval"]
+        assert len(evals) == len(spec.arms) * len(spec.seeds) * len(spec.target_tasks), name
+    t1, t2 = (
+        GridPlan(load_spec("cpu-table1"), tmp_path / "shared"),
+        GridPlan(load_spec("cpu-table2"), tmp_path / "shared"),
+    )
+    shared = set(t1.jobs) & set(t2.jobs)
+    assert any(n.startswith("train/robot-dift-") for n in shared)  # the common arm is trained once
+    assert any(n.startswith("stage1/") for n in shared) and any(n.startswith("standins/") for n in shared)
+
+
+TINY = {
+    "data": {"image_size": 32, "pretrain_episodes": 1, "target_episodes": 2},
+    "budgets": {"stage2_steps": 2, "stage2_batch": 4, "stage2_budget_s": None, "ddim_steps": 2},
+    "eval": {"episodes": 3, "max_steps": 16, "batch_episodes": 3},
+}
+
+
+@pytest.mark.slow
+def test_tiny_grid_end_to_end_resumes_and_recomputes_only_a_deleted_cell(tmp_path, capsys):
+    from robot_dift.cli import main
+
+    spec_file = tmp_path / "tiny.toml"
+    spec = _spec(**TINY)
+    lines = [f'name = "{spec["name"]}"', f"seeds = {spec['seeds']}", f'reference = "{spec["reference"]}"']
+    lines += ["[tasks]", 'target = ["handle-press-v3"]']
+    for section in ("data", "budgets", "eval"):
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in spec[section].items() if v is not None]
+    for arm in spec["arms"]:
+        lines.append("[[arms]]")
+        for k, v in arm.items():
+            lines.append(
+                f"{k} = {json.dumps(v)}" if not isinstance(v, dict) else f"{k} = {{ width = {v['width']} }}"
+            )
+    spec_file.write_text("\n".join(lines) + "\n")
+    root = tmp_path / "root"
+    assert main(["grid", "--spec", str(spec_file), "--out", str(root)]) == 0
+    result = json.loads((root / "results.json").read_text())
+    assert len(result["cells"]) == 2 * 2 * 1 and not result["missing_cells"]
+    for cell in result["cells"]:
+        assert cell["episodes"] == 3 and cell["ci95"][0] <= cell["rate"] <= cell["ci95"][1]
+    assert result["arms"]["clip"]["vs_reference"]["seeds"] == 2
+    assert "Table 2 layout" in (root / "results.md").read_text() and (root / "forest.png").stat().st_size > 0
+    capsys.readouterr()
+    # a re-run recomputes nothing
+    assert main(["grid", "--spec", str(spec_file), "--out", str(root)]) == 0
+    assert "0 to run" in capsys.readouterr().out
+    # deleting one cell's records recomputes only that cell
+    cell = next((root / "eval").glob("clip-*/seed1/handle-press-v3"))
+    shutil.rmtree(cell)
+    assert main(["grid", "--spec", str(spec_file), "--out", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert "1 to run" in out and f"start eval/{cell.relative_to(root / 'eval').as_posix()}" in out
+    assert main(["grid", "--spec", str(spec_file), "--out", str(root), "--report"]) == 0
