@@ -12,11 +12,26 @@ Unlike openpi's decoder, `unpackb` checks every array descriptor (dtype string, 
 and raises `WireError` naming the problem, so a server can answer a malformed message instead of
 crashing on it. Decoded arrays are read-only views of the message buffer (as in openpi); copy
 before writing into them.
+
+Structural limits (`WireLimits`). A message's byte size says little about what decoding it costs:
+16 MiB of 1-byte empty arrays decode into 16M Python lists (~5 s and ~1.2 GB here), and msgpack
+holds the GIL throughout, so a worker thread alone would not protect other connections. Before
+msgpack builds a single object, `scan` walks the message's headers (no objects built, str/bin
+payloads skipped by length) and refuses it as soon as it exceeds any limit: the total number of
+values (`max_objects`, map keys included), the nesting depth (`max_depth`; msgpack has no depth
+option), one array's or map's length, one str's or bin's byte length; ext types are refused (openpi
+never sends them). The walk stops after at most `max_objects` values, so refusing a hostile message
+costs ~1 ms however it is built; a message that passes decodes into at most `max_objects` Python
+objects plus its bin payloads. The same limits are handed to msgpack's own `max_*_len` checks.
+The defaults fit a request of a few cameras of (h, w, 3) or (To, h, w, 3) uint8, a prompt, a state
+vector (as an array, or a list of up to 1024 numbers) and flags with a wide margin: such a request
+holds ~60 values at depth 4.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import msgpack
@@ -30,6 +45,142 @@ MAX_NDIM = 32  # NumPy's own limit (NPY_MAXDIMS) in 1.x; larger shapes are refus
 
 class WireError(ValueError):
     """A message that is not valid msgpack-numpy; the text names what is wrong."""
+
+
+class WireLimitError(WireError):
+    """A message over one of the structural limits (`WireLimits`), refused before it was decoded."""
+
+
+@dataclass(frozen=True)
+class WireLimits:
+    """Structural limits checked before decoding (`scan`) and by msgpack while decoding."""
+
+    max_objects: int = 4096  # msgpack values in the whole message, map keys and array items included
+    max_depth: int = 8  # arrays / maps nested inside each other (a request needs 4)
+    max_array_len: int = 1024  # items of one array (a state vector sent as a list; an ndarray shape)
+    max_map_len: int = 256  # entries of one map (request keys, cameras)
+    max_str_len: int = 65536  # bytes of one str (the prompt, up to 4096 characters of UTF-8, and keys)
+    max_bin_len: int = 64 * 2**20  # bytes of one bin (image data); the server sets its max_message_bytes
+
+    def __post_init__(self) -> None:
+        for name in (
+            "max_objects",
+            "max_depth",
+            "max_array_len",
+            "max_map_len",
+            "max_str_len",
+            "max_bin_len",
+        ):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+
+    def msgpack_kwargs(self) -> dict[str, int]:
+        return {
+            "max_array_len": self.max_array_len,
+            "max_map_len": self.max_map_len,
+            "max_str_len": self.max_str_len,
+            "max_bin_len": self.max_bin_len,
+            "max_ext_len": 0,
+        }
+
+
+DEFAULT_LIMITS = WireLimits()
+
+# msgpack type byte -> (kind, size of the length field or of the fixed payload); see the msgpack spec
+_FIXED, _STR, _BIN, _EXT, _ARRAY, _MAP, _BAD = range(7)
+
+
+def _type_table() -> list[tuple[int, int]]:
+    table = [(_BAD, 0)] * 256
+    for b in range(0x00, 0x80):
+        table[b] = (_FIXED, 0)  # positive fixint
+    for b in range(0xE0, 0x100):
+        table[b] = (_FIXED, 0)  # negative fixint
+    for b in (0xC0, 0xC2, 0xC3):
+        table[b] = (_FIXED, 0)  # nil, false, true
+    for b, n in ((0xCA, 4), (0xCB, 8), (0xCC, 1), (0xCD, 2), (0xCE, 4), (0xCF, 8)):
+        table[b] = (_FIXED, n)  # float32/64, uint8..64
+    for b, n in ((0xD0, 1), (0xD1, 2), (0xD2, 4), (0xD3, 8)):
+        table[b] = (_FIXED, n)  # int8..64
+    for b, n in ((0xD9, 1), (0xDA, 2), (0xDB, 4)):
+        table[b] = (_STR, n)
+    for b, n in ((0xC4, 1), (0xC5, 2), (0xC6, 4)):
+        table[b] = (_BIN, n)
+    for b in (0xC7, 0xC8, 0xC9, 0xD4, 0xD5, 0xD6, 0xD7, 0xD8):
+        table[b] = (_EXT, 0)
+    table[0xDC], table[0xDD] = (_ARRAY, 2), (_ARRAY, 4)
+    table[0xDE], table[0xDF] = (_MAP, 2), (_MAP, 4)
+    return table
+
+
+_TYPES = _type_table()
+
+
+def scan(data: bytes | bytearray | memoryview, limits: WireLimits = DEFAULT_LIMITS) -> int:
+    """Walk the msgpack headers of `data` without building objects; returns the number of values.
+
+    Raises `WireLimitError` at the first value over a limit and `WireError` on bytes that are not
+    msgpack (reserved byte, truncation). Work is bounded by `limits.max_objects`, not by len(data).
+    """
+    view = memoryview(data).cast("B")
+    end = len(view)
+    pos = 0
+    objects = 0
+    pending = [1]  # values still to read in each open container; the root holds one value
+    while pending:
+        if pending[-1] == 0:
+            pending.pop()
+            continue
+        pending[-1] -= 1
+        if pos >= end:
+            raise WireError(f"malformed msgpack (truncated at byte {pos})")
+        objects += 1
+        if objects > limits.max_objects:
+            raise WireLimitError(
+                f"message holds more than max_objects={limits.max_objects} msgpack values "
+                f"(a request needs ~60); refused before decoding"
+            )
+        b = view[pos]
+        pos += 1
+        kind, size = _TYPES[b]
+        if kind == _FIXED:
+            pos += size
+            continue
+        if 0x80 <= b <= 0x9F:  # fixmap / fixarray
+            kind, n = (_MAP, b & 0x0F) if b <= 0x8F else (_ARRAY, b & 0x0F)
+        elif 0xA0 <= b <= 0xBF:  # fixstr
+            kind, n = _STR, b & 0x1F
+        elif kind == _BAD:
+            raise WireError(f"malformed msgpack (reserved type byte 0x{b:02x} at byte {pos - 1})")
+        elif kind == _EXT:
+            raise WireLimitError(
+                f"msgpack ext type (byte 0x{b:02x} at {pos - 1}) is not part of the protocol"
+            )
+        else:
+            if pos + size > end:
+                raise WireError(f"malformed msgpack (truncated at byte {pos})")
+            n = int.from_bytes(view[pos : pos + size], "big")
+            pos += size
+        if kind == _STR or kind == _BIN:
+            limit, what = (limits.max_str_len, "str") if kind == _STR else (limits.max_bin_len, "bin")
+            if n > limit:
+                raise WireLimitError(f"a {what} of {n} bytes exceeds max_{what}_len={limit}")
+            pos += n
+            continue
+        limit, what = (limits.max_array_len, "array") if kind == _ARRAY else (limits.max_map_len, "map")
+        if n > limit:
+            raise WireLimitError(
+                f"a{'n' if what == 'array' else ''} {what} of {n} entries exceeds max_{what}_len={limit}"
+            )
+        if len(pending) > limits.max_depth:
+            raise WireLimitError(f"containers nested deeper than max_depth={limits.max_depth}")
+        pending.append(n if kind == _ARRAY else 2 * n)
+    if pos > end:
+        raise WireError(f"malformed msgpack (truncated: {pos - end} bytes missing)")
+    if pos < end:
+        raise WireError("message holds more than one msgpack object (trailing bytes)")
+    return objects
 
 
 def _pack_default(obj: Any) -> Any:
@@ -124,12 +275,19 @@ def _object_hook(obj: dict) -> Any:
     return obj
 
 
-def unpackb(data: bytes) -> Any:
-    """Decode msgpack bytes written by `packb` or by openpi_client; raises `WireError` on bad input."""
+def unpackb(data: bytes, limits: WireLimits | None = DEFAULT_LIMITS) -> Any:
+    """Decode msgpack bytes written by `packb` or by openpi_client; raises `WireError` on bad input.
+
+    `limits` are checked by `scan` before decoding and by msgpack while decoding (None: unchecked,
+    for trusted data only)."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise WireError(f"expected bytes, got {type(data).__name__}")
+    kwargs: dict[str, Any] = {}
+    if limits is not None:
+        scan(data, limits)
+        kwargs = limits.msgpack_kwargs()
     try:
-        return msgpack.unpackb(data, object_hook=_object_hook, raw=False, strict_map_key=True)
+        return msgpack.unpackb(data, object_hook=_object_hook, raw=False, strict_map_key=True, **kwargs)
     except WireError:
         raise
     except msgpack.ExtraData:
