@@ -86,10 +86,10 @@ def test_history_pads_then_slides_and_resets(server, policy):
         return images[0, :, 0, 0, 0, 0].tolist(), policy.last_obs[OBS_STATE][0, :, 0].tolist()
 
     with PolicyClient(port=server.port) as client:
-        client.infer(make_obs(10, state=STATE))
+        assert client.infer(make_obs(10, state=STATE))["episode_start"] == "connection"
         assert seen_frames()[0] == [10, 10]  # first frame repeated to fill To
         assert policy.last_obs[OBS_IS_PAD].tolist() == [[True, False]]
-        client.infer(make_obs(20, state=STATE + 1))
+        assert "episode_start" not in client.infer(make_obs(20, state=STATE + 1))
         frames, state = seen_frames()
         assert frames == [10, 20] and state == pytest.approx([0.1, 1.1])
         assert policy.last_obs[OBS_IS_PAD].tolist() == [[False, False]]
@@ -97,24 +97,22 @@ def test_history_pads_then_slides_and_resets(server, policy):
         n_calls = policy.n_calls
         client.infer(make_obs(40, state=STATE))
         assert seen_frames()[0] == [30, 40] and policy.n_calls == n_calls + 1  # observe ran no forward
-        resets = policy.n_resets
         client.reset()
-        client.infer(make_obs(50, state=STATE))
-        assert seen_frames()[0] == [50, 50] and policy.n_resets == resets + 1
-        client.infer(make_obs(60, state=STATE, reset=True))
+        assert client.infer(make_obs(50, state=STATE))["episode_start"] == "reset"
+        assert seen_frames()[0] == [50, 50]
+        assert client.infer(make_obs(60, state=STATE, reset=True))["episode_start"] == "reset"
         assert seen_frames()[0] == [60, 60]
+    assert policy.n_resets == 0  # the server holds every piece of episode state itself
 
 
-def test_two_connections_keep_separate_histories_and_reset_the_policy_between_them(server, policy):
+def test_two_connections_keep_separate_histories(server, policy):
     with PolicyClient(port=server.port) as a, PolicyClient(port=server.port) as b:
         a.infer(make_obs(1, state=STATE))
         b.infer(make_obs(200, state=STATE))
-        resets = policy.n_resets
         a.infer(make_obs(2, state=STATE))
         assert policy.last_obs[OBS_IMAGES][0, :, 0, 0, 0, 0].tolist() == [1, 2]
-        assert policy.n_resets == resets + 1  # the policy switched robots
-        a.infer(make_obs(3, state=STATE))
-        assert policy.n_resets == resets + 1  # same robot again: caches kept
+        b.infer(make_obs(201, state=STATE))
+        assert policy.last_obs[OBS_IMAGES][0, :, 0, 0, 0, 0].tolist() == [200, 201]
 
 
 BAD_REQUESTS = [

@@ -88,7 +88,7 @@ def test_unpack_rejects_bad_descriptors(descriptor, match):
         (b"\xc1", "malformed"),  # reserved byte
         (msgpack.packb([1, 2])[:-1], "malformed"),  # truncated
         (msgpack.packb(1) + b"\x01", "trailing"),
-        (b"\x91" * 100_000, "malformed"),  # nesting deeper than msgpack's stack
+        (b"\x91" * 100_000, "max_depth=8"),  # refused by the scan before msgpack's own stack limit
         (msgpack.packb({(1, 2): 3}, use_bin_type=True), "malformed"),  # non-string map key
     ],
 )
@@ -100,3 +100,167 @@ def test_unpack_rejects_malformed_msgpack(data, match):
 def test_decoded_arrays_are_read_only_views():
     out = wire.unpackb(wire.packb(np.zeros(3, np.uint8)))
     assert not out.flags.writeable
+
+
+def test_unlimited_decoding_still_reports_msgpacks_own_stack_limit():
+    with pytest.raises(wire.WireError, match="malformed"):
+        wire.unpackb(b"\x91" * 100_000, limits=None)
+
+
+# -- structural limits ----------------------------------------------------------------------------
+LIMITS = wire.WireLimits(
+    max_objects=64, max_depth=3, max_array_len=8, max_map_len=4, max_str_len=16, max_bin_len=32
+)
+
+
+def _count(obj) -> int:
+    """msgpack values in obj, as scan counts them (map keys included)."""
+    if isinstance(obj, dict):
+        return 1 + sum(_count(k) + _count(v) for k, v in obj.items())
+    if isinstance(obj, (list, tuple)):
+        return 1 + sum(_count(v) for v in obj)
+    return 1
+
+
+@pytest.mark.parametrize(
+    "obj, match",
+    [
+        (list(range(9)), "an array of 9 entries exceeds max_array_len=8"),
+        ({str(i): i for i in range(5)}, "a map of 5 entries exceeds max_map_len=4"),
+        ("x" * 17, "a str of 17 bytes exceeds max_str_len=16"),
+        ({"k" * 17: 1}, "a str of 17 bytes exceeds max_str_len=16"),  # a long key
+        (b"x" * 33, "a bin of 33 bytes exceeds max_bin_len=32"),
+        ([[[[1]]]], "deeper than max_depth=3"),
+        ([[0] * 8] * 8, "more than max_objects=64"),
+        ([[{"a": None}] * 8] * 8, "max_objects=64"),  # many small maps
+        (msgpack.ExtType(1, b"x"), "ext type"),
+        ([msgpack.ExtType(1, msgpack.packb(msgpack.ExtType(2, b"")))], "ext type"),  # nested ext
+    ],
+)
+def test_each_structural_limit_is_checked_before_decoding(obj, match):
+    data = msgpack.packb(obj, use_bin_type=True)
+    with pytest.raises(wire.WireLimitError, match=match):
+        wire.scan(data, LIMITS)
+    with pytest.raises(wire.WireLimitError, match=match):
+        wire.unpackb(data, LIMITS)
+
+
+def test_values_at_each_limit_pass_and_scan_counts_every_value():
+    at_limits = [{"a" * 16: b"x" * 32, "b": [1.5, -3, None, True]}, [[1, 2, 3, 4, 5, 6, 7, 8]]]
+    data = msgpack.packb(at_limits, use_bin_type=True)
+    assert wire.scan(data, LIMITS) == _count(at_limits)
+    assert wire.unpackb(data, LIMITS) == [
+        {"a" * 16: b"x" * 32, "b": [1.5, -3, None, True]},
+        [[1, 2, 3, 4, 5, 6, 7, 8]],
+    ]
+
+
+def test_default_limits_fit_a_real_request_with_a_wide_margin():
+    request = {
+        "images": {c: np.zeros((4, 224, 224, 3), np.uint8) for c in ("a", "b", "c", "d")},
+        "prompt": "é" * 4096,  # the longest prompt the server accepts, 2 bytes per character
+        "state": [0.5] * 1024,  # a state vector sent as a plain list
+        "reset": True,
+        "infer": True,
+    }
+    data = wire.packb(request)
+    assert wire.scan(data, wire.WireLimits()) < 1100
+    assert wire.unpackb(data)["images"]["d"].shape == (4, 224, 224, 3)
+
+
+def test_every_msgpack_type_is_walked_like_msgpack_reads_it():
+    rng = np.random.default_rng(0)
+    values = [
+        0,
+        127,
+        128,
+        255,
+        256,
+        65535,
+        65536,
+        2**32,
+        2**64 - 1,
+        -1,
+        -32,
+        -33,
+        -128,
+        -129,
+        -(2**15) - 1,
+        -(2**31) - 1,
+        -(2**63),
+        1.5,
+        np.float32(2.5).item(),
+        None,
+        True,
+        False,
+        "",
+        "x" * 31,
+        "x" * 32,
+        "x" * 256,
+        "x" * 65536,
+        b"",
+        b"y" * 256,
+        b"y" * 65536,
+        [],
+        list(range(15)),
+        list(range(16)),
+        {},
+        {str(i): i for i in range(15)},
+        {str(i): i for i in range(16)},
+    ]
+    for _ in range(200):
+        obj = [values[i] for i in rng.integers(0, len(values), rng.integers(1, 6))]
+        data = msgpack.packb(obj, use_bin_type=True)
+        limits = wire.WireLimits(max_array_len=70000, max_map_len=70000, max_str_len=70000, max_bin_len=70000)
+        assert wire.scan(data, limits) == _count(obj)
+        assert msgpack.unpackb(data, raw=False) == obj
+    big = msgpack.packb(
+        [list(range(2**16)), {str(i): 0 for i in range(2**16)}], use_bin_type=True
+    )  # array32, map32
+    assert wire.scan(big, wire.WireLimits(max_objects=2**20, max_array_len=2**17, max_map_len=2**17)) > 2**17
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_scan_agrees_with_msgpack_on_random_bytes(seed):
+    rng = np.random.default_rng(seed)
+    loose = wire.WireLimits(
+        max_objects=10**6,
+        max_depth=10**6,
+        max_array_len=2**32,
+        max_map_len=2**32,
+        max_str_len=2**32,
+        max_bin_len=2**32,
+    )
+    for _ in range(2000):
+        data = rng.bytes(int(rng.integers(1, 24)))
+        try:
+            wire.scan(data, loose)
+            scanned = None
+        except wire.WireLimitError:
+            continue  # ext types: refused by the scan, readable by msgpack
+        except wire.WireError as err:
+            scanned = err
+        try:
+            msgpack.unpackb(data, raw=False, strict_map_key=False)
+            decoded = None
+        except (UnicodeDecodeError, TypeError):
+            continue  # well-formed structure, but invalid UTF-8 or an unhashable map key: msgpack's checks
+        except (ValueError, msgpack.UnpackException) as err:
+            decoded = err
+        assert (scanned is None) == (decoded is None), (data, scanned, decoded)
+
+
+def test_scan_work_is_bounded_by_max_objects_not_by_message_size():
+    import time
+
+    n = 16 * 2**20
+    bombs = {
+        "wide": b"\xdd" + n.to_bytes(4, "big") + b"\x90" * n,  # 16M empty arrays: 5 s / 1.2 GB in msgpack
+        "nested": (b"\xdc\x04\x00" + b"\x90" * 1024) * (n // 1027),  # many legal arrays; objects cap
+        "deep": b"\x91" * n,
+    }
+    for name, data in bombs.items():
+        t0 = time.perf_counter()
+        with pytest.raises(wire.WireError):
+            wire.unpackb(data, wire.WireLimits(max_bin_len=n))
+        assert time.perf_counter() - t0 < 0.1, name

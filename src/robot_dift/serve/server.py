@@ -1,47 +1,54 @@
 """Websocket policy server in the openpi convention: `robot-dift serve --policy DIR --port 8000`.
 
-Protocol (one connection = one robot; every message is msgpack-numpy, see `robot_dift.serve.wire`):
+Protocol (one connection = one robot; every message is msgpack-numpy, see `robot_dift.serve.wire`;
+docs/serving.md has the whole protocol, every limit and how to drive it with openpi-client):
 
 1. On connect the server sends the metadata map (`policy_metadata`): policy_name, camera_names,
    image_size, image_shape [h, w, 3], n_obs_steps (To), horizon (H), n_action_steps (Ta),
    action_dim, use_state, state_dim (or None), actions_start_index (To - 1), actions_length
-   (H - To + 1), request_keys, max_message_bytes, protocol.
+   (H - To + 1), request_keys, max_message_bytes, stateless, reset_after_idle_s, limits, protocol.
 2. Each request is one observation of the *current* control step:
        {"images": {camera_name: (h, w, 3) uint8 RGB, ... one per metadata camera_names},
         "prompt": str,                      # the language instruction (may be "")
         "state": (Ds,) float,               # optional; required when use_state
         "reset": bool,                      # optional; True = first frame of a new episode
         "infer": bool}                      # optional, default True; False = only record the frame
-   The server keeps the last To frames per connection. At an episode start (a new connection or
-   "reset": True) the history holds one frame, which is repeated to fill To slots (Diffusion
-   Policy's convention: pad before with the first observation; OBS_IS_PAD marks those slots),
-   exactly as closed-loop evaluation (robot_dift.eval.rollout) builds its batches.
+   The server keeps the last To frames per connection (`robot_dift.serve.episodes.Session`, an
+   `ObservationHistory`, the class closed-loop evaluation uses). At an episode start the history
+   holds one frame, which is repeated to fill To slots (OBS_IS_PAD marks them). An episode starts
+   at the connection's first frame, at "reset": True, and with `--reset-after-idle S` after an idle
+   gap of more than S seconds; a frame that looks like a new episode without one of these (a long
+   idle gap, a changed prompt) draws a one-time "warning" in the reply and the log.
+   Stateless mode (`--stateless`, as openpi's own servers are): the server keeps nothing between
+   requests; each camera sends a (K, h, w, 3) stack of its last K <= To frames, oldest first (an
+   (h, w, 3) image is K = 1, an episode's first frame), "state" (K, Ds) or (Ds,) for K = 1, and
+   every request is planned as an episode start (with `--seed`: the same noise every request).
 3. The reply to an inference request is
        {"actions": (H - To + 1, action_dim) float32,
-        "server_timing": {"decode_ms", "queue_ms", "infer_ms", "total_ms", "prev_total_ms"?}}
+        "server_timing": {"decode_ms", "queue_ms", "infer_ms", "batch_size", "total_ms", "prev_total_ms"?},
+        "episode_start": "connection" | "reset" | "idle" (only when this frame started an episode),
+        "warning": str (at most once per connection)}
    `actions[0]` is the action for the current step: the policy predicts H actions for indices
    0..H-1 of its window, whose index To-1 is the newest observation, and the server returns
    indices To-1..H-1. An action-chunk broker executes the first Ta (8) and then re-plans.
    A request with "infer": False gets {"observed": True, "history": n, "server_timing": {...}};
    {"reset": True} alone gets {"reset": True}.
 4. Any bad request gets an error reply and the connection keeps serving. The error reply is a
-   *text* frame holding JSON {"error": "<what is wrong>"}: openpi-client's WebsocketClientPolicy
-   raises RuntimeError on a text frame, so its users see the message instead of a dict without
-   actions. Messages above `max_message_bytes` get such an error; above
-   `hard_max_message_bytes` the websocket layer closes that connection with code 1009 and a reason
-   naming the limit (the frame is refused from its header, never buffered).
+   *text* frame holding JSON {"error": "<what is wrong>"}, at most `max_error_bytes` (2 KiB)
+   whatever the request: openpi-client's WebsocketClientPolicy raises RuntimeError on a text frame,
+   so its users see the message. Messages above `max_message_bytes` get such an error, and so do
+   messages over the structural limits (`robot_dift.serve.wire.WireLimits`, checked before
+   msgpack builds anything); above `hard_max_message_bytes` the websocket layer closes that
+   connection with code 1009 (the frame is refused from its header, never buffered).
 
-openpi-client's WebsocketClientPolicy.reset() sends nothing and its ActionChunkBroker only sends
-the observations it re-plans on. With To > 1 its users should send "reset": True in an episode's
-first observation and "infer": False observations for the To-1 steps before each re-plan;
-`robot_dift.serve.client.ActionChunkBroker` does both.
-
-The policy runs in a worker thread (`asyncio.to_thread`) under one lock, so the event loop keeps
-answering other connections, pings and /healthz (HTTP 200) while a forward runs. Because one policy
-object serves every connection, `policy.reset()` is called whenever the connection it serves
-changes, so no per-episode cache inside the policy leaks from one robot to another. With
-`ServerConfig.seed` (`--seed`) each episode draws its sampling noise from its own generator seeded
-at the episode start, so the same observations give the same actions whatever else is served.
+Concurrency: the event loop only moves bytes. Each message is decoded and validated in a decode
+thread (bounded by the structural limits to ~1 ms of GIL time, so no message stalls other
+connections; docs/serving.md has the measurements behind a thread rather than a process), and
+the policy runs in one policy thread (`robot_dift.serve.batching.PlanBatcher`) that gathers the
+requests arriving while a forward runs into one batched forward (`--max-batch`,
+`--batch-wait-ms`). Every row keeps its connection's history and generator, so batching does not
+change a robot's actions. The server holds all per-episode state itself (history, frame
+embeddings, generator); the policy's `reset()` is never needed between robots.
 """
 
 from __future__ import annotations
@@ -49,10 +56,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import collections
+import concurrent.futures
 import contextlib
 import dataclasses
 import http
-import json
 import logging
 import math
 import signal
@@ -62,31 +69,45 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import websockets
 from websockets.asyncio.server import Server, ServerConnection, serve
 
 from robot_dift.serve import wire
+from robot_dift.serve.batching import PlanBatcher
+from robot_dift.serve.episodes import EpisodeRules, Session, append_frames, new_history
+from robot_dift.serve.protocol import (  # noqa: F401  (re-exported: the protocol's public names)
+    PROTOCOL,
+    REQUEST_KEYS,
+    Observation,
+    ObservationError,
+    PolicySpec,
+    error_frame,
+    parse_observation,
+)
 
 logger = logging.getLogger(__name__)
 
-PROTOCOL = "robot-dift-policy/1 (openpi msgpack-numpy)"
 HEALTH_PATH = "/healthz"
-REQUEST_KEYS = ("images", "prompt", "state", "reset", "infer")
-
-
-class ObservationError(ValueError):
-    """A request the server refuses; the text names the bad key or value and what is allowed."""
 
 
 @dataclass(frozen=True)
 class ServerConfig:
     max_message_bytes: int = 16 * 2**20  # larger requests get an error reply
     hard_max_message_bytes: int = 64 * 2**20  # larger frames close the connection (code 1009)
+    limits: wire.WireLimits | None = (
+        None  # structural limits; None = WireLimits(max_bin_len=max_message_bytes)
+    )
     max_prompt_chars: int = 4096
+    max_error_bytes: int = 2048  # every error reply, JSON included, fits in this many bytes
     ping_interval_s: float | None = 20.0  # websocket keep-alive; None disables
     ping_timeout_s: float | None = 60.0  # a CPU forward at paper scale takes seconds
     seed: int | None = None  # seeds the sampling noise per episode: same observations -> same actions
+    max_batch: int = 8  # rows in one batched forward; 1 = one request per forward
+    batch_wait_ms: float = 2.0  # an idle policy waits this long for more rows when others could come
+    stateless: bool = False  # each request carries its frames (K <= To stacks); nothing kept between requests
+    reset_after_idle_s: float | None = None  # an idle gap longer than this starts a new episode
+    warn_idle_s: float | None = 5.0  # an idle gap longer than this without a reset draws the warning
+    decode_threads: int = 2
 
     def __post_init__(self) -> None:
         if self.max_message_bytes < 1024:
@@ -98,80 +119,31 @@ class ServerConfig:
             )
         if self.max_prompt_chars < 0:
             raise ValueError(f"max_prompt_chars must be >= 0, got {self.max_prompt_chars=}")
+        if self.max_error_bytes < 256:
+            raise ValueError(f"max_error_bytes must be >= 256, got {self.max_error_bytes=}")
         if self.seed is not None and self.seed < 0:
             raise ValueError(f"seed must be >= 0 or None, got {self.seed=}")
-        for name in ("ping_interval_s", "ping_timeout_s"):
+        if self.max_batch < 1 or self.decode_threads < 1:
+            raise ValueError(
+                f"max_batch and decode_threads must be >= 1, got {self.max_batch=}, {self.decode_threads=}"
+            )
+        if not (math.isfinite(self.batch_wait_ms) and self.batch_wait_ms >= 0):
+            raise ValueError(f"batch_wait_ms must be >= 0, got {self.batch_wait_ms=}")
+        for name in ("ping_interval_s", "ping_timeout_s", "reset_after_idle_s", "warn_idle_s"):
             value = getattr(self, name)
-            if value is not None and not value > 0:
+            if value is not None and not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be > 0 or None, got {value!r}")
-
-
-@dataclass(frozen=True)
-class PolicySpec:
-    """What the server checks requests against, read once from the policy."""
-
-    name: str
-    camera_names: tuple[str, ...]
-    image_size: int
-    n_obs_steps: int
-    horizon: int
-    n_action_steps: int
-    action_dim: int
-    use_state: bool
-    state_dim: int | None
-
-    @classmethod
-    def from_policy(cls, policy: Any) -> PolicySpec:
-        missing = [
-            a
-            for a in (
-                "camera_names",
-                "image_size",
-                "n_obs_steps",
-                "horizon",
-                "n_action_steps",
-                "action_dim",
-                "use_state",
-            )
-            if not hasattr(policy, a)
-        ]
-        if missing or not callable(getattr(policy, "predict_trajectory", None)):
-            raise TypeError(
-                f"{type(policy).__name__} does not implement VisuomotorPolicy "
-                f"(missing {missing or ['predict_trajectory']}); see robot_dift/policy/interface.py"
-            )
-        # Ds is not part of the protocol: read it from the policy or its config where it is declared
-        state_dim = getattr(policy, "state_dim", None)
-        if state_dim is None:
-            state_dim = getattr(getattr(policy, "config", None), "state_dim", None)
-        spec = cls(
-            name=str(getattr(policy, "name", type(policy).__name__)),
-            camera_names=tuple(policy.camera_names),
-            image_size=int(policy.image_size),
-            n_obs_steps=int(policy.n_obs_steps),
-            horizon=int(policy.horizon),
-            n_action_steps=int(policy.n_action_steps),
-            action_dim=int(policy.action_dim),
-            use_state=bool(policy.use_state),
-            state_dim=int(state_dim) if state_dim else None,
-        )
-        if not 1 <= spec.n_obs_steps <= spec.horizon:
-            raise ValueError(f"policy has n_obs_steps={spec.n_obs_steps} > horizon={spec.horizon}")
-        if not spec.camera_names:
-            raise ValueError("policy has no camera_names")
-        return spec
+        if self.stateless and self.reset_after_idle_s is not None:
+            raise ValueError("reset_after_idle_s has no effect on a stateless server (it keeps no episodes)")
 
     @property
-    def actions_start_index(self) -> int:
-        return self.n_obs_steps - 1
-
-    @property
-    def actions_length(self) -> int:
-        return self.horizon - self.n_obs_steps + 1
+    def wire_limits(self) -> wire.WireLimits:
+        return self.limits or wire.WireLimits(max_bin_len=self.max_message_bytes)
 
 
 def policy_metadata(spec: PolicySpec, config: ServerConfig) -> dict[str, Any]:
     """The map sent on connect (openpi: `get_server_metadata()` on the client)."""
+    limits = config.wire_limits
     return {
         "protocol": PROTOCOL,
         "policy_name": spec.name,
@@ -188,180 +160,15 @@ def policy_metadata(spec: PolicySpec, config: ServerConfig) -> dict[str, Any]:
         "actions_length": spec.actions_length,
         "request_keys": list(REQUEST_KEYS),
         "max_message_bytes": config.max_message_bytes,
+        "stateless": config.stateless,
+        "max_frames_per_request": spec.n_obs_steps if config.stateless else 1,
+        "reset_after_idle_s": config.reset_after_idle_s,
+        "limits": {**dataclasses.asdict(limits), "max_error_bytes": config.max_error_bytes},
     }
-
-
-@dataclass(frozen=True)
-class Observation:
-    """One validated request."""
-
-    images: np.ndarray | None  # (V, h, w, 3) uint8 in the policy's camera order; None for reset-only
-    prompt: str | None
-    state: np.ndarray | None  # (Ds,) float32
-    reset: bool
-    infer: bool
-
-
-def _describe(value: Any) -> str:
-    if isinstance(value, np.ndarray):
-        return f"array {value.dtype} {value.shape}"
-    return type(value).__name__
-
-
-def _parse_flag(msg: dict, key: str, default: bool) -> bool:
-    value = msg.get(key, default)
-    if not isinstance(value, (bool, np.bool_)):
-        raise ObservationError(f"{key!r} must be a bool, got {_describe(value)}")
-    return bool(value)
-
-
-def _parse_image(cam: str, img: Any, size: int) -> np.ndarray:
-    want = (size, size, 3)
-    if not isinstance(img, np.ndarray):
-        raise ObservationError(f"images[{cam!r}] must be a uint8 array of shape {want}, got {_describe(img)}")
-    if img.dtype != np.uint8:
-        hint = " (scale float images in [0, 1] by 255 and cast)" if img.dtype.kind == "f" else ""
-        raise ObservationError(f"images[{cam!r}] has dtype {img.dtype}; expected uint8 (0..255){hint}")
-    if img.shape != want:
-        if img.shape == (3, size, size):
-            hint = ": it looks channel-first, transpose to (h, w, 3)"
-        elif img.ndim == 3 and img.shape[-1] == 3:
-            hint = f": resize to {size}x{size} on the client (e.g. openpi_client.image_tools.resize_with_pad)"
-        else:
-            hint = ""
-        raise ObservationError(
-            f"images[{cam!r}] has shape {img.shape}; expected {want} (height, width, RGB){hint}"
-        )
-    return img
-
-
-def _parse_state(value: Any, spec: PolicySpec) -> np.ndarray:
-    if isinstance(value, (list, tuple)):
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-            raise ObservationError("'state' given as a list must hold only numbers")
-        value = np.asarray(value, dtype=np.float64)
-    if not isinstance(value, np.ndarray) or value.dtype.kind not in "fiu":
-        raise ObservationError(f"'state' must be a 1-D float array (Ds,), got {_describe(value)}")
-    if value.ndim != 1 or value.size == 0:
-        raise ObservationError(f"'state' must be a non-empty 1-D array (Ds,), got shape {value.shape}")
-    if spec.state_dim is not None and value.shape[0] != spec.state_dim:
-        raise ObservationError(f"'state' has {value.shape[0]} entries; this policy takes {spec.state_dim}")
-    state = value.astype(np.float32)
-    if not np.isfinite(state).all():
-        bad = np.flatnonzero(~np.isfinite(state)).tolist()
-        raise ObservationError(f"'state' holds NaN or inf at indices {bad[:8]}; all entries must be finite")
-    return state
-
-
-def parse_observation(msg: Any, spec: PolicySpec, config: ServerConfig) -> Observation:
-    """Validate one decoded request against the policy; raises `ObservationError` naming the problem."""
-    if not isinstance(msg, dict):
-        raise ObservationError(f"a request must be a map (dict), got {_describe(msg)}")
-    bad_keys = [k for k in msg if not isinstance(k, str) or k not in REQUEST_KEYS]
-    if bad_keys:
-        raise ObservationError(f"unknown request keys {bad_keys[:8]!r}; allowed: {list(REQUEST_KEYS)}")
-    reset = _parse_flag(msg, "reset", False)
-    infer = _parse_flag(msg, "infer", True)
-    if reset and not ({"images", "prompt", "state"} & msg.keys()):
-        if "infer" in msg:
-            raise ObservationError("a reset-only request (no images) cannot carry 'infer'")
-        return Observation(images=None, prompt=None, state=None, reset=True, infer=False)
-
-    for key in ("images", "prompt"):
-        if key not in msg:
-            raise ObservationError(
-                f"missing key {key!r}; a request needs 'images' (a map camera -> (h, w, 3) uint8) and "
-                f"'prompt' (str), or is {{'reset': True}} alone"
-            )
-    images = msg["images"]
-    if not isinstance(images, dict):
-        raise ObservationError(
-            f"'images' must be a map camera_name -> (h, w, 3) uint8, got {_describe(images)}"
-        )
-    wanted = set(spec.camera_names)
-    got = set(images)
-    if got != wanted:
-        parts = []
-        if wanted - got:
-            parts.append(f"missing cameras {sorted(wanted - got)}")
-        if got - wanted:
-            parts.append(f"unknown cameras {sorted(map(repr, got - wanted))}")
-        raise ObservationError(f"'images': {', '.join(parts)}; this policy takes {list(spec.camera_names)}")
-    views = [_parse_image(cam, images[cam], spec.image_size) for cam in spec.camera_names]
-
-    prompt = msg["prompt"]
-    if not isinstance(prompt, str):
-        raise ObservationError(f"'prompt' must be a str (the instruction), got {_describe(prompt)}")
-    if len(prompt) > config.max_prompt_chars:
-        raise ObservationError(f"'prompt' has {len(prompt)} characters; at most {config.max_prompt_chars}")
-
-    state = _parse_state(msg["state"], spec) if "state" in msg else None
-    if spec.use_state and state is None:
-        raise ObservationError(
-            "missing key 'state': this policy uses proprioception, send 'state' (Ds,) every step"
-        )
-    return Observation(images=np.stack(views), prompt=prompt, state=state, reset=reset, infer=infer)
-
-
-class History:
-    """The last To observed frames of one connection (one episode at a time)."""
-
-    def __init__(self, n_obs_steps: int) -> None:
-        self.n_obs_steps = n_obs_steps
-        self.frames: collections.deque[tuple[np.ndarray, np.ndarray | None]] = collections.deque(
-            maxlen=n_obs_steps
-        )
-
-    def clear(self) -> None:
-        self.frames.clear()
-
-    def append(self, images: np.ndarray, state: np.ndarray | None) -> None:
-        if self.frames:
-            prev_state = self.frames[-1][1]
-            if (prev_state is None) != (state is None) or (
-                state is not None and prev_state is not None and prev_state.shape != state.shape
-            ):
-                raise ObservationError(
-                    f"'state' changed within an episode (was {_describe(prev_state)}, now {_describe(state)}); "
-                    f"send the same state layout every step or start a new episode with 'reset': True"
-                )
-        self.frames.append((images, state))
-
-    def window(self) -> tuple[np.ndarray, np.ndarray | None, int]:
-        """(To, V, h, w, 3) images, (To, Ds) state or None, and how many leading slots are padding."""
-        frames = list(self.frames)
-        n_pad = self.n_obs_steps - len(frames)
-        frames = [frames[0]] * n_pad + frames  # pad before with the first observation
-        images = np.stack([f[0] for f in frames])  # (To, V, h, w, 3)
-        state = None if frames[-1][1] is None else np.stack([f[1] for f in frames])  # (To, Ds)
-        return images, state, n_pad
-
-
-def observation_batch(
-    images: np.ndarray, state: np.ndarray | None, n_pad: int, prompt: str, use_state: bool
-) -> dict:
-    """The policy's observation batch (B = 1) from one connection's window (as closed-loop eval builds it)."""
-    import torch
-
-    from robot_dift.constants import OBS_IMAGES, OBS_IS_PAD, OBS_STATE, TASK
-
-    to = images.shape[0]
-    batch: dict[str, Any] = {
-        OBS_IMAGES: torch.from_numpy(images).permute(0, 1, 4, 2, 3).contiguous()[None],  # (1, To, V, 3, h, w)
-        TASK: [prompt],
-        OBS_IS_PAD: (torch.arange(to) < n_pad)[None],  # (1, To) bool, True for the repeated first frame
-    }
-    if use_state:
-        batch[OBS_STATE] = torch.from_numpy(state)[None]  # (1, To, Ds)
-    return batch
-
-
-def _error_frame(message: str) -> str:
-    return json.dumps({"error": message})
 
 
 class PolicyServer:
-    """Serves one `VisuomotorPolicy` to any number of websocket connections, one forward at a time."""
+    """Serves one `VisuomotorPolicy` to any number of websocket connections (one robot each)."""
 
     def __init__(self, policy: Any, config: ServerConfig | None = None) -> None:
         self.policy = policy
@@ -369,9 +176,16 @@ class PolicyServer:
         self.spec = PolicySpec.from_policy(policy)
         self.metadata = policy_metadata(self.spec, self.config)
         self._metadata_frame = wire.packb(self.metadata)
-        self._lock = asyncio.Lock()  # created lazily-bound to the running loop on first use (3.10+)
-        self._served_session: object | None = None  # the connection whose episode the policy last saw
-        self.stats = collections.Counter()  # connections, requests, inferences, errors
+        self._limits = self.config.wire_limits
+        self._rules = EpisodeRules(self.config.reset_after_idle_s, self.config.warn_idle_s)
+        self._max_frames = self.spec.n_obs_steps if self.config.stateless else 1
+        self._device = _policy_device(policy)
+        self.batcher: PlanBatcher | None = None  # created by run(), on the serving loop
+        self._decoder: concurrent.futures.ThreadPoolExecutor | None = None
+        self.open_connections = 0
+        # connections, requests, inferences (rows planned), forwards (policy calls), errors, warnings,
+        # episodes, idle_resets
+        self.stats = collections.Counter()
 
     # -- HTTP ------------------------------------------------------------------------------------
     def process_request(self, connection: ServerConnection, request: Any) -> Any:
@@ -382,8 +196,9 @@ class PolicyServer:
     # -- websocket -------------------------------------------------------------------------------
     async def handler(self, ws: ServerConnection) -> None:
         self.stats["connections"] += 1
-        session = _Session(self.spec.n_obs_steps)
+        self.open_connections += 1
         peer = ws.remote_address
+        session = Session(self.spec, self._new_generator, self._rules, peer)
         logger.info("connection from %s", peer)
         try:
             await ws.send(self._metadata_frame)
@@ -392,29 +207,34 @@ class PolicyServer:
                 t0 = time.perf_counter()
                 reply = await self._respond(session, message, t0, prev_total_ms)
                 await ws.send(reply)
+                session.last_reply = time.monotonic()
                 prev_total_ms = (time.perf_counter() - t0) * 1000
         except websockets.ConnectionClosed as closed:
             logger.info("connection from %s closed (%s)", peer, closed)
         finally:
-            if self._served_session is session:
-                self._served_session = None
+            self.open_connections -= 1
 
-    async def _respond(self, session: _Session, message: Any, t0: float, prev_total_ms: float | None) -> Any:
+    async def _respond(self, session: Session, message: Any, t0: float, prev_total_ms: float | None) -> Any:
         self.stats["requests"] += 1
+        bound = self.config.max_error_bytes
         try:
             return await self._serve_one(session, message, t0, prev_total_ms)
         except (ObservationError, wire.WireError) as err:
             self.stats["errors"] += 1
-            logger.debug("bad request: %s", err)
-            return _error_frame(str(err))
+            logger.debug("bad request: %s", wire.cut(str(err), 300))
+            return error_frame(str(err), bound)
         except Exception as err:  # a fault inside the policy: report it, keep serving
             self.stats["errors"] += 1
             logger.exception("policy failed on a request")
-            return _error_frame(f"policy raised {type(err).__name__}: {err}")
+            return error_frame(f"policy raised {type(err).__name__}: {err}", bound)
 
-    async def _serve_one(
-        self, session: _Session, message: Any, t0: float, prev_total_ms: float | None
-    ) -> Any:
+    def _decode(self, message: bytes) -> Observation:
+        """In a decode thread: structural limits, msgpack-numpy, then the request's checks."""
+        obs = wire.unpackb(message, self._limits)
+        return parse_observation(obs, self.spec, self.config.max_prompt_chars, self._max_frames)
+
+    async def _serve_one(self, session: Session, message: Any, t0: float, prev_total_ms: float | None) -> Any:
+        arrived = time.monotonic()
         if isinstance(message, str):
             raise ObservationError("expected a binary msgpack frame, got a text frame")
         if len(message) > self.config.max_message_bytes:
@@ -422,77 +242,58 @@ class PolicyServer:
                 f"request of {len(message)} bytes exceeds the server's max_message_bytes="
                 f"{self.config.max_message_bytes}; send images at {self.spec.image_size}x{self.spec.image_size}"
             )
-        obs = parse_observation(wire.unpackb(message), self.spec, self.config)
-        if obs.reset:
-            session.history.clear()
-            session.new_episode = True
-        if obs.images is None:
+        assert self._decoder is not None, "PolicyServer.run() is not running"
+        obs = await asyncio.get_running_loop().run_in_executor(self._decoder, self._decode, message)
+        if obs.frames is None:  # {"reset": True} alone
+            session.reset()
             return wire.packb({"reset": True})
-        session.history.append(obs.images, obs.state)
-        decode_ms = (time.perf_counter() - t0) * 1000
-        timing: dict[str, float] = {"decode_ms": decode_ms}
+        timing: dict[str, float] = {"decode_ms": (time.perf_counter() - t0) * 1000}
         if prev_total_ms is not None:
             timing["prev_total_ms"] = prev_total_ms
+        reply: dict[str, Any] = {}
+        if self.config.stateless:  # the request's own frames are the whole history
+            history, generator, started, warning = new_history(self.spec), self._new_generator(), None, None
+            append_frames(history, obs)
+        else:
+            started, warning = session.observe(obs, arrived)
+            history, generator = session.history, session.generator
+            self.stats["episodes"] += started is not None
+            self.stats["idle_resets"] += started == "idle"
+            self.stats["warnings"] += warning is not None
+        if started is not None:
+            reply["episode_start"] = started
+        if warning is not None:
+            reply["warning"] = warning
         if not obs.infer:
             timing["total_ms"] = (time.perf_counter() - t0) * 1000
-            return wire.packb(
-                {"observed": True, "history": len(session.history.frames), "server_timing": timing}
-            )
+            return wire.packb({"observed": True, "history": len(history), "server_timing": timing, **reply})
 
-        images, state, n_pad = session.history.window()
-        batch = observation_batch(images, state, n_pad, obs.prompt, self.spec.use_state)
-        t_wait = time.perf_counter()
-        async with self._lock:
-            t_start = time.perf_counter()
-            must_reset = session.new_episode or self._served_session is not session
-            if session.new_episode and self.config.seed is not None:
-                session.generator = self._new_generator()
-            self._served_session = session
-            session.new_episode = False
-            trajectory = await asyncio.to_thread(self._predict, batch, must_reset, session.generator)
-            t_end = time.perf_counter()
+        assert self.batcher is not None
+        result = await self.batcher.plan(history, obs.prompt, generator)
         self.stats["inferences"] += 1
-        actions = self._check_trajectory(trajectory)[self.spec.actions_start_index :]  # (H - To + 1, Da)
+        self.stats["forwards"] = self.batcher.forwards
         timing.update(
-            queue_ms=(t_start - t_wait) * 1000,
-            infer_ms=(t_end - t_start) * 1000,
+            queue_ms=result.queue_ms,
+            infer_ms=result.infer_ms,
+            batch_size=result.batch_size,
             total_ms=(time.perf_counter() - t0) * 1000,
         )
-        return wire.packb({"actions": actions, "server_timing": timing})
-
-    def _predict(self, batch: dict, must_reset: bool, generator: Any) -> Any:
-        import torch
-
-        with torch.inference_mode():
-            if must_reset:
-                self.policy.reset()
-            return self.policy.predict_trajectory(batch, generator=generator)
+        actions = result.trajectory[self.spec.actions_start_index :]  # (H - To + 1, Da)
+        return wire.packb({"actions": actions, "server_timing": timing, **reply})
 
     def _new_generator(self) -> Any:
-        """A generator on the policy's device seeded with `config.seed` (one per episode)."""
+        """A generator on the policy's device: seeded with `config.seed`, else from fresh entropy.
+
+        One per episode (per request when stateless): each row of a batched forward draws its noise
+        from its own generator, so batching never couples two robots' actions."""
         import torch
 
-        device = getattr(self.policy, "device", None)
-        if device is None and isinstance(self.policy, torch.nn.Module):
-            device = next((t.device for t in (*self.policy.parameters(), *self.policy.buffers())), None)
-        return torch.Generator(device=device or "cpu").manual_seed(self.config.seed)
-
-    def _check_trajectory(self, trajectory: Any) -> np.ndarray:
-        want = (1, self.spec.horizon, self.spec.action_dim)
-        if tuple(getattr(trajectory, "shape", ())) != want:
-            raise RuntimeError(
-                f"policy returned {_describe(trajectory)} of shape {tuple(getattr(trajectory, 'shape', ()))}; "
-                f"predict_trajectory must give (B, H, Da) = {want}"
-            )
-        actions = (
-            trajectory.detach().float().cpu().numpy()[0] if hasattr(trajectory, "detach") else trajectory[0]
-        )
-        actions = np.asarray(actions, dtype=np.float32)  # (H, Da)
-        if not np.isfinite(actions).all():
-            raise RuntimeError(
-                "policy produced non-finite actions (NaN or inf); refusing to send them to a robot"
-            )
-        return actions
+        generator = torch.Generator(device=self._device)
+        if self.config.seed is None:
+            generator.seed()
+        else:
+            generator.manual_seed(self.config.seed)
+        return generator
 
     # -- lifecycle -------------------------------------------------------------------------------
     def _serve(self, host: str, port: int) -> Any:
@@ -513,19 +314,48 @@ class PolicyServer:
         self, host: str, port: int, stop: asyncio.Future | None = None, on_ready: Any | None = None
     ) -> None:
         """Serve until `stop` resolves (forever if None). `on_ready(port)` is called once listening."""
-        async with self._serve(host, port) as server:
-            bound = _bound_port(server)
-            logger.info("serving %s (%s) on ws://%s:%d", self.spec.name, PROTOCOL, host, bound)
-            if on_ready is not None:
-                on_ready(bound)
-            await (stop if stop is not None else asyncio.get_running_loop().create_future())
+        c = self.config
+        self.batcher = PlanBatcher(
+            self.policy,
+            self.spec.horizon,
+            self.spec.action_dim,
+            c.max_batch,
+            c.batch_wait_ms,
+            expected=lambda: self.open_connections,
+        )
+        self._decoder = concurrent.futures.ThreadPoolExecutor(
+            c.decode_threads, thread_name_prefix="robot-dift-decode"
+        )
+        batching = asyncio.create_task(self.batcher.run(), name="robot-dift-batcher")
+        try:
+            async with self._serve(host, port) as server:
+                bound = _bound_port(server)
+                logger.info(
+                    "serving %s (%s) on ws://%s:%d, max_batch=%d, %s",
+                    self.spec.name,
+                    PROTOCOL,
+                    host,
+                    bound,
+                    c.max_batch,
+                    "stateless" if c.stateless else "history kept per connection",
+                )
+                if on_ready is not None:
+                    on_ready(bound)
+                await (stop if stop is not None else asyncio.get_running_loop().create_future())
+        finally:
+            batching.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await batching
+            self._decoder.shutdown(wait=False, cancel_futures=True)
 
 
-class _Session:
-    def __init__(self, n_obs_steps: int) -> None:
-        self.history = History(n_obs_steps)
-        self.new_episode = True
-        self.generator: Any = None  # per-episode sampling noise when ServerConfig.seed is set
+def _policy_device(policy: Any) -> Any:
+    import torch
+
+    device = getattr(policy, "device", None)
+    if device is None and isinstance(policy, torch.nn.Module):
+        device = next((t.device for t in (*policy.parameters(), *policy.buffers())), None)
+    return device or "cpu"
 
 
 def _bound_port(server: Server) -> int:
@@ -609,6 +439,16 @@ def serve_in_background(
 
 
 # -- command line ---------------------------------------------------------------------------------
+def load_served_policy(path: str, dtype: str = "fp32", device: str | None = None) -> Any:
+    """The deployed path: load a saved policy folder and `prepare_for_inference` it once (cast to
+    `dtype` once, SDPA attention, eval, no gradients); the server then plans with
+    `plan_trajectories`, which embeds each frame of a connection's history once."""
+    from robot_dift.policy import load_policy  # lazy: the policy stack pulls torch/diffusers
+    from robot_dift.policy.inference import prepare_for_inference
+
+    return prepare_for_inference(load_policy(path), dtype=dtype, device=device)
+
+
 def _run_cli(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(levelname)s %(message)s"
@@ -620,7 +460,11 @@ def _run_cli(args: argparse.Namespace) -> int:
         "--dummy-image-size": args.dummy_image_size,
         "--dummy-compute-ms": args.dummy_compute_ms,
     }
+    policy_options = {"--dtype": args.dtype, "--device": args.device}
     if args.dummy_policy:
+        given = [name for name, value in policy_options.items() if value is not None]
+        if given:
+            raise SystemExit(f"robot-dift serve: {', '.join(given)} only apply with --policy")
         from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig
 
         policy = DummyPolicy(
@@ -634,14 +478,20 @@ def _run_cli(args: argparse.Namespace) -> int:
         given = [name for name, value in dummy_options.items() if value is not None]
         if given:
             raise SystemExit(f"robot-dift serve: {', '.join(given)} only apply with --dummy-policy")
-        from robot_dift.policy import load_policy  # lazy: the policy stack pulls torch/diffusers
-
-        policy = load_policy(args.policy)
-    config = ServerConfig(
-        max_message_bytes=int(args.max_message_mb * 2**20),
-        hard_max_message_bytes=int(max(args.max_message_mb * 4, 64) * 2**20),
-        seed=args.seed,
-    )
+        policy = load_served_policy(args.policy, args.dtype or "fp32", args.device)
+    try:
+        config = ServerConfig(
+            max_message_bytes=int(args.max_message_mb * 2**20),
+            hard_max_message_bytes=int(max(args.max_message_mb * 4, 64) * 2**20),
+            seed=args.seed,
+            max_batch=args.max_batch,
+            batch_wait_ms=args.batch_wait_ms,
+            stateless=args.stateless,
+            reset_after_idle_s=args.reset_after_idle,
+            warn_idle_s=args.warn_idle or None,
+        )
+    except ValueError as err:
+        raise SystemExit(f"robot-dift serve: {err}") from None
     serve_policy(policy, args.host, args.port, config)
     return 0
 
@@ -653,23 +503,49 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _non_negative_float(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
+
+
 def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "serve",
         help="websocket policy server (openpi wire convention)",
         description=__doc__.split("\n\n", 1)[0]
-        + "\n\nSee robot_dift/serve/server.py for the request and reply layout; clients: "
+        + "\n\nSee docs/serving.md for the request and reply layout and every limit; clients: "
         "robot_dift.serve.client.PolicyClient or openpi_client.WebsocketClientPolicy.",
     )
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument(
-        "--policy", metavar="DIR", help="checkpoint directory, loaded with robot_dift.policy.load_policy"
+        "--policy",
+        metavar="DIR",
+        help="checkpoint directory, loaded with robot_dift.policy.load_policy and prepared once with "
+        "robot_dift.policy.inference.prepare_for_inference (cast, SDPA)",
     )
     source.add_argument(
         "--dummy-policy",
         action="store_true",
         help="serve the deterministic test policy (robot_dift.serve.dummy) instead of a checkpoint, "
         "to check robot-side wiring; its actions are NOT a controller",
+    )
+    p.add_argument(
+        "--dtype",
+        choices=("fp32", "bf16", "fp16"),
+        default=None,
+        help="--policy weights cast once to this dtype (default fp32; fp16 needs CUDA); the action head stays fp32",
+    )
+    p.add_argument(
+        "--device", default=None, help="--policy device, e.g. cuda or cpu (default: where it loads, the CPU)"
     )
     p.add_argument(
         "--host",
@@ -686,6 +562,42 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         default=16.0,
         help="requests larger than this get an error reply (default 16 MiB); frames over max(4x this, 64 MiB) "
         "close the connection",
+    )
+    p.add_argument(
+        "--max-batch",
+        type=_positive_int,
+        default=8,
+        help="requests planned in one batched forward (default 8; 1 = one request per forward)",
+    )
+    p.add_argument(
+        "--batch-wait-ms",
+        type=_non_negative_float,
+        default=2.0,
+        help="when the policy is free and fewer requests are queued than connections are open, wait up to "
+        "this long for more before the forward (default 2 ms; a lone robot never waits)",
+    )
+    p.add_argument(
+        "--stateless",
+        action="store_true",
+        help="keep no frame history: each request sends each camera's last K <= To frames as a (K, h, w, 3) "
+        "stack (openpi's own servers are stateless), and is planned as an episode start",
+    )
+    p.add_argument(
+        "--reset-after-idle",
+        type=_positive_float,
+        default=None,
+        metavar="S",
+        help="a request arriving more than S seconds after the previous reply on its connection starts a new "
+        "episode (for clients whose reset() sends nothing, e.g. openpi-client); default off",
+    )
+    p.add_argument(
+        "--warn-idle",
+        type=_non_negative_float,
+        default=5.0,
+        metavar="S",
+        help="warn once per connection (log and reply 'warning') when a request arrives more than S seconds "
+        "after the previous reply, or with a changed prompt, without 'reset': True (default 5; 0 = "
+        "prompt changes only)",
     )
     p.add_argument(
         "--dummy-cameras",
@@ -705,8 +617,8 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "--seed",
         type=int,
         default=None,
-        help="seed the policy's sampling noise at every episode start (reproducible replies); "
-        "default: torch's global RNG",
+        help="seed the policy's sampling noise at every episode start (every request when --stateless): "
+        "the same observations give the same actions, batched or not; default: fresh entropy per episode",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="log every rejected request")
     p.set_defaults(func=_run_cli)

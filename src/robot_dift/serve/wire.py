@@ -183,6 +183,18 @@ def scan(data: bytes | bytearray | memoryview, limits: WireLimits = DEFAULT_LIMI
     return objects
 
 
+def cut(text: str, limit: int) -> str:
+    """`text` cut to at most `limit` characters ("..." marks a cut)."""
+    return text if len(text) <= limit else text[: max(0, limit - 3)] + "..."
+
+
+def short_repr(value: Any, limit: int = 48) -> str:
+    """repr(value) cut to `limit` characters, so an error message never echoes a large input."""
+    if isinstance(value, (str, bytes, bytearray, list, tuple)):
+        value = value[: limit + 1]  # never repr a huge container in full
+    return cut(repr(value), limit)
+
+
 def _pack_default(obj: Any) -> Any:
     """msgpack `default` hook: NumPy arrays and scalars -> openpi descriptor maps."""
     if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in REFUSED_DTYPE_KINDS:
@@ -219,10 +231,12 @@ def _parse_dtype(raw: Any) -> np.dtype:
     try:
         dtype = np.dtype(raw)
     except (TypeError, ValueError, SyntaxError) as err:
-        raise WireError(f"ndarray dtype {raw!r} is not a NumPy dtype ({err})") from None
+        raise WireError(
+            f"ndarray dtype {short_repr(raw)} is not a NumPy dtype ({cut(str(err), 120)})"
+        ) from None
     if dtype.kind in REFUSED_DTYPE_KINDS or dtype.fields is not None or dtype.subdtype is not None:
         raise WireError(
-            f"ndarray dtype {raw!r} (kind {dtype.kind!r}) is refused: object, structured and complex"
+            f"ndarray dtype {short_repr(raw)} (kind {dtype.kind!r}) is refused: object, structured and complex"
         )
     return dtype
 
@@ -233,7 +247,7 @@ def _parse_shape(raw: Any) -> tuple[int, ...]:
     if len(raw) > MAX_NDIM:
         raise WireError(f"ndarray shape has {len(raw)} dimensions; at most {MAX_NDIM} are allowed")
     if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in raw):
-        raise WireError(f"ndarray shape must be a list of non-negative ints, got {list(raw)!r}")
+        raise WireError(f"ndarray shape must be a list of non-negative ints, got {short_repr(list(raw))}")
     return tuple(raw)
 
 
@@ -254,7 +268,10 @@ def _decode_ndarray(obj: dict) -> np.ndarray:
     try:
         return np.ndarray(buffer=data, dtype=dtype, shape=shape)
     except (ValueError, OverflowError, TypeError) as err:  # e.g. an empty array with a dimension > 2**63
-        raise WireError(f"ndarray shape {shape} of dtype {dtype.str} is not representable ({err})") from None
+        raise WireError(
+            f"ndarray shape {short_repr(shape, 200)} of dtype {dtype.str} is not representable "
+            f"({cut(str(err), 120)})"
+        ) from None
 
 
 def _decode_npgeneric(obj: dict) -> np.generic:
@@ -264,7 +281,9 @@ def _decode_npgeneric(obj: dict) -> np.generic:
     try:
         return dtype.type(obj[b"data"])
     except (TypeError, ValueError, OverflowError) as err:
-        raise WireError(f"numpy scalar {obj[b'data']!r} does not fit dtype {dtype.str} ({err})") from None
+        raise WireError(
+            f"numpy scalar {short_repr(obj[b'data'])} does not fit dtype {dtype.str} ({cut(str(err), 120)})"
+        ) from None
 
 
 def _object_hook(obj: dict) -> Any:
@@ -295,5 +314,5 @@ def unpackb(data: bytes, limits: WireLimits | None = DEFAULT_LIMITS) -> Any:
     except (ValueError, TypeError, msgpack.UnpackException, RecursionError) as err:
         # msgpack signals truncated, malformed, too-deep and non-UTF-8 input with ValueError
         # subclasses (FormatError, StackError, UnicodeDecodeError); bad map keys with ValueError.
-        detail = f": {err}" if str(err) else ""
+        detail = f": {cut(str(err), 200)}" if str(err) else ""
         raise WireError(f"malformed msgpack ({type(err).__name__}{detail})") from None
