@@ -1,20 +1,29 @@
-"""Load benchmark of the policy server on loopback: throughput and latency under concurrent clients.
+"""Load benchmark of the policy server on loopback: throughput and latency under concurrent clients,
+with and without batching, and the stall a hostile message causes other clients.
 
-    python -m robot_dift.bench.server_load --out runs/bench/server_load.json
-    python -m robot_dift.bench.server_load --clients 1,2,4,8 --requests 100 --compute-ms 20 --out FILE.json
+    python -m robot_dift.bench.server_load --out docs/measured/server_load.json --hostile
+    python -m robot_dift.bench.server_load --policy dummy --compute-ms 20 --clients 1,2,4,8 --out FILE.json
 
-The server runs in its own process (as in deployment), serving the deterministic dummy policy
-(`robot_dift.serve.dummy`) whose forward costs a fixed `--compute-ms` ("sleep": the thread waits,
-like a GPU forward; "spin": it burns a CPU core, like a CPU forward). For each client count N,
-N client threads in this process (one websocket connection each, `PolicyClient`) send
-`--requests` timed requests each, after `--warmup` untimed ones, all starting together. Latency is
-the client-side round trip of one `infer` (pack, send, server decode + queue + forward, reply,
-unpack); throughput is all timed requests over the wall time of the level.
+The server runs in its own process (as in deployment). `--policy tiny` (default) builds a tiny
+random-weight `RobotDiftPolicy` (preset "tiny", cameras corner + gripperPOV), saves it to a folder
+and has the server process load it through the deployed path (`load_served_policy`:
+`prepare_for_inference`, `plan_trajectories`); `--policy DIR` loads a saved policy; `--policy
+dummy` serves the deterministic dummy policy (`robot_dift.serve.dummy`) whose forward costs a
+fixed `--compute-ms` ("sleep": the thread waits, like a GPU forward; "spin": it burns a CPU core).
 
-The server runs one forward at a time (one lock around the policy), so with N clients the
-expected figures are throughput <= 1000 / compute_ms and latency ~ N x compute_ms: the benchmark
-measures how close the server gets to that bound and what it adds on top (wire + event loop).
-With --compute-ms 0 it measures the server's own per-request cost.
+Each mode (unbatched: `--max-batch 1`; batched: `--max-batch N --batch-wait-ms W`) gets a fresh
+server process. For each client count, that many client threads in this process (one websocket
+connection each, `PolicyClient`) send `--requests` timed requests each, after `--warmup` untimed
+ones, all starting together; every request carries a new frame. Latency is the client-side round
+trip of one `infer` (pack, send, server decode + queue + forward, reply, unpack); throughput is
+all timed requests over the wall time of the level. The JSON puts the modes side by side (ratios
+batched / unbatched) and records the 1-minute load average around every level: other work on
+the machine inflates latency.
+
+`--hostile` adds the container-bomb check: a probe client keeps re-planning while another client
+sends each message of `hostile_messages` (wide, deep, many-small-maps, long-key, ext, big-bin
+shapes, each close to max_message_bytes); it records the probe's worst round trip during each
+bomb and the server process's peak resident memory growth.
 """
 
 from __future__ import annotations
@@ -27,6 +36,7 @@ import platform
 import signal
 import statistics
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -36,18 +46,25 @@ from typing import Any
 import numpy as np
 
 HOST = "127.0.0.1"  # loopback only
+TINY_CAMERAS = ("corner", "gripperPOV")
 
 
 @dataclass(frozen=True)
 class ServerLoadConfig:
     clients: tuple[int, ...] = (1, 2, 4, 8)
-    requests_per_client: int = 100
-    warmup_per_client: int = 5
-    compute_ms: float = 20.0
-    cost_kind: str = "sleep"
-    image_size: int = 224
-    cameras: tuple[str, ...] = ("corner", "gripperPOV")
-    use_state: bool = True
+    requests_per_client: int = 30
+    warmup_per_client: int = 3
+    policy: str = "tiny"  # "tiny" | "dummy" | a saved policy folder
+    dtype: str = "fp32"  # the served policy's dtype (not for the dummy)
+    max_batch: int = 8  # the batched mode; the unbatched mode uses 1
+    batch_wait_ms: float = 2.0
+    compare_unbatched: bool = True
+    compute_ms: float = 20.0  # dummy only
+    cost_kind: str = "sleep"  # dummy only
+    image_size: int = 224  # dummy only (a real policy's metadata fixes it)
+    cameras: tuple[str, ...] = ("corner", "gripperPOV")  # dummy only
+    use_state: bool = True  # dummy only
+    hostile: bool = False
 
     def __post_init__(self) -> None:
         if not self.clients or any(n < 1 for n in self.clients):
@@ -62,29 +79,50 @@ class ServerLoadConfig:
             raise ValueError(f"cost_kind must be 'sleep' or 'spin', got {self.cost_kind=}")
         if not 8 <= self.image_size <= 1024:
             raise ValueError(f"image_size must be in [8, 1024], got {self.image_size=}")
+        if self.max_batch < 1 or self.batch_wait_ms < 0:
+            raise ValueError(
+                f"need max_batch >= 1, batch_wait_ms >= 0: {self.max_batch=}, {self.batch_wait_ms=}"
+            )
+
+    @property
+    def is_dummy(self) -> bool:
+        return self.policy == "dummy"
 
 
-def _policy_config(config: ServerLoadConfig):
-    from robot_dift.serve.dummy import DummyPolicyConfig
+def _dummy_policy(config: ServerLoadConfig):
+    from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig
 
-    return DummyPolicyConfig(
-        camera_names=config.cameras,
-        image_size=config.image_size,
-        use_state=config.use_state,
-        state_dim=4 if config.use_state else 0,
-        compute_ms=config.compute_ms,
-        cost_kind=config.cost_kind,  # type: ignore[arg-type]
+    return DummyPolicy(
+        DummyPolicyConfig(
+            camera_names=config.cameras,
+            image_size=config.image_size,
+            use_state=config.use_state,
+            state_dim=4 if config.use_state else 0,
+            compute_ms=config.compute_ms,
+            cost_kind=config.cost_kind,  # type: ignore[arg-type]
+        )
     )
 
 
-def _server_process(config: ServerLoadConfig, port_pipe) -> None:
-    """Child process: serve the dummy policy on a free loopback port until SIGTERM."""
+def build_tiny_policy(folder: Path) -> Path:
+    """A tiny random-weight RobotDiftPolicy saved to `folder` (what `--policy tiny` serves)."""
+    import torch
+
+    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
+
+    torch.manual_seed(0)
+    RobotDiftPolicy(PolicyConfig(preset="tiny", camera_names=TINY_CAMERAS)).save_pretrained(folder)
+    return folder
+
+
+def _server_process(config: ServerLoadConfig, policy_dir: str | None, server_kwargs: dict, port_pipe) -> None:
+    """Child process: serve the policy on a free loopback port until SIGTERM."""
     import asyncio
 
-    from robot_dift.serve.dummy import DummyPolicy
-    from robot_dift.serve.server import PolicyServer
+    from robot_dift.serve.server import PolicyServer, ServerConfig, load_served_policy
 
-    server = PolicyServer(DummyPolicy(_policy_config(config)))
+    policy = _dummy_policy(config) if policy_dir is None else load_served_policy(policy_dir, config.dtype)
+    server = PolicyServer(policy, ServerConfig(**server_kwargs))
 
     async def main() -> None:
         loop = asyncio.get_running_loop()
@@ -95,14 +133,51 @@ def _server_process(config: ServerLoadConfig, port_pipe) -> None:
     asyncio.run(main())
 
 
-def _observation(config: ServerLoadConfig, rng: np.random.Generator) -> dict[str, Any]:
-    s = config.image_size
+class ServerProcess:
+    """`with ServerProcess(config, policy_dir, max_batch=8) as srv:` srv.port, srv.pid, srv.memory()."""
+
+    def __init__(self, config: ServerLoadConfig, policy_dir: str | None, **server_kwargs: Any) -> None:
+        self.args = (config, policy_dir, server_kwargs)
+
+    def __enter__(self) -> ServerProcess:
+        ctx = mp.get_context("spawn")
+        receive, send = ctx.Pipe(duplex=False)
+        self.proc = ctx.Process(target=_server_process, args=(*self.args, send), daemon=True)
+        self.proc.start()
+        if not receive.poll(180):
+            self.__exit__()
+            raise RuntimeError(f"the server process did not start (exit code {self.proc.exitcode})")
+        self.port = int(receive.recv())
+        self.pid = self.proc.pid
+        return self
+
+    def memory(self) -> dict[str, float]:
+        """The server process's resident memory now and at its peak, MiB (Linux /proc)."""
+        fields = {}
+        for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key in ("VmRSS", "VmHWM"):
+                fields[key] = int(value.split()[0]) / 1024
+        return {"rss_mib": fields["VmRSS"], "peak_rss_mib": fields["VmHWM"]}
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc.is_alive():
+            os.kill(self.proc.pid, signal.SIGTERM)
+            self.proc.join(timeout=10)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(timeout=10)
+
+
+def observation_for(metadata: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+    """A random request that fits the served policy (cameras, image size, state)."""
+    s = int(metadata["image_size"])
     obs: dict[str, Any] = {
-        "images": {cam: rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for cam in config.cameras},
+        "images": {cam: rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for cam in metadata["camera_names"]},
         "prompt": "put the peg into the hole",
     }
-    if config.use_state:
-        obs["state"] = rng.normal(size=4).astype(np.float32)
+    if metadata["use_state"]:
+        obs["state"] = rng.normal(size=int(metadata["state_dim"] or 4)).astype(np.float32)
     return obs
 
 
@@ -114,10 +189,10 @@ def run_level(config: ServerLoadConfig, port: int, n_clients: int, progress: Any
     """N concurrent clients, each `requests_per_client` timed requests; returns one result record."""
     from robot_dift.serve.client import PolicyClient
 
+    load_before = os.getloadavg()[0]
     clients = [PolicyClient(HOST, port, timeout_s=600) for _ in range(n_clients)]
     latencies: list[list[float]] = [[] for _ in range(n_clients)]
-    server_infer: list[list[float]] = [[] for _ in range(n_clients)]
-    server_queue: list[list[float]] = [[] for _ in range(n_clients)]
+    timings: list[list[dict]] = [[] for _ in range(n_clients)]
     errors: list[BaseException] = []
     start = threading.Barrier(n_clients + 1)
     lock = threading.Lock()
@@ -125,18 +200,18 @@ def run_level(config: ServerLoadConfig, port: int, n_clients: int, progress: Any
     def worker(i: int) -> None:
         try:
             rng = np.random.default_rng(i)
-            obs = _observation(config, rng)
             client = clients[i]
+            meta = client.get_server_metadata()
+            frames = [observation_for(meta, rng) for _ in range(4)]  # a new frame every request
             client.reset()
-            for _ in range(config.warmup_per_client):
-                client.infer(obs)
+            for k in range(config.warmup_per_client):
+                client.infer(frames[k % 4])
             start.wait()
-            for _ in range(config.requests_per_client):
+            for k in range(config.requests_per_client):
                 t0 = time.perf_counter()
-                reply = client.infer(obs)
+                reply = client.infer(frames[k % 4])
                 latencies[i].append((time.perf_counter() - t0) * 1000)
-                server_infer[i].append(reply["server_timing"]["infer_ms"])
-                server_queue[i].append(reply["server_timing"]["queue_ms"])
+                timings[i].append(reply["server_timing"])
                 if progress is not None:
                     with lock:
                         progress.update(1)
@@ -160,18 +235,15 @@ def run_level(config: ServerLoadConfig, port: int, n_clients: int, progress: Any
     if errors:
         raise RuntimeError(f"a client failed at {n_clients} clients: {errors[0]!r}") from errors[0]
     lat = [x for xs in latencies for x in xs]
-    infer = [x for xs in server_infer for x in xs]
-    queue = [x for xs in server_queue for x in xs]
+    tim = [x for xs in timings for x in xs]
+    infer = [t["infer_ms"] for t in tim]
+    queue = [t["queue_ms"] for t in tim]
     n = len(lat)
-    bound = 1000 / config.compute_ms if config.compute_ms > 0 else None
-    throughput = n / wall_s
-    return {
+    result = {
         "clients": n_clients,
         "requests": n,
         "wall_s": wall_s,
-        "throughput_rps": throughput,
-        "bound_rps": bound,
-        "efficiency": throughput / bound if bound else None,
+        "throughput_rps": n / wall_s,
         "latency_ms": {
             "p50": _percentile(lat, 50),
             "p90": _percentile(lat, 90),
@@ -181,83 +253,294 @@ def run_level(config: ServerLoadConfig, port: int, n_clients: int, progress: Any
         },
         "server_infer_ms_p50": _percentile(infer, 50),
         "server_queue_ms_p50": _percentile(queue, 50),
+        "batch_size_mean": statistics.fmean(t["batch_size"] for t in tim),
         "overhead_ms_p50": _percentile(
             [lt - it - qt for lt, it, qt in zip(lat, infer, queue, strict=True)], 50
         ),
+        "loadavg_1min": [load_before, os.getloadavg()[0]],
     }
+    if config.is_dummy and config.compute_ms > 0:
+        result["one_forward_bound_rps"] = 1000 / config.compute_ms
+    return result
+
+
+# -- hostile messages -----------------------------------------------------------------------------
+def hostile_messages(max_bytes: int, camera: str = "corner") -> dict[str, bytes]:
+    """Container bombs and other expensive-to-decode messages of about `max_bytes` bytes, each under
+    the byte limit: what msgpack would spend seconds and gigabytes on without structural limits."""
+    from robot_dift.serve import wire
+
+    n = max_bytes - 64
+
+    def array32(count: int) -> bytes:
+        return b"\xdd" + count.to_bytes(4, "big")
+
+    def map16(count: int) -> bytes:
+        return b"\xde" + count.to_bytes(2, "big")
+
+    key = b"\xda\xff\xff" + b"k" * 65535  # a 64 KiB str key (max_str_len)
+    n_keys = min(255, n // (len(key) + 1))
+    inner_ext = b"\xd4\x01\x00"
+    nested_ext = inner_ext
+    for _ in range(4):  # an ext whose payload is msgpack holding an ext, four levels down
+        nested_ext = b"\xc7" + len(nested_ext).to_bytes(1, "big") + b"\x02" + nested_ext
+    block = b"\xdc\x04\x00" + b"\x90" * 1024  # a legal 1024-entry array of empty arrays
+    soup = [{"k": None} for _ in range(1000)]  # 3001 values: under max_objects, decoded in full
+    big = np.zeros(n - 200, np.uint8)
+    return {
+        "wide_flat_nils": array32(n) + b"\xc0" * n,
+        "wide_flat_ints": array32(n) + b"\x01" * n,
+        "wide_empty_arrays": array32(n) + b"\x90" * n,
+        "many_1024_arrays": array32(n // len(block)) + block * (n // len(block)),
+        "deep_nesting": b"\x91" * n,
+        "many_small_maps": array32(n // 4) + b"\x81\xa1a\xc0" * (n // 4),
+        "long_str_keys": map16(n_keys) + (key + b"\xc0") * n_keys,
+        "ext_types": array32(n // 3) + inner_ext * (n // 3),
+        "nested_ext": array32(n // len(nested_ext)) + nested_ext * (n // len(nested_ext)),
+        "many_cameras": wire.packb({"images": {f"cam{i:06d}": 0 for i in range(min(100_000, n // 12))}}),
+        "objects_under_limit": wire.packb({"images": {camera: soup}, "prompt": "x"}),
+        "big_bin_bad_shape": wire.packb({"images": {camera: big}, "prompt": "x"}),
+    }
+
+
+def run_hostile(
+    server: ServerProcess,
+    metadata: dict[str, Any],
+    max_bytes: int,
+    repeats: int = 2,
+    probe_gap_s: float = 0.005,
+) -> dict[str, Any]:
+    """A probe client re-plans continuously while another client sends every hostile message
+    `repeats` times; returns the probe's round trips around each bomb and the server's memory growth."""
+    from websockets.sync.client import connect
+
+    from robot_dift.serve import wire
+    from robot_dift.serve.client import PolicyClient
+
+    bombs = hostile_messages(max_bytes, metadata["camera_names"][0])
+    probe_log: list[tuple[float, float]] = []  # (start, end) perf_counter of every probe round trip
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def probe() -> None:
+        try:
+            with PolicyClient(HOST, server.port, timeout_s=60) as client:
+                obs = observation_for(metadata, np.random.default_rng(0))
+                while not stop.is_set():
+                    t0 = time.perf_counter()
+                    client.infer(obs)
+                    probe_log.append((t0, time.perf_counter()))
+                    time.sleep(probe_gap_s)
+        except BaseException as err:
+            errors.append(err)
+
+    thread = threading.Thread(target=probe, daemon=True)
+    thread.start()
+    time.sleep(1.0)  # warm: the probe's steady round trip before any bomb
+    baseline = [e - s for s, e in probe_log]
+    memory_before = server.memory()
+    results = []
+    with connect(f"ws://{HOST}:{server.port}", compression=None, max_size=None, open_timeout=30) as ws:
+        ws.recv(timeout=30)  # metadata
+        for name, data in bombs.items():
+            worst, replies, reply_bytes = 0.0, [], 0
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                ws.send(data)
+                reply = ws.recv(timeout=120)
+                t1 = time.perf_counter()
+                time.sleep(0.05)  # let the probe finish the round trip that overlapped the bomb
+                replies.append((t1 - t0) * 1000)
+                reply_bytes = max(reply_bytes, len(reply))
+                overlapping = [e - s for s, e in list(probe_log) if e >= t0 and s <= t1]
+                worst = max([worst, *overlapping])
+            error = json.loads(reply)["error"] if isinstance(reply, str) else str(wire.unpackb(reply))[:80]
+            results.append(
+                {
+                    "message": name,
+                    "bytes": len(data),
+                    "reply_ms_max": max(replies),
+                    "reply_bytes": reply_bytes,
+                    "probe_round_trip_ms_max": worst * 1000,
+                    "error": error[:160],
+                }
+            )
+    stop.set()
+    thread.join(timeout=60)
+    if errors:
+        raise RuntimeError(f"the probe client failed: {errors[0]!r}") from errors[0]
+    memory_after = server.memory()
+    return {
+        "max_message_bytes": max_bytes,
+        "repeats": repeats,
+        "probe_round_trip_ms_p50_before": _percentile(baseline, 50) * 1000 if baseline else None,
+        "probe_round_trip_ms_max_during_bombs": max(r["probe_round_trip_ms_max"] for r in results),
+        "server_rss_mib_before": memory_before["rss_mib"],
+        "server_peak_rss_mib_after": memory_after["peak_rss_mib"],
+        # conservative: the peak reached at any time since the bombs began, over the resident size before them
+        "server_peak_growth_mib": memory_after["peak_rss_mib"] - memory_before["rss_mib"],
+        "messages": results,
+    }
+
+
+# -- the benchmark --------------------------------------------------------------------------------
+def _modes(config: ServerLoadConfig) -> dict[str, dict[str, Any]]:
+    modes = {}
+    if config.compare_unbatched:
+        modes["unbatched"] = {"max_batch": 1, "batch_wait_ms": 0.0}
+    modes["batched"] = {"max_batch": config.max_batch, "batch_wait_ms": config.batch_wait_ms}
+    return modes
+
+
+def _comparison(runs: dict[str, dict]) -> list[dict[str, Any]]:
+    if not {"batched", "unbatched"} <= runs.keys():
+        return []
+    rows = []
+    for off, on in zip(runs["unbatched"]["results"], runs["batched"]["results"], strict=True):
+        row: dict[str, Any] = {"clients": off["clients"]}
+        row["rps"] = {"unbatched": off["throughput_rps"], "batched": on["throughput_rps"]}
+        row["rps_ratio"] = on["throughput_rps"] / off["throughput_rps"]
+        for q in ("p50", "p99"):
+            a, b = off["latency_ms"][q], on["latency_ms"][q]
+            row[f"{q}_ms"] = {"unbatched": a, "batched": b}
+            row[f"{q}_ratio"] = b / a
+        rows.append(row)
+    return rows
 
 
 def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[str, Any]:
     from tqdm import tqdm
 
-    load_before = os.getloadavg()[0]
-    ctx = mp.get_context("spawn")
-    receive, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_server_process, args=(config, send), daemon=True)
-    proc.start()
-    try:
-        if not receive.poll(120):
-            raise RuntimeError(f"the server process did not start (exit code {proc.exitcode})")
-        port = int(receive.recv())
-        total = sum(config.clients) * config.requests_per_client
-        results = []
+    from robot_dift.serve.client import PolicyClient
+
+    load_before = os.getloadavg()
+    with tempfile.TemporaryDirectory(prefix="robot-dift-load-") as tmp:
+        if config.is_dummy:
+            policy_dir = None
+        elif config.policy == "tiny":
+            policy_dir = str(build_tiny_policy(Path(tmp) / "tiny_policy"))
+        else:
+            policy_dir = config.policy
+        runs: dict[str, dict] = {}
+        metadata: dict[str, Any] = {}
+        total = sum(config.clients) * config.requests_per_client * len(_modes(config))
         with tqdm(total=total, desc="server load", unit="req", disable=not show_progress) as bar:
-            for n in config.clients:
-                bar.set_postfix(clients=n)
-                results.append(run_level(config, port, n, bar))
-    finally:
-        if proc.is_alive():
-            os.kill(proc.pid, signal.SIGTERM)
-            proc.join(timeout=10)
-        if proc.is_alive():
-            proc.kill()
+            for mode, kwargs in _modes(config).items():
+                with ServerProcess(config, policy_dir, **kwargs) as srv:
+                    with PolicyClient(HOST, srv.port) as c:
+                        metadata = c.get_server_metadata()
+                    results = []
+                    for n in config.clients:
+                        bar.set_postfix(mode=mode, clients=n)
+                        results.append(run_level(config, srv.port, n, bar))
+                    runs[mode] = {"server": kwargs, "results": results, "server_memory_mib": srv.memory()}
+        hostile = None
+        if config.hostile:
+            max_bytes = 16 * 2**20
+            with ServerProcess(config, policy_dir, **_modes(config)["batched"]) as srv:
+                hostile = run_hostile(srv, metadata, max_bytes)
     import msgpack
+    import torch
     import websockets
 
     from robot_dift.serve import wire
 
-    request_bytes = len(wire.packb(_observation(config, np.random.default_rng(0))))
-    return {
+    p50_vs_single = {
+        mode: {
+            str(r["clients"]): r["latency_ms"]["p50"] / run["results"][0]["latency_ms"]["p50"]
+            for r in run["results"]
+        }
+        for mode, run in runs.items()
+    }
+    report = {
         "benchmark": "server_load",
         "config": asdict(config),
-        "request_bytes": request_bytes,
+        "policy": {
+            k: metadata.get(k)
+            for k in ("policy_name", "camera_names", "image_size", "n_obs_steps", "horizon", "use_state")
+        },
+        "request_bytes": len(wire.packb(observation_for(metadata, np.random.default_rng(0)))),
         "machine": {
             "platform": platform.platform(),
             "python": sys.version.split()[0],
             "cpu_count": os.cpu_count(),
+            "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(),
             "websockets": websockets.__version__,
             "msgpack": ".".join(map(str, msgpack.version)),
             "transport": f"loopback {HOST}, server in its own process, clients as threads of one process",
-            # other work on the machine inflates latency: record the 1-minute load average around the run
-            "loadavg_1min_before": load_before,
-            "loadavg_1min_after": os.getloadavg()[0],
+            # other work on the machine inflates latency: os.getloadavg() around the run (and per level)
+            "loadavg_before": list(load_before),
+            "loadavg_after": list(os.getloadavg()),
         },
-        "results": results,
+        "runs": runs,
+        "comparison": _comparison(runs),
+        "p50_vs_one_client": p50_vs_single,
     }
+    if hostile is not None:
+        report["hostile"] = hostile
+    return report
 
 
 def format_table(report: dict[str, Any]) -> str:
-    c = report["config"]
-    head = (
-        f"policy server load: dummy policy, {c['compute_ms']:g} ms {c['cost_kind']} per forward, "
-        f"{len(c['cameras'])} x {c['image_size']} px images ({report['request_bytes'] / 1024:.0f} KiB/request), "
-        f"{c['requests_per_client']} requests per client"
+    c, pol, m = report["config"], report["policy"], report["machine"]
+    what = (
+        f"dummy policy, {c['compute_ms']:g} ms {c['cost_kind']} per forward"
+        if c["policy"] == "dummy"
+        else f"{pol['policy_name']} ({c['policy']}, {c['dtype']}), To={pol['n_obs_steps']}, H={pol['horizon']}"
     )
-    cols = f"{'clients':>7} {'req/s':>8} {'bound':>7} {'eff':>5} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'queue p50':>9} {'overhead p50':>12}"
-    m = report["machine"]
-    head += f"\n{m['cpu_count']} CPUs, 1-min load average {m['loadavg_1min_before']:.1f} -> {m['loadavg_1min_after']:.1f}"
-    lines = [head, cols, "-" * len(cols)]
-    for r in report["results"]:
-        lat = r["latency_ms"]
-        bound = f"{r['bound_rps']:.1f}" if r["bound_rps"] else "-"
-        eff = f"{r['efficiency']:.2f}" if r["efficiency"] else "-"
-        lines.append(
-            f"{r['clients']:>7} {r['throughput_rps']:>8.1f} {bound:>7} {eff:>5} {lat['p50']:>8.2f} {lat['p90']:>8.2f} "
-            f"{lat['p99']:>8.2f} {r['server_queue_ms_p50']:>9.2f} {r['overhead_ms_p50']:>12.2f}"
+    lines = [
+        f"policy server load: {what}; {len(pol['camera_names'])} x {pol['image_size']} px images "
+        f"({report['request_bytes'] / 1024:.0f} KiB/request), {c['requests_per_client']} requests per client",
+        f"{m['cpu_count']} CPUs, torch threads {m['torch_threads']}, load average (1/5/15 min) "
+        f"{'/'.join(f'{x:.1f}' for x in m['loadavg_before'])} -> {'/'.join(f'{x:.1f}' for x in m['loadavg_after'])}",
+    ]
+    runs = report["runs"]
+    for mode, run in runs.items():
+        s = run["server"]
+        lines.append(f"\n{mode} (max_batch={s['max_batch']}, batch_wait_ms={s['batch_wait_ms']:g})")
+        cols = (
+            f"{'clients':>7} {'req/s':>7} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'p50/1cl':>7} "
+            f"{'batch':>5} {'forward p50':>11} {'queue p50':>9} {'load':>9}"
         )
+        lines += [cols, "-" * len(cols)]
+        base = run["results"][0]["latency_ms"]["p50"]
+        for r in run["results"]:
+            lat = r["latency_ms"]
+            lines.append(
+                f"{r['clients']:>7} {r['throughput_rps']:>7.1f} {lat['p50']:>8.1f} {lat['p90']:>8.1f} "
+                f"{lat['p99']:>8.1f} {lat['p50'] / base:>7.2f} {r['batch_size_mean']:>5.1f} "
+                f"{r['server_infer_ms_p50']:>11.1f} {r['server_queue_ms_p50']:>9.1f} "
+                f"{r['loadavg_1min'][0]:>4.1f}-{r['loadavg_1min'][1]:<4.1f}"
+            )
+    if report["comparison"]:
+        lines.append("\nbatched / unbatched")
+        cols = f"{'clients':>7} {'req/s':>15} {'ratio':>6} {'p50 ms':>15} {'ratio':>6} {'p99 ms':>15} {'ratio':>6}"
+        lines += [cols, "-" * len(cols)]
+        for r in report["comparison"]:
+            rps, p50, p99 = r["rps"], r["p50_ms"], r["p99_ms"]
+            lines.append(
+                f"{r['clients']:>7} {rps['unbatched']:>7.1f}/{rps['batched']:<7.1f} {r['rps_ratio']:>6.2f} "
+                f"{p50['unbatched']:>7.1f}/{p50['batched']:<7.1f} {r['p50_ratio']:>6.2f} "
+                f"{p99['unbatched']:>7.1f}/{p99['batched']:<7.1f} {r['p99_ratio']:>6.2f}"
+            )
     lines.append(
-        "bound = 1000 / compute_ms (one forward at a time); overhead = latency - server queue - forward"
+        "p50/1cl = p50 latency over the one-client p50 of the same mode; batch = mean rows per forward"
     )
+    if "hostile" in report:
+        h = report["hostile"]
+        lines.append(
+            f"\nhostile messages (~{h['max_message_bytes'] / 2**20:.0f} MiB each, x{h['repeats']}): probe round trip "
+            f"p50 {h['probe_round_trip_ms_p50_before']:.1f} ms before, max {h['probe_round_trip_ms_max_during_bombs']:.1f} "
+            f"ms during; server peak RSS growth {h['server_peak_growth_mib']:.0f} MiB"
+        )
+        cols = f"{'message':<22} {'MiB':>5} {'reply ms':>8} {'reply B':>7} {'probe max ms':>12}"
+        lines += [cols, "-" * len(cols)]
+        for r in h["messages"]:
+            lines.append(
+                f"{r['message']:<22} {r['bytes'] / 2**20:>5.1f} {r['reply_ms_max']:>8.1f} {r['reply_bytes']:>7} "
+                f"{r['probe_round_trip_ms_max']:>12.1f}"
+            )
     return "\n".join(lines)
 
 
@@ -283,30 +566,45 @@ def _int_list(text: str) -> tuple[int, ...]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, type=Path, help="JSON file for the results (written atomically)")
     p.add_argument(
+        "--policy",
+        default="tiny",
+        help="tiny (default: a tiny random-weight RobotDiftPolicy saved and loaded by the server), dummy, "
+        "or a saved policy folder",
+    )
+    p.add_argument(
+        "--dtype", choices=("fp32", "bf16", "fp16"), default="fp32", help="served dtype (not dummy)"
+    )
+    p.add_argument(
         "--clients", type=_int_list, default=(1, 2, 4, 8), help="concurrent client counts (default 1,2,4,8)"
     )
     p.add_argument(
-        "--requests", type=int, default=100, help="timed requests per client at each level (default 100)"
+        "--requests", type=int, default=30, help="timed requests per client at each level (default 30)"
     )
     p.add_argument(
-        "--warmup", type=int, default=5, help="untimed requests per client before each level (default 5)"
+        "--warmup", type=int, default=3, help="untimed requests per client before each level (default 3)"
+    )
+    p.add_argument("--max-batch", type=int, default=8, help="the batched mode's --max-batch (default 8)")
+    p.add_argument(
+        "--batch-wait-ms", type=float, default=2.0, help="the batched mode's --batch-wait-ms (default 2)"
     )
     p.add_argument(
-        "--compute-ms", type=float, default=20.0, help="fixed cost of one dummy forward, ms (default 20)"
+        "--batched-only", action="store_true", help="skip the unbatched (--max-batch 1) comparison"
+    )
+    p.add_argument("--hostile", action="store_true", help="also measure the stall hostile messages cause")
+    p.add_argument(
+        "--compute-ms", type=float, default=20.0, help="dummy: fixed cost of one forward, ms (default 20)"
     )
     p.add_argument(
         "--cost-kind",
         choices=("sleep", "spin"),
         default="sleep",
-        help="sleep: the forward waits (GPU-like, default); spin: it keeps a CPU core busy (CPU-like)",
+        help="dummy: sleep = the forward waits (GPU-like, default); spin = it keeps a CPU core busy",
     )
     p.add_argument(
-        "--image-size", type=int, default=224, help="square image side sent per camera (default 224)"
+        "--image-size", type=int, default=224, help="dummy: square image side per camera (default 224)"
     )
-    p.add_argument(
-        "--cameras", default="corner,gripperPOV", help="comma-separated camera names (default 2 views)"
-    )
-    p.add_argument("--no-state", action="store_true", help="send no proprioceptive state")
+    p.add_argument("--cameras", default="corner,gripperPOV", help="dummy: comma-separated camera names")
+    p.add_argument("--no-state", action="store_true", help="dummy: send no proprioceptive state")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -315,13 +613,20 @@ def run(args: argparse.Namespace) -> int:
         clients=args.clients,
         requests_per_client=args.requests,
         warmup_per_client=args.warmup,
+        policy=args.policy,
+        dtype=args.dtype,
+        max_batch=args.max_batch,
+        batch_wait_ms=args.batch_wait_ms,
+        compare_unbatched=not args.batched_only,
         compute_ms=args.compute_ms,
         cost_kind=args.cost_kind,
         image_size=args.image_size,
         cameras=tuple(args.cameras.split(",")),
         use_state=not args.no_state,
+        hostile=args.hostile,
     )
     report = run_benchmark(config, show_progress=not args.no_progress)
+    report["command"] = "python -m robot_dift.bench.server_load " + " ".join(getattr(args, "argv_given", []))
     _write_json_atomic(args.out, report)
     print(format_table(report))
     print(f"wrote {args.out}")
@@ -346,7 +651,9 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    args.argv_given = list(sys.argv[1:] if argv is None else argv)
+    return run(args)
 
 
 if __name__ == "__main__":

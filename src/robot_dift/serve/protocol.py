@@ -125,14 +125,22 @@ def names(values: Any, limit: int = _LISTED) -> str:
 
 def error_frame(message: str, max_bytes: int) -> str:
     """The error reply: a JSON text frame {"error": message} of at most `max_bytes` bytes."""
-    n = len(message)
-    text = message
-    while True:
-        frame = json.dumps({"error": text})  # ensure_ascii: len(frame) is its size in bytes
-        if len(frame) <= max_bytes:
-            return frame
-        n = max(0, n - (len(frame) - max_bytes))  # every character costs at least one byte
-        text = message[:n] + f" ... [cut to {max_bytes} bytes; {len(message)} characters in all]"
+    frame = json.dumps({"error": message})  # ensure_ascii: len(frame) is its size in bytes
+    if len(frame) <= max_bytes:
+        return frame
+    suffix = f" ... [cut to {max_bytes} bytes; {len(message)} characters in all]"
+
+    def cut_frame(n: int) -> str:
+        return json.dumps({"error": message[:n] + suffix})
+
+    lo, hi = 0, min(len(message), max_bytes)  # every character costs at least one byte
+    while lo < hi:  # the longest prefix that fits
+        mid = (lo + hi + 1) // 2
+        if len(cut_frame(mid)) <= max_bytes:
+            lo = mid
+        else:
+            hi = mid - 1
+    return cut_frame(lo)
 
 
 def _parse_flag(msg: dict, key: str, default: bool) -> bool:
@@ -178,8 +186,8 @@ def _parse_image(cam: str, img: Any, size: int, max_frames: int) -> np.ndarray:
     )
 
 
-def _parse_state(value: Any, spec: PolicySpec, n_frames: int) -> np.ndarray:
-    """(K, Ds) float32 from a (Ds,) vector (K = 1) or, in stateless mode, a (K, Ds) stack."""
+def _parse_state(value: Any, spec: PolicySpec, n_frames: int, stacked: bool) -> np.ndarray:
+    """(K, Ds) float32 from a (Ds,) vector (K = 1) or, in stateless mode (`stacked`), a (K, Ds) stack."""
     if isinstance(value, (list, tuple)):
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
             raise ObservationError("'state' given as a list must hold only numbers")
@@ -188,8 +196,10 @@ def _parse_state(value: Any, spec: PolicySpec, n_frames: int) -> np.ndarray:
         raise ObservationError(f"'state' must be a 1-D float array (Ds,), got {describe(value)}")
     if value.ndim == 1 and n_frames == 1:
         value = value[None]
-    elif not (value.ndim == 2 and value.shape[0] == n_frames and n_frames > 1):
-        want = "1-D array (Ds,)" if n_frames == 1 else f"array ({n_frames}, Ds), one row per frame sent"
+    elif not (value.ndim == 2 and value.shape[0] == n_frames and stacked):
+        want = "1-D array (Ds,)" if not stacked else f"array ({n_frames}, Ds), one row per frame sent"
+        if stacked and n_frames == 1:
+            want += " (or (Ds,))"
         raise ObservationError(f"'state' must be a non-empty {want}, got shape {cut(str(value.shape), 120)}")
     if value.shape[1] == 0:
         raise ObservationError("'state' is empty; send the Ds proprioceptive values")
@@ -261,7 +271,7 @@ def parse_observation(msg: Any, spec: PolicySpec, max_prompt_chars: int, max_fra
     if len(prompt) > max_prompt_chars:
         raise ObservationError(f"'prompt' has {len(prompt)} characters; at most {max_prompt_chars}")
 
-    state = _parse_state(msg["state"], spec, n_frames) if "state" in msg else None
+    state = _parse_state(msg["state"], spec, n_frames, max_frames > 1) if "state" in msg else None
     if spec.use_state and state is None:
         raise ObservationError(
             "missing key 'state': this policy uses proprioception, send 'state' (Ds,) every step"

@@ -263,7 +263,8 @@ def _decode_ndarray(obj: dict) -> np.ndarray:
     expected = math.prod(shape) * dtype.itemsize
     if len(data) != expected:
         raise WireError(
-            f"ndarray data has {len(data)} bytes but shape {shape} of dtype {dtype.str} needs {expected}"
+            f"ndarray data has {len(data)} bytes but shape {cut(str(shape), 120)} of dtype {dtype.str} "
+            f"needs {cut(str(expected), 40)}"
         )
     try:
         return np.ndarray(buffer=data, dtype=dtype, shape=shape)
