@@ -1,7 +1,8 @@
 """A MetaWorld episode through the policy server and client, end to end over loopback.
 
-    # a trained policy, served from this process on a free loopback port
-    python examples/serve_metaworld.py --policy runs/stage2/policy --task button-press-topdown-v3
+    # a trained policy, served from this process on a free loopback port (the deployed path:
+    # prepare_for_inference once, batched planning from per-connection histories)
+    python examples/serve_metaworld.py --policy runs/stage2/policy --dtype bf16 --task button-press-topdown-v3
     # a server that is already running (`robot-dift serve --policy DIR --port 8000`)
     python examples/serve_metaworld.py --connect 127.0.0.1:8000 --task button-press-topdown-v3
     # wiring check without a checkpoint: the deterministic dummy policy (not a controller)
@@ -9,8 +10,9 @@
 
 The robot side is what a real deployment runs: render the cameras the server's metadata asks for at
 its image size, send {"images", "prompt", "state"} each step through
-`robot_dift.serve.client.ActionChunkBroker` (8 of the predicted actions, then a re-plan), step the
-env with the returned action. It prints one line per episode and a JSON summary (--out).
+`robot_dift.serve.client.ActionChunkBroker` (8 of the predicted actions, then a re-plan; it sends
+"reset": True at every episode start and the To-1 frames before each re-plan), step the env with
+the returned action. docs/serving.md has the protocol and how to do the same with openpi-client. It prints one line per episode and a JSON summary (--out).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from robot_dift.serve.client import ActionChunkBroker, PolicyClient  # noqa: E402
 from robot_dift.serve.remote_rollout import run_remote_episode  # noqa: E402
-from robot_dift.serve.server import serve_in_background  # noqa: E402
+from robot_dift.serve.server import ServerConfig, load_served_policy, serve_in_background  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -35,6 +37,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     src.add_argument("--policy", metavar="DIR", help="saved policy directory, served from this process")
     src.add_argument("--connect", metavar="HOST:PORT", help="use a server that is already running")
     src.add_argument("--dummy-policy", action="store_true", help="serve the deterministic dummy policy")
+    p.add_argument(
+        "--dtype",
+        choices=("fp32", "bf16", "fp16"),
+        default="fp32",
+        help="--policy weights cast once (default fp32)",
+    )
+    p.add_argument("--seed", type=int, default=None, help="served sampling noise seeded per episode")
     p.add_argument("--task", default="button-press-topdown-v3", help="MetaWorld v3 task name")
     p.add_argument("--episodes", type=int, default=1, help="number of episodes (held-out eval layouts)")
     p.add_argument("--first-episode", type=int, default=0, help="index of the first eval layout")
@@ -61,13 +70,13 @@ def served(args: argparse.Namespace) -> contextlib.AbstractContextManager:
 
         policy = DummyPolicy(DummyPolicyConfig(camera_names=("corner", "gripperPOV"), image_size=64))
     else:
-        from robot_dift.policy import load_policy
-
-        policy = load_policy(args.policy)
+        policy = load_served_policy(args.policy, args.dtype)
 
     @contextlib.contextmanager
     def background():
-        with serve_in_background(policy, host="127.0.0.1", port=0) as srv:
+        with serve_in_background(
+            policy, host="127.0.0.1", port=0, config=ServerConfig(seed=args.seed)
+        ) as srv:
             yield srv.host, srv.port
 
     return background()

@@ -53,6 +53,13 @@ def test_cli_serves_until_sigint():
             "--dummy-compute-ms only apply with --dummy-policy",
         ),
         (["serve", "--dummy-policy", "--max-message-mb", "-1"], "must be a positive number"),
+        (["serve", "--dummy-policy", "--dtype", "bf16"], "--dtype only apply with --policy"),
+        (["serve", "--dummy-policy", "--max-batch", "0"], "must be an integer >= 1"),
+        (["serve", "--dummy-policy", "--batch-wait-ms", "-1"], "must be a number >= 0"),
+        (
+            ["serve", "--dummy-policy", "--stateless", "--reset-after-idle", "2"],
+            "no effect on a stateless server",
+        ),
     ],
 )
 def test_cli_rejects_bad_arguments(argv, message):
@@ -60,6 +67,48 @@ def test_cli_rejects_bad_arguments(argv, message):
         [sys.executable, "-m", "robot_dift.cli", *argv], capture_output=True, text=True, timeout=60
     )
     assert proc.returncode != 0 and message in proc.stderr
+
+
+def test_cli_serves_a_policy_folder_through_the_deployed_path(tmp_path):
+    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
+
+    RobotDiftPolicy(PolicyConfig(preset="tiny")).save_pretrained(tmp_path / "policy")
+    cmd = [
+        sys.executable,
+        "-m",
+        "robot_dift.cli",
+        "serve",
+        "--policy",
+        str(tmp_path / "policy"),
+        "--port",
+        "0",
+    ]
+    proc = subprocess.Popen(
+        [*cmd, "--dtype", "bf16", "--stateless", "--max-batch", "4", "--seed", "1"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("serving on ws://127.0.0.1:"), (
+            line,
+            proc.stderr.read() if proc.poll() else "",
+        )
+        with PolicyClient(port=int(line.rsplit(":", 1)[1])) as client:
+            meta = client.get_server_metadata()
+            assert meta["stateless"] is True and meta["max_frames_per_request"] == meta["n_obs_steps"]
+            s = meta["image_size"]
+            stack = np.zeros((meta["n_obs_steps"], s, s, 3), np.uint8)
+            request = {"images": {c: stack for c in meta["camera_names"]}, "prompt": "push"}
+            first, again = client.infer(request)["actions"], client.infer(request)["actions"]
+            assert first.shape == (meta["actions_length"], meta["action_dim"]) and np.isfinite(first).all()
+            np.testing.assert_array_equal(first, again)  # stateless + seed: each request starts afresh
+        os.kill(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
 
 
 def test_real_tiny_policy_behind_the_server(tmp_path):

@@ -111,3 +111,107 @@ def test_openpi_client_drives_our_server(openpi_python, tmp_path):
     np.testing.assert_allclose(steps[8:16], want[:8], atol=1e-5)  # same observation -> same chunk
     assert stats["inferences"] == 2 + 3  # two direct calls + ceil(20 / 8) broker re-plans
     assert stats["errors"] == 1
+
+
+# Two episodes on ONE openpi connection; openpi's reset() sends nothing. Ports: stateless server,
+# --reset-after-idle server, default server; every server seeded, serving the same tiny policy.
+EPISODES_DRIVER = r"""
+import collections, json, sys, time
+import numpy as np
+from openpi_client.action_chunk_broker import ActionChunkBroker
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+stateless_port, idle_port, default_port = map(int, sys.argv[1:4])
+rng = np.random.default_rng(0)
+cams = WebsocketClientPolicy(host="127.0.0.1", port=default_port).get_server_metadata()["camera_names"]
+episode_frames = [[{c: rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for c in cams} for _ in range(12)]
+                  for _ in range(2)]
+
+def first_chunk(port, frames, prompt="push the button"):
+    return WebsocketClientPolicy(host="127.0.0.1", port=port).infer({"images": frames[0], "prompt": prompt})["actions"]
+
+def run_stateful(port, gap_s, prompt2):
+    client = WebsocketClientPolicy(host="127.0.0.1", port=port)
+    broker = ActionChunkBroker(client, action_horizon=8)
+    firsts, warnings = [], []
+    for e, prompt in enumerate(["push the button", prompt2]):
+        broker.reset()  # sends nothing to the server
+        if e:
+            time.sleep(gap_s)  # the robot is reset between episodes
+        for t, frames in enumerate(episode_frames[e]):
+            out = broker.infer({"images": frames, "prompt": prompt})
+            if t == 0:
+                firsts.append(client_reply(broker))
+                warnings.append(out.get("warning"))
+    return firsts, warnings
+
+def client_reply(broker):
+    return broker._last_results["actions"].tolist()
+
+def run_stateless(port):
+    client = WebsocketClientPolicy(host="127.0.0.1", port=port)
+    meta = client.get_server_metadata()
+    broker = ActionChunkBroker(client, action_horizon=8)
+    firsts = []
+    for e in range(2):
+        broker.reset()
+        window = collections.deque(maxlen=meta["max_frames_per_request"])  # the client keeps the frames
+        for t, frames in enumerate(episode_frames[e]):
+            window.append(frames)
+            stacks = {c: np.stack([f[c] for f in window]) for c in cams}  # (K, h, w, 3), oldest first
+            broker.infer({"images": stacks, "prompt": "push the button"})
+            if t == 0:
+                firsts.append(client_reply(broker))
+    return firsts
+
+out = {"fresh": {name: first_chunk(port, episode_frames[1]).tolist()
+                 for name, port in (("stateless", stateless_port), ("idle", idle_port), ("default", default_port))}}
+out["stateless"] = run_stateless(stateless_port)
+out["idle"], out["idle_warnings"] = run_stateful(idle_port, 0.6, "push the button")
+out["default"], out["default_warnings"] = run_stateful(default_port, 0.0, "open the drawer")
+out["fresh_default_prompt2"] = first_chunk(default_port, episode_frames[1], "open the drawer").tolist()
+print(json.dumps(out))
+"""
+
+
+def test_two_episodes_on_one_openpi_connection(openpi_python, tmp_path):
+    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
+    from robot_dift.serve.server import ServerConfig, load_served_policy
+
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    RobotDiftPolicy(PolicyConfig(preset="tiny", camera_names=("exterior", "wrist"))).save_pretrained(
+        tmp_path / "p"
+    )
+    policy = load_served_policy(str(tmp_path / "p"))
+    driver = tmp_path / "episodes_driver.py"
+    driver.write_text(EPISODES_DRIVER)
+    configs = [
+        ServerConfig(seed=1, stateless=True),
+        ServerConfig(seed=1, reset_after_idle_s=0.4),
+        ServerConfig(seed=1),
+    ]
+    with (
+        serve_in_background(policy, config=configs[0]) as a,
+        serve_in_background(policy, config=configs[1]) as b,
+        serve_in_background(policy, config=configs[2]) as c,
+    ):
+        proc = subprocess.run(
+            [openpi_python, str(driver), str(a.port), str(b.port), str(c.port)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert proc.returncode == 0, proc.stderr
+        stats = {name: dict(s.server.stats) for name, s in (("stateless", a), ("idle", b), ("default", c))}
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    # the documented modes: episode 2's first chunk equals a fresh connection's
+    for mode in ("stateless", "idle"):
+        np.testing.assert_allclose(out[mode][1], out["fresh"][mode], atol=1e-6, err_msg=mode)
+        assert not np.allclose(out[mode][0], out[mode][1])  # different observations, different actions
+    assert stats["idle"]["idle_resets"] == 1 and out["idle_warnings"] == [None, None]
+    # the default server cannot see the boundary: it keeps episode 1's frame and noise state, and says so
+    leak = np.abs(np.array(out["default"][1]) - np.array(out["fresh_default_prompt2"])).max()
+    assert leak > 1e-3
+    assert out["default_warnings"][0] is None and "prompt changed" in out["default_warnings"][1]
+    assert stats["default"]["warnings"] == 1
