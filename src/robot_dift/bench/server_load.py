@@ -57,7 +57,7 @@ class ServerLoadConfig:
     policy: str = "tiny"  # "tiny" | "dummy" | a saved policy folder
     dtype: str = "fp32"  # the served policy's dtype (not for the dummy)
     max_batch: int = 8  # the batched mode; the unbatched mode uses 1
-    batch_wait_ms: float = 2.0
+    batch_wait_ms: float = 5.0
     compare_unbatched: bool = True
     compute_ms: float = 20.0  # dummy only
     cost_kind: str = "sleep"  # dummy only
@@ -65,6 +65,7 @@ class ServerLoadConfig:
     cameras: tuple[str, ...] = ("corner", "gripperPOV")  # dummy only
     use_state: bool = True  # dummy only
     hostile: bool = False
+    torch_threads: int | None = None  # the server process's torch intra-op threads (None: torch's default)
 
     def __post_init__(self) -> None:
         if not self.clients or any(n < 1 for n in self.clients):
@@ -119,8 +120,12 @@ def _server_process(config: ServerLoadConfig, policy_dir: str | None, server_kwa
     """Child process: serve the policy on a free loopback port until SIGTERM."""
     import asyncio
 
+    import torch
+
     from robot_dift.serve.server import PolicyServer, ServerConfig, load_served_policy
 
+    if config.torch_threads is not None:
+        torch.set_num_threads(config.torch_threads)
     policy = _dummy_policy(config) if policy_dir is None else load_served_policy(policy_dir, config.dtype)
     server = PolicyServer(policy, ServerConfig(**server_kwargs))
 
@@ -465,7 +470,7 @@ def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[
             "python": sys.version.split()[0],
             "cpu_count": os.cpu_count(),
             "torch": torch.__version__,
-            "torch_threads": torch.get_num_threads(),
+            "server_torch_threads": config.torch_threads or torch.get_num_threads(),
             "websockets": websockets.__version__,
             "msgpack": ".".join(map(str, msgpack.version)),
             "transport": f"loopback {HOST}, server in its own process, clients as threads of one process",
@@ -492,7 +497,7 @@ def format_table(report: dict[str, Any]) -> str:
     lines = [
         f"policy server load: {what}; {len(pol['camera_names'])} x {pol['image_size']} px images "
         f"({report['request_bytes'] / 1024:.0f} KiB/request), {c['requests_per_client']} requests per client",
-        f"{m['cpu_count']} CPUs, torch threads {m['torch_threads']}, load average (1/5/15 min) "
+        f"{m['cpu_count']} CPUs, server torch threads {m['server_torch_threads']}, load average (1/5/15 min) "
         f"{'/'.join(f'{x:.1f}' for x in m['loadavg_before'])} -> {'/'.join(f'{x:.1f}' for x in m['loadavg_after'])}",
     ]
     runs = report["runs"]
@@ -585,7 +590,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--max-batch", type=int, default=8, help="the batched mode's --max-batch (default 8)")
     p.add_argument(
-        "--batch-wait-ms", type=float, default=2.0, help="the batched mode's --batch-wait-ms (default 2)"
+        "--batch-wait-ms", type=float, default=5.0, help="the batched mode's --batch-wait-ms (default 5)"
     )
     p.add_argument(
         "--batched-only", action="store_true", help="skip the unbatched (--max-batch 1) comparison"
@@ -605,6 +610,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--cameras", default="corner,gripperPOV", help="dummy: comma-separated camera names")
     p.add_argument("--no-state", action="store_true", help="dummy: send no proprioceptive state")
+    p.add_argument(
+        "--torch-threads",
+        type=int,
+        default=None,
+        help="torch threads in the server process (default: torch's)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -624,6 +635,7 @@ def run(args: argparse.Namespace) -> int:
         cameras=tuple(args.cameras.split(",")),
         use_state=not args.no_state,
         hostile=args.hostile,
+        torch_threads=args.torch_threads,
     )
     report = run_benchmark(config, show_progress=not args.no_progress)
     report["command"] = "python -m robot_dift.bench.server_load " + " ".join(getattr(args, "argv_given", []))

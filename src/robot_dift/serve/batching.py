@@ -1,6 +1,6 @@
 """One thread owns the policy; requests that arrive while it runs go into one batched forward.
 
-    batcher = PlanBatcher(policy, max_batch=8, batch_wait_ms=2.0, expected=lambda: n_connections)
+    batcher = PlanBatcher(policy, max_batch=8, batch_wait_ms=5.0, expected=lambda: n_connections)
     task = asyncio.create_task(batcher.run())
     result = await batcher.plan(history, prompt, generator)     # (H, Da) float32 for this row
 
@@ -63,7 +63,7 @@ class PlanBatcher:
         horizon: int,
         action_dim: int,
         max_batch: int = 8,
-        batch_wait_ms: float = 2.0,
+        batch_wait_ms: float = 5.0,
         expected: Callable[[], int] = lambda: 1,
     ) -> None:
         if max_batch < 1 or batch_wait_ms < 0:

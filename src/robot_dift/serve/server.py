@@ -103,7 +103,7 @@ class ServerConfig:
     ping_timeout_s: float | None = 60.0  # a CPU forward at paper scale takes seconds
     seed: int | None = None  # seeds the sampling noise per episode: same observations -> same actions
     max_batch: int = 8  # rows in one batched forward; 1 = one request per forward
-    batch_wait_ms: float = 2.0  # an idle policy waits this long for more rows when others could come
+    batch_wait_ms: float = 5.0  # an idle policy waits this long for more rows when others could come
     stateless: bool = False  # each request carries its frames (K <= To stacks); nothing kept between requests
     reset_after_idle_s: float | None = None  # an idle gap longer than this starts a new episode
     warn_idle_s: float | None = 5.0  # an idle gap longer than this without a reset draws the warning
@@ -572,9 +572,9 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--batch-wait-ms",
         type=_non_negative_float,
-        default=2.0,
+        default=5.0,
         help="when the policy is free and fewer requests are queued than connections are open, wait up to "
-        "this long for more before the forward (default 2 ms; a lone robot never waits)",
+        "this long for more before the forward (default 5 ms; a lone robot never waits)",
     )
     p.add_argument(
         "--stateless",
