@@ -202,3 +202,26 @@ def test_a_stack_sent_to_a_server_that_keeps_history_is_refused_with_a_hint(dumm
 def test_stateless_rejects_idle_reset():
     with pytest.raises(ValueError, match="no effect on a stateless server"):
         ServerConfig(stateless=True, reset_after_idle_s=1.0)
+
+
+def test_our_broker_gives_a_stateless_server_the_frames_a_stateful_one_keeps(dummy):
+    from robot_dift.serve.client import ActionChunkBroker
+
+    seen_by_mode = {}
+    for stateless in (False, True):
+        with (
+            serve_in_background(dummy, config=ServerConfig(stateless=stateless)) as srv,
+            PolicyClient(port=srv.port) as client,
+        ):
+            broker = ActionChunkBroker(client, action_horizon=3)
+            plans = []
+            for episode in range(2):
+                broker.reset()
+                for t in range(7):
+                    broker.infer(obs(10 * episode + t, state=STATE + t))
+                    if t % 3 == 0:  # a re-plan step
+                        plans.append((seen(dummy), dummy.last_obs[OBS_STATE][0, :, 0].tolist()))
+        seen_by_mode[stateless] = plans
+    assert seen_by_mode[True] == seen_by_mode[False]
+    assert seen_by_mode[True][:3] == [([0, 0], [0.5, 0.5]), ([2, 3], [2.5, 3.5]), ([5, 6], [5.5, 6.5])]
+    assert seen_by_mode[True][3][0] == [10, 10]  # episode 2 starts afresh

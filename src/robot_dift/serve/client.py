@@ -15,6 +15,7 @@ episode reset (openpi's reset() sends nothing). It depends only on numpy, msgpac
 
 from __future__ import annotations
 
+import collections
 import inspect
 import json
 import time
@@ -138,8 +139,10 @@ class ActionChunkBroker:
 
     Like openpi-client's ActionChunkBroker, `infer(obs)` is called every control step and returns
     the reply with `actions` sliced to this step's (Da,) action. Unlike it, when the server's
-    policy looks at To > 1 frames, the To-1 observations just before each re-plan are sent as
-    "infer": False frames, so the policy sees consecutive frames rather than frames Ta steps apart.
+    policy looks at To > 1 frames, the policy sees consecutive frames rather than frames Ta steps
+    apart: the To-1 observations just before each re-plan are sent as "infer": False frames, or,
+    with a stateless server (metadata "stateless"), kept here and sent with the re-plan as
+    (K, h, w, 3) stacks. The first request of every episode carries "reset": True.
     """
 
     def __init__(self, client: PolicyClient, action_horizon: int = 8) -> None:
@@ -153,6 +156,8 @@ class ActionChunkBroker:
         self.client = client
         self.action_horizon = action_horizon
         self.n_obs_steps = int(meta["n_obs_steps"])
+        self.stateless = bool(meta.get("stateless", False))
+        self._window: collections.deque[dict[str, Any]] = collections.deque(maxlen=self.n_obs_steps)
         self._chunk: dict[str, Any] | None = None
         self._step = 0  # index of the next action within the chunk
         self._pending_reset = True
@@ -160,19 +165,37 @@ class ActionChunkBroker:
 
     def reset(self) -> None:
         self.client.reset()
+        self._window.clear()
         self._chunk = None
         self._step = 0
         self._pending_reset = False
 
+    def _stacked(self) -> dict[str, Any]:
+        """The newest observation with images (K, h, w, 3) and state (K, Ds) over the kept window."""
+        frames = list(self._window)
+        request = dict(frames[-1])
+        request["images"] = {
+            cam: np.stack([f["images"][cam] for f in frames]) for cam in frames[-1]["images"]
+        }
+        if "state" in request:
+            request["state"] = np.stack([np.asarray(f["state"]) for f in frames])
+        return request
+
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         """The action for this control step: {"actions": (Da,), "server_timing": {...}}."""
+        if self.stateless:
+            if self._pending_reset:
+                self._window.clear()
+            self._window.append(obs)
         if self._chunk is None:
-            request = {**obs, "reset": True} if self._pending_reset else obs
+            request = self._stacked() if self.stateless else obs
+            if self._pending_reset:
+                request = {**request, "reset": True}
             self._chunk = self.client.infer(request)
             self._pending_reset = False
             self._step = 0
             self.n_plans += 1
-        elif self.action_horizon - self._step <= self.n_obs_steps - 1:
+        elif not self.stateless and self.action_horizon - self._step <= self.n_obs_steps - 1:
             self.client.observe(obs)  # a history frame the next re-plan needs
         out = {k: (v[self._step] if isinstance(v, np.ndarray) else v) for k, v in self._chunk.items()}
         self._step += 1
