@@ -157,6 +157,7 @@ def test_hostile_in_limit_messages_stall_no_other_client_and_grow_no_memory():
     shapes = {m["message"] for m in report["messages"]}
     assert {"wide_flat_nils", "deep_nesting", "many_small_maps", "long_str_keys", "nested_ext"} <= shapes
     for m in report["messages"]:
-        assert m["probe_round_trip_ms_max"] < 500, m
+        assert m["probe_round_trip_ms_max"] is None or m["probe_round_trip_ms_max"] < 500, m
         assert m["reply_bytes"] <= BOUND, m
     assert report["server_peak_growth_mib"] < 300, report
+    assert sum(m["probe_round_trips_overlapping"] for m in report["messages"]) >= len(shapes)  # the probe ran

@@ -20,10 +20,11 @@ all timed requests over the wall time of the level. The JSON puts the modes side
 batched / unbatched) and records the 1-minute load average around every level: other work on
 the machine inflates latency.
 
-`--hostile` adds the container-bomb check: a probe client keeps re-planning while another client
-sends each message of `hostile_messages` (wide, deep, many-small-maps, long-key, ext, big-bin
-shapes, each close to max_message_bytes); it records the probe's worst round trip during each
-bomb and the server process's peak resident memory growth.
+`--hostile` adds the container-bomb check, against a server of the same cameras and image size
+serving a dummy policy of no cost (so the probe's round trip is the server's own): a probe client
+keeps re-planning while another client sends each message of `hostile_messages` (wide, deep,
+many-small-maps, long-key, ext, big-bin shapes, each close to max_message_bytes); it records the
+probe's worst round trip overlapping each bomb and the server process's peak memory growth.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -348,7 +349,7 @@ def run_hostile(
     with connect(f"ws://{HOST}:{server.port}", compression=None, max_size=None, open_timeout=30) as ws:
         ws.recv(timeout=30)  # metadata
         for name, data in bombs.items():
-            worst, replies, reply_bytes = 0.0, [], 0
+            worst, replies, reply_bytes, overlaps = 0.0, [], 0, 0
             for _ in range(repeats):
                 t0 = time.perf_counter()
                 ws.send(data)
@@ -359,6 +360,7 @@ def run_hostile(
                 reply_bytes = max(reply_bytes, len(reply))
                 overlapping = [e - s for s, e in list(probe_log) if e >= t0 and s <= t1]
                 worst = max([worst, *overlapping])
+                overlaps += len(overlapping)
             error = json.loads(reply)["error"] if isinstance(reply, str) else str(wire.unpackb(reply))[:80]
             results.append(
                 {
@@ -366,7 +368,10 @@ def run_hostile(
                     "bytes": len(data),
                     "reply_ms_max": max(replies),
                     "reply_bytes": reply_bytes,
-                    "probe_round_trip_ms_max": worst * 1000,
+                    "probe_round_trip_ms_max": worst * 1000
+                    if overlaps
+                    else None,  # None: the reply came first
+                    "probe_round_trips_overlapping": overlaps,
                     "error": error[:160],
                 }
             )
@@ -379,7 +384,7 @@ def run_hostile(
         "max_message_bytes": max_bytes,
         "repeats": repeats,
         "probe_round_trip_ms_p50_before": _percentile(baseline, 50) * 1000 if baseline else None,
-        "probe_round_trip_ms_max_during_bombs": max(r["probe_round_trip_ms_max"] for r in results),
+        "probe_round_trip_ms_max_during_bombs": max(r["probe_round_trip_ms_max"] or 0.0 for r in results),
         "server_rss_mib_before": memory_before["rss_mib"],
         "server_peak_rss_mib_after": memory_after["peak_rss_mib"],
         # conservative: the peak reached at any time since the bombs began, over the resident size before them
@@ -440,10 +445,18 @@ def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[
                         results.append(run_level(config, srv.port, n, bar))
                     runs[mode] = {"server": kwargs, "results": results, "server_memory_mib": srv.memory()}
         hostile = None
-        if config.hostile:
-            max_bytes = 16 * 2**20
-            with ServerProcess(config, policy_dir, **_modes(config)["batched"]) as srv:
-                hostile = run_hostile(srv, metadata, max_bytes)
+        if config.hostile:  # against a dummy policy of no cost: the probe's round trip is the server's own
+            probe_config = replace(
+                config,
+                policy="dummy",
+                compute_ms=0.0,
+                cameras=tuple(metadata["camera_names"]),
+                image_size=int(metadata["image_size"]),
+                use_state=False,
+            )
+            with ServerProcess(probe_config, None, **_modes(config)["batched"]) as srv:
+                with PolicyClient(HOST, srv.port) as c:
+                    hostile = run_hostile(srv, c.get_server_metadata(), 16 * 2**20)
     import msgpack
     import torch
     import websockets
@@ -542,9 +555,10 @@ def format_table(report: dict[str, Any]) -> str:
         cols = f"{'message':<22} {'MiB':>5} {'reply ms':>8} {'reply B':>7} {'probe max ms':>12}"
         lines += [cols, "-" * len(cols)]
         for r in h["messages"]:
+            probe = r["probe_round_trip_ms_max"]
             lines.append(
                 f"{r['message']:<22} {r['bytes'] / 2**20:>5.1f} {r['reply_ms_max']:>8.1f} {r['reply_bytes']:>7} "
-                f"{r['probe_round_trip_ms_max']:>12.1f}"
+                f"{f'{probe:.1f}' if probe is not None else '-':>12}"
             )
     return "\n".join(lines)
 
