@@ -9,9 +9,23 @@ from robot_dift.bench import server_load
 
 def test_dummy_run_compares_batched_with_unbatched(tmp_path, capsys):
     out = tmp_path / "load.json"
-    argv = ["--out", str(out), "--policy", "dummy", "--clients", "1,3", "--requests", "6", "--warmup", "1"]
+    argv = [
+        "--out",
+        str(out),
+        "--policy",
+        "dummy",
+        "--clients",
+        "1,3",
+        "--requests",
+        "6",
+        "--warmup",
+        "1",
+        "--rounds",
+        "2",
+    ]
     assert server_load.main([*argv, "--compute-ms", "25", "--image-size", "16", "--no-progress"]) == 0
     report = json.loads(out.read_text())
+    assert report["config"]["rounds"] == 2
     assert report["command"].endswith("--compute-ms 25 --image-size 16 --no-progress")
     unbatched, batched = report["runs"]["unbatched"]["results"], report["runs"]["batched"]["results"]
     for r in unbatched:
@@ -32,7 +46,19 @@ def test_dummy_run_compares_batched_with_unbatched(tmp_path, capsys):
 
 def test_tiny_policy_is_served_through_the_deployed_path(tmp_path):
     out = tmp_path / "load.json"
-    argv = ["--out", str(out), "--clients", "1,2", "--requests", "2", "--warmup", "1", "--batched-only"]
+    argv = [
+        "--out",
+        str(out),
+        "--clients",
+        "1,2",
+        "--requests",
+        "2",
+        "--warmup",
+        "1",
+        "--batched-only",
+        "--rounds",
+        "1",
+    ]
     assert server_load.main([*argv, "--no-progress"]) == 0
     report = json.loads(out.read_text())
     assert report["policy"]["policy_name"] == "Robot-DIFT" and report["policy"]["image_size"] == 64

@@ -11,10 +11,12 @@ and has the server process load it through the deployed path (`load_served_polic
 dummy` serves the deterministic dummy policy (`robot_dift.serve.dummy`) whose forward costs a
 fixed `--compute-ms` ("sleep": the thread waits, like a GPU forward; "spin": it burns a CPU core).
 
-Each mode (unbatched: `--max-batch 1`; batched: `--max-batch N --batch-wait-ms W`) gets a fresh
-server process. For each client count, that many client threads in this process (one websocket
-connection each, `PolicyClient`) send `--requests` timed requests each, after `--warmup` untimed
-ones, all starting together; every request carries a new frame. Latency is the client-side round
+Each mode (unbatched: `--max-batch 1`; batched: `--max-batch N --batch-wait-ms W`) has its own
+server process, both running throughout. For each client count, that many client threads in this
+process (one websocket connection each, `PolicyClient`) send `--requests` timed requests each,
+after `--warmup` untimed ones, all starting together; every request carries a new frame. The
+requests are split into `--rounds` rounds, and every round runs each level on each mode in turn,
+so a change in the machine's load (it is shared) hits both modes alike. Latency is the client-side round
 trip of one `infer` (pack, send, server decode + queue + forward, reply, unpack); throughput is
 all timed requests over the wall time of the level. The JSON puts the modes side by side (ratios
 batched / unbatched) and records the 1-minute load average around every level: other work on
@@ -30,6 +32,7 @@ probe's worst round trip overlapping each bomb and the server process's peak mem
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -67,6 +70,7 @@ class ServerLoadConfig:
     use_state: bool = True  # dummy only
     hostile: bool = False
     torch_threads: int | None = None  # the server process's torch intra-op threads (None: torch's default)
+    rounds: int = 3  # the requests of each level are split into rounds, interleaved across modes
 
     def __post_init__(self) -> None:
         if not self.clients or any(n < 1 for n in self.clients):
@@ -81,6 +85,8 @@ class ServerLoadConfig:
             raise ValueError(f"cost_kind must be 'sleep' or 'spin', got {self.cost_kind=}")
         if not 8 <= self.image_size <= 1024:
             raise ValueError(f"image_size must be in [8, 1024], got {self.image_size=}")
+        if self.rounds < 1:
+            raise ValueError(f"rounds must be >= 1, got {self.rounds=}")
         if self.max_batch < 1 or self.batch_wait_ms < 0:
             raise ValueError(
                 f"need max_batch >= 1, batch_wait_ms >= 0: {self.max_batch=}, {self.batch_wait_ms=}"
@@ -191,8 +197,10 @@ def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q))
 
 
-def run_level(config: ServerLoadConfig, port: int, n_clients: int, progress: Any = None) -> dict[str, Any]:
-    """N concurrent clients, each `requests_per_client` timed requests; returns one result record."""
+def measure_level(
+    config: ServerLoadConfig, port: int, n_clients: int, n_requests: int, progress: Any = None
+) -> dict[str, Any]:
+    """N concurrent clients, each `n_requests` timed requests; the raw round trips and timings."""
     from robot_dift.serve.client import PolicyClient
 
     load_before = os.getloadavg()[0]
@@ -213,7 +221,7 @@ def run_level(config: ServerLoadConfig, port: int, n_clients: int, progress: Any
             for k in range(config.warmup_per_client):
                 client.infer(frames[k % 4])
             start.wait()
-            for k in range(config.requests_per_client):
+            for k in range(n_requests):
                 t0 = time.perf_counter()
                 reply = client.infer(frames[k % 4])
                 latencies[i].append((time.perf_counter() - t0) * 1000)
@@ -240,16 +248,26 @@ def run_level(config: ServerLoadConfig, port: int, n_clients: int, progress: Any
         c.close()
     if errors:
         raise RuntimeError(f"a client failed at {n_clients} clients: {errors[0]!r}") from errors[0]
-    lat = [x for xs in latencies for x in xs]
-    tim = [x for xs in timings for x in xs]
+    return {
+        "latency_ms": [x for xs in latencies for x in xs],
+        "timing": [x for xs in timings for x in xs],
+        "wall_s": wall_s,
+        "loadavg_1min": [load_before, os.getloadavg()[0]],
+    }
+
+
+def summarise_level(config: ServerLoadConfig, n_clients: int, parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """One result record from the level's measurements (one per round)."""
+    lat = [x for p in parts for x in p["latency_ms"]]
+    tim = [x for p in parts for x in p["timing"]]
     infer = [t["infer_ms"] for t in tim]
     queue = [t["queue_ms"] for t in tim]
-    n = len(lat)
+    wall_s = sum(p["wall_s"] for p in parts)
     result = {
         "clients": n_clients,
-        "requests": n,
+        "requests": len(lat),
         "wall_s": wall_s,
-        "throughput_rps": n / wall_s,
+        "throughput_rps": len(lat) / wall_s,
         "latency_ms": {
             "p50": _percentile(lat, 50),
             "p90": _percentile(lat, 90),
@@ -263,7 +281,7 @@ def run_level(config: ServerLoadConfig, port: int, n_clients: int, progress: Any
         "overhead_ms_p50": _percentile(
             [lt - it - qt for lt, it, qt in zip(lat, infer, queue, strict=True)], 50
         ),
-        "loadavg_1min": [load_before, os.getloadavg()[0]],
+        "loadavg_1min": [parts[0]["loadavg_1min"][0], parts[-1]["loadavg_1min"][1]],
     }
     if config.is_dummy and config.compute_ms > 0:
         result["one_forward_bound_rps"] = 1000 / config.compute_ms
@@ -394,6 +412,12 @@ def run_hostile(
 
 
 # -- the benchmark --------------------------------------------------------------------------------
+def _split(total: int, rounds: int) -> list[int]:
+    """`total` requests in `rounds` near-equal parts (no empty part)."""
+    rounds = max(1, min(rounds, total))
+    return [total // rounds + (1 if i < total % rounds else 0) for i in range(rounds)]
+
+
 def _modes(config: ServerLoadConfig) -> dict[str, dict[str, Any]]:
     modes = {}
     if config.compare_unbatched:
@@ -431,19 +455,34 @@ def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[
             policy_dir = str(build_tiny_policy(Path(tmp) / "tiny_policy"))
         else:
             policy_dir = config.policy
-        runs: dict[str, dict] = {}
+        modes = _modes(config)
         metadata: dict[str, Any] = {}
-        total = sum(config.clients) * config.requests_per_client * len(_modes(config))
-        with tqdm(total=total, desc="server load", unit="req", disable=not show_progress) as bar:
-            for mode, kwargs in _modes(config).items():
-                with ServerProcess(config, policy_dir, **kwargs) as srv:
-                    with PolicyClient(HOST, srv.port) as c:
-                        metadata = c.get_server_metadata()
-                    results = []
-                    for n in config.clients:
+        total = sum(config.clients) * config.requests_per_client * len(modes)
+        parts: dict[tuple[str, int], list] = {(m, n): [] for m in modes for n in config.clients}
+        with (
+            contextlib.ExitStack() as stack,
+            tqdm(total=total, desc="server load", unit="req", disable=not show_progress) as bar,
+        ):
+            servers = {
+                m: stack.enter_context(ServerProcess(config, policy_dir, **kw)) for m, kw in modes.items()
+            }
+            with PolicyClient(HOST, next(iter(servers.values())).port) as c:
+                metadata = c.get_server_metadata()
+            # rounds x levels x modes, interleaved: a change of machine load hits every mode alike
+            per_round = _split(config.requests_per_client, config.rounds)
+            for n_requests in per_round:
+                for n in config.clients:
+                    for mode, srv in servers.items():
                         bar.set_postfix(mode=mode, clients=n)
-                        results.append(run_level(config, srv.port, n, bar))
-                    runs[mode] = {"server": kwargs, "results": results, "server_memory_mib": srv.memory()}
+                        parts[(mode, n)].append(measure_level(config, srv.port, n, n_requests, bar))
+            runs = {
+                mode: {
+                    "server": kw,
+                    "results": [summarise_level(config, n, parts[(mode, n)]) for n in config.clients],
+                    "server_memory_mib": servers[mode].memory(),
+                }
+                for mode, kw in modes.items()
+            }
         hostile = None
         if config.hostile:  # against a dummy policy of no cost: the probe's round trip is the server's own
             probe_config = replace(
@@ -602,6 +641,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--warmup", type=int, default=3, help="untimed requests per client before each level (default 3)"
     )
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="split each level's requests into this many rounds, interleaving the modes (default 3)",
+    )
     p.add_argument("--max-batch", type=int, default=8, help="the batched mode's --max-batch (default 8)")
     p.add_argument(
         "--batch-wait-ms", type=float, default=5.0, help="the batched mode's --batch-wait-ms (default 5)"
@@ -650,6 +695,7 @@ def run(args: argparse.Namespace) -> int:
         use_state=not args.no_state,
         hostile=args.hostile,
         torch_threads=args.torch_threads,
+        rounds=args.rounds,
     )
     report = run_benchmark(config, show_progress=not args.no_progress)
     report["command"] = "python -m robot_dift.bench.server_load " + " ".join(getattr(args, "argv_given", []))
