@@ -149,3 +149,39 @@ def test_a_faulty_row_fails_only_its_own_request():
     assert isinstance(replies["nan"], PolicyServerError) and "non-finite" in str(replies["nan"])
     for ok in ("fine", "also fine"):
         assert np.isfinite(replies[ok]["actions"]).all() and replies[ok]["server_timing"]["batch_size"] == 4
+
+
+def _dummy_obs(value: int = 0) -> dict:
+    return {"images": {c: np.full((64, 64, 3), value, np.uint8) for c in CAMS}, "prompt": PROMPT}
+
+
+def test_batch_wait_is_bounded_and_a_lone_robot_never_waits():
+    policy = DummyPolicy(DummyPolicyConfig(camera_names=CAMS, image_size=64))
+    with serve_in_background(policy, config=ServerConfig(batch_wait_ms=300)) as srv:
+        with PolicyClient(port=srv.port) as alone:
+            assert alone.infer(_dummy_obs())["server_timing"]["queue_ms"] < 100  # no one else could come
+            with PolicyClient(port=srv.port):  # a second robot connected, but silent
+                queue_ms = alone.infer(_dummy_obs())["server_timing"]["queue_ms"]
+    assert 250 <= queue_ms < 800  # waited for the silent one, at most batch_wait_ms (+ scheduling)
+
+
+def test_max_batch_caps_the_rows_per_forward():
+    policy = DummyPolicy(DummyPolicyConfig(camera_names=CAMS, image_size=64, compute_ms=50))
+    sizes = []
+    with serve_in_background(policy, config=ServerConfig(max_batch=2, batch_wait_ms=200)) as srv:
+        clients = [PolicyClient(port=srv.port) for _ in range(5)]
+        go = threading.Barrier(5)
+
+        def robot(c):
+            go.wait()
+            for _ in range(2):
+                sizes.append(c.infer(_dummy_obs())["server_timing"]["batch_size"])
+
+        threads = [threading.Thread(target=robot, args=(c,)) for c in clients]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        for c in clients:
+            c.close()
+    assert max(sizes) == 2 and len(sizes) == 10
