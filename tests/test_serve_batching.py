@@ -7,11 +7,11 @@ import threading
 import numpy as np
 import pytest
 import torch
+from helpers import tiny_policy
 
 from robot_dift.constants import TASK
 from robot_dift.policy import load_policy
 from robot_dift.policy.history import ObservationHistory
-from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
 from robot_dift.serve.client import PolicyClient, PolicyServerError
 from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig
 from robot_dift.serve.server import ServerConfig, load_served_policy, serve_in_background
@@ -24,7 +24,7 @@ PROMPT = "press the button"
 def policy_dir(tmp_path_factory):
     torch.manual_seed(0)
     folder = tmp_path_factory.mktemp("policy") / "tiny"
-    policy = RobotDiftPolicy(PolicyConfig(preset="tiny", camera_names=CAMS, use_state=True, state_dim=3))
+    policy = tiny_policy(camera_names=CAMS, use_state=True, state_dim=3)
     policy.set_normalization([-2.0, -1.0, 0.0, 0.0], [2.0, 1.0, 1.0, 5.0], [-1.0, 0.0, -3.0], [1.0, 2.0, 3.0])
     policy.save_pretrained(folder)
     return folder

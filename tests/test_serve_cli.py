@@ -70,9 +70,9 @@ def test_cli_rejects_bad_arguments(argv, message):
 
 
 def test_cli_serves_a_policy_folder_through_the_deployed_path(tmp_path):
-    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
+    from helpers import tiny_policy
 
-    RobotDiftPolicy(PolicyConfig(preset="tiny")).save_pretrained(tmp_path / "policy")
+    tiny_policy().save_pretrained(tmp_path / "policy")
     cmd = [
         sys.executable,
         "-m",
@@ -112,12 +112,11 @@ def test_cli_serves_a_policy_folder_through_the_deployed_path(tmp_path):
 
 
 def test_real_tiny_policy_behind_the_server(tmp_path):
-    from robot_dift.policy import load_policy
-    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
+    from helpers import tiny_policy
 
-    RobotDiftPolicy(PolicyConfig(preset="tiny", use_state=True, state_dim=4)).save_pretrained(
-        tmp_path / "policy"
-    )
+    from robot_dift.policy import load_policy
+
+    tiny_policy(use_state=True, state_dim=4).save_pretrained(tmp_path / "policy")
     policy = load_policy(tmp_path / "policy")
     with serve_in_background(policy, config=ServerConfig(seed=7)) as srv:
         episodes = []

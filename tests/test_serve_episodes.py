@@ -7,10 +7,10 @@ import time
 import numpy as np
 import pytest
 import torch
+from helpers import tiny_policy
 
 from robot_dift.constants import OBS_IMAGES, OBS_IS_PAD, OBS_STATE
 from robot_dift.policy.history import ObservationHistory
-from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
 from robot_dift.serve.client import PolicyClient, PolicyServerError
 from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig
 from robot_dift.serve.server import ServerConfig, serve_in_background
@@ -39,7 +39,7 @@ def dummy():
 @pytest.fixture(scope="module")
 def tiny():
     torch.manual_seed(0)
-    return RobotDiftPolicy(PolicyConfig(preset="tiny", camera_names=CAMS)).eval()
+    return tiny_policy(camera_names=CAMS).eval()
 
 
 def seen(policy) -> list[int]:

@@ -175,14 +175,13 @@ print(json.dumps(out))
 
 
 def test_two_episodes_on_one_openpi_connection(openpi_python, tmp_path):
-    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
+    from helpers import tiny_policy
+
     from robot_dift.serve.server import ServerConfig, load_served_policy
 
     torch = pytest.importorskip("torch")
     torch.manual_seed(0)
-    RobotDiftPolicy(PolicyConfig(preset="tiny", camera_names=("exterior", "wrist"))).save_pretrained(
-        tmp_path / "p"
-    )
+    tiny_policy(camera_names=("exterior", "wrist")).save_pretrained(tmp_path / "p")
     policy = load_served_policy(str(tmp_path / "p"))
     driver = tmp_path / "episodes_driver.py"
     driver.write_text(EPISODES_DRIVER)

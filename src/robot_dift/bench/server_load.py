@@ -116,10 +116,12 @@ def build_tiny_policy(folder: Path) -> Path:
     """A tiny random-weight RobotDiftPolicy saved to `folder` (what `--policy tiny` serves)."""
     import torch
 
-    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
+    from robot_dift.policy.policy import RobotDiftPolicy
+    from robot_dift.presets import resolve_encoder, resolve_policy
 
     torch.manual_seed(0)
-    RobotDiftPolicy(PolicyConfig(preset="tiny", camera_names=TINY_CAMERAS)).save_pretrained(folder)
+    config = resolve_policy("tiny", resolve_encoder("tiny", "robot-dift"), camera_names=TINY_CAMERAS)
+    RobotDiftPolicy(config).save_pretrained(folder)
     return folder
 
 
