@@ -127,6 +127,23 @@ def test_spearman_hand_case():
     # ranks metric (1, 3, 2, 4), success (1, 2, 3, 4): d^2 sum 2 -> rho = 1 - 6*2 / (4*15) = 0.8
     out = spearman(metric, success)
     assert out["rho"] == pytest.approx(0.8) and out["n"] == 4 and out["ignored_arms"] == ["e"]
-    assert spearman(metric, {k: -v for k, v in metric.items()})["rho"] == pytest.approx(-1.0)
-    with pytest.raises(ValueError, match=">= 3 arms"):
-        spearman({"a": 1, "b": 2}, {"a": 1, "b": 2})
+    # exact two-sided p: |rho| >= 0.8 for the identity and the 3 adjacent swaps, and their mirrors: 8 / 24
+    assert out["p_value"] == pytest.approx(1 / 3) and out["p_method"] == "exact" and out["note"] is None
+    anti = spearman(metric, {k: -v for k, v in metric.items()})
+    assert anti["rho"] == pytest.approx(-1.0) and anti["p_value"] == pytest.approx(2 / 24)
+    three = spearman({"a": 1, "b": 2, "c": 3}, {"a": 0.1, "b": 0.2, "c": 0.3})
+    assert three["rho"] == pytest.approx(1.0) and three["p_value"] == pytest.approx(1 / 3)
+    assert "meaningless" in three["note"]
+    two = spearman({"a": 1, "b": 2}, {"a": 1, "b": 2})
+    assert two["rho"] is None and "no correlation" in two["note"]
+    tie = spearman(metric, {"a": 0.5, "b": 0.5, "c": 0.5, "d": 0.5})
+    assert tie["rho"] is None and "ties on success" in tie["note"]
+
+
+def test_spearman_p_value_for_many_arms_uses_the_t_approximation():
+    arms = [f"a{i}" for i in range(12)]
+    metric = {a: float(i) for i, a in enumerate(arms)}
+    success = {a: float((i * 7) % 12) for i, a in enumerate(arms)}
+    out = spearman(metric, success)
+    assert out["n"] == 12 and out["p_method"] in ("t approximation", "20000 random orderings")
+    assert 0 < out["p_value"] <= 1

@@ -1,6 +1,7 @@
 """Correspondence diagnostics with simulator ground truth (paper Sec. 4.1 / Fig. 3, appendix Figs. S6, S7).
 
-    robot-dift diagnose correspondence --encoders pixels,random,policy:runs/x/policy --out diag/
+    robot-dift diagnose correspondence --encoders encoder:dift,policy:runs/x/policy --out diag/
+    robot-dift diagnose correlate --grid runs/grid --diagnostics diag/ --map ARM=SOURCE ...
 
 One module per kind, each with `run(sources, config) -> dict` and `plot(result, path)`:
 
@@ -16,8 +17,9 @@ One module per kind, each with `run(sources, config) -> dict` and `plot(result, 
 | perturbation   | perturbation.py   | feature change on object vs background per mm / degree; ridge probe |
 
 Ground truth lives in `groundtruth.py` (MetaWorld scenes), the metric functions in `metrics.py`,
-the feature sources (pixels, random, backbone, policy adapters) in `features.py`. The package uses
-sim/, backbone/, readout/ and policy/ only.
+the feature sources (pixels, random, and any registry encoder, encoder export or saved policy) in
+`features.py`, the correlation with a comparison grid's closed-loop success in `correlate.py`.
+The package uses sim/, encoders/, readout/ and policy/ only. docs/diagnostics.md explains each kind.
 """
 
 from __future__ import annotations

@@ -1,15 +1,20 @@
-"""`robot-dift diagnose KIND|all`: correspondence diagnostics with simulator ground truth.
+"""`robot-dift diagnose KIND|all|correlate`: correspondence diagnostics with simulator ground truth.
 
-    robot-dift diagnose correspondence --encoders pixels,random,policy:runs/q/policy --out runs/diag
-    robot-dift diagnose all --encoders pixels,random --tasks button-press-v3,peg-insert-side-v3 --out runs/diag
+    robot-dift diagnose correspondence --encoders encoder:dift,backbone:runs/s1/backbone_ema --out runs/diag
+    robot-dift diagnose all --encoders robot-dift=backbone:runs/s1/backbone_ema,policy:runs/q/policy --out runs/diag
+    robot-dift diagnose correlate --grid runs/grid --diagnostics runs/diag --map "Robot-DIFT=robot-dift" ...
 
 Each kind writes DIR/KIND.json ({"kind", "config", "encoders": {name: {metric: value, "maps":
 {map: {metric: value}}}}, ...}) and DIR/KIND.png; `all` runs every kind and writes DIR/summary.md.
-Encoders: `pixels` and `random[:SEED]` (the reference rows: raw pixels and a frozen random
-network; they are always added when absent), `policy:PATH` (a saved policy folder) and
-`backbone:PATH` (an exported Robot-DIFT backbone, with its S2-FPN when it has one). Every frame and point set follows
-from the options (layouts: --split/--episodes/--layout-seed; points: --seed), all recorded in the
-JSON's "config". Progress goes to stderr.
+Encoders (comma-separated, each `[LABEL=]SPEC`): `pixels` and `random[:SEED]` (the reference rows:
+raw pixels and a frozen random network; always added when absent), `encoder:NAME[@SOURCE]` (a
+registry encoder at the tiny preset; SOURCE: a teacher/SD folder or an export), `backbone:EXPORT`
+(any encoder export, with its S2-FPN when it carries one) and `policy:PATH` (a saved policy).
+Every frame, point set and encoder-noise draw follows from the options (layouts:
+--split/--episodes/--layout-seed; points and raw DIFT's noise: --seed, --encoder-noise), all
+recorded in the JSON's "config". Progress goes to stderr.
+`correlate` reads a comparison grid's results.json and a diagnostics folder and writes the
+Spearman correlation of every metric with closed-loop success across arms (correlate.py).
 """
 
 from __future__ import annotations
@@ -32,23 +37,16 @@ def _ints(text: str) -> tuple[int, ...]:
     return tuple(int(t) for t in _csv(text))
 
 
-def register_cli(subparsers: argparse._SubParsersAction) -> None:
-    from robot_dift.diagnose.config import DiagnoseConfig
+def _kind_options(d) -> argparse.ArgumentParser:
+    from robot_dift.diagnose.features import NOISE_MODES, SPEC_GRAMMAR
 
-    d = DiagnoseConfig()
-    p = subparsers.add_parser(
-        "diagnose",
-        help="correspondence diagnostics with simulator ground truth",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("kind", choices=[*KINDS, "all"], help="which diagnostic; 'all' runs every kind")
+    p = argparse.ArgumentParser(add_help=False)
     p.add_argument(
         "--encoders",
         type=_csv,
         default=("pixels", "random"),
-        help="comma-separated feature sources: pixels, random[:SEED], policy:PATH, backbone:PATH; "
-        "pixels and random are always added as reference rows (default: pixels,random)",
+        help=f"comma-separated feature sources, each {SPEC_GRAMMAR}; pixels and random are always "
+        "added as reference rows (default: pixels,random)",
     )
     p.add_argument(
         "--tasks",
@@ -58,6 +56,9 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--out", required=True, type=Path, help="output folder for KIND.json / KIND.png (/ summary.md)"
+    )
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch CPU threads (default 1: fastest on a shared CPU)"
     )
     p.add_argument(
         "--size", type=int, default=d.size, help=f"square render side in pixels (default {d.size})"
@@ -77,7 +78,17 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         help="base seed hashed into layout seeds (default 0)",
     )
     p.add_argument(
-        "--seed", type=int, default=d.seed, help="surface-point sampling and probe draws (default 0)"
+        "--seed",
+        type=int,
+        default=d.seed,
+        help="surface-point sampling, probe draws and stochastic encoders' noise (default 0)",
+    )
+    p.add_argument(
+        "--encoder-noise",
+        default=d.encoder_noise,
+        choices=NOISE_MODES,
+        help="raw DIFT's noise: per-image (each frame of a call its own keyed draw; deployment) or "
+        "shared (one draw for every frame; isolates the scene change) (default per-image)",
     )
     p.add_argument(
         "--points",
@@ -139,7 +150,74 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--wrong-task", default=None, help="caption: whose instruction is the wrong one (default: next task)"
     )
-    p.set_defaults(func=main)
+    return p
+
+
+def register_cli(subparsers: argparse._SubParsersAction) -> None:
+    from robot_dift.diagnose.config import DiagnoseConfig
+
+    p = subparsers.add_parser(
+        "diagnose",
+        help="correspondence diagnostics with simulator ground truth",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    kinds = p.add_subparsers(dest="kind", required=True, metavar="KIND|all|correlate")
+    common = _kind_options(DiagnoseConfig())
+    for kind in (*KINDS, "all"):
+        k = kinds.add_parser(
+            kind,
+            parents=[common],
+            help="every kind, and DIR/summary.md" if kind == "all" else f"the {kind} diagnostic",
+        )
+        k.set_defaults(func=main)
+    c = kinds.add_parser(
+        "correlate",
+        help="Spearman rank correlation of each diagnostic metric with closed-loop success across arms",
+        description=(
+            "Reads GRID/results.json (cells: arm, task, seed, successes, episodes, ...) and the "
+            "KIND.json files of DIAGNOSTICS; per kind, each arm's success is pooled over the cells on "
+            "the kind's tasks; writes OUT (default DIAGNOSTICS/correlation.json) and its .md beside it."
+        ),
+    )
+    c.add_argument("--grid", required=True, type=Path, help="comparison-grid folder (or its results.json)")
+    c.add_argument("--diagnostics", required=True, type=Path, help="folder of KIND.json files")
+    c.add_argument(
+        "--map",
+        action="append",
+        default=[],
+        metavar="ARM=SOURCE",
+        help="a grid arm and the diagnostics encoder name that stands for it (repeat per arm; an arm "
+        "given several sources gets their mean)",
+    )
+    c.add_argument(
+        "--tasks",
+        default="same",
+        choices=("same", "all"),
+        help="success over the grid cells on the diagnostics' tasks (same, default) or every cell (all)",
+    )
+    c.add_argument(
+        "--out", type=Path, default=None, help="report JSON (default DIAGNOSTICS/correlation.json)"
+    )
+    c.set_defaults(func=correlate_main)
+
+
+def correlate_main(args: argparse.Namespace) -> int:
+    from robot_dift.diagnose.config import json_ready
+    from robot_dift.diagnose.correlate import correlate_grid, correlation_markdown, parse_mapping
+    from robot_dift.io_utils import write_json_atomic
+
+    report = correlate_grid(args.grid, args.diagnostics, parse_mapping(args.map), args.tasks)
+    out = args.out or args.diagnostics / "correlation.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out, json_ready(report))
+    text = correlation_markdown(report)
+    tmp = out.with_name(f".{out.stem}.md.tmp")
+    tmp.write_text(text)
+    tmp.replace(out.with_suffix(".md"))
+    print(text)
+    print(f"wrote {out} and {out.with_suffix('.md')}")
+    return 0
 
 
 def _config(args: argparse.Namespace):
@@ -153,6 +231,7 @@ def _config(args: argparse.Namespace):
         split=args.split,
         layout_seed=args.layout_seed,
         seed=args.seed,
+        encoder_noise=args.encoder_noise,
         points=args.points,
         sensitivity_points=args.sensitivity_points,
         pairs=args.pairs,
@@ -166,7 +245,7 @@ def _config(args: argparse.Namespace):
         perturb_deg=args.perturb_deg,
         probe_samples=args.probe_samples,
         wrong_task=args.wrong_task,
-        extra={"encoders": list(args.encoders)},
+        extra={"encoders": list(args.encoders), "threads": args.threads},
     )
 
 
@@ -255,18 +334,25 @@ REFERENCES = ("pixels", "random")
 
 def with_references(specs) -> list[str]:
     """The encoder specs with the reference rows (raw pixels, a frozen random net) first, added if absent."""
+    from robot_dift.diagnose.features import split_label
+
     specs = list(dict.fromkeys(specs))
-    present = {s.partition(":")[0] for s in specs}
+    present = {split_label(s)[1].partition(":")[0] for s in specs}
     return [r for r in REFERENCES if r not in present] + specs
 
 
 def main(args: argparse.Namespace) -> int:
-    from robot_dift.diagnose.features import load_source
+    import torch
+
+    from robot_dift.diagnose.features import load_sources
     from robot_dift.diagnose.spatial import clear_cache
 
+    if args.threads < 1:
+        raise ValueError(f"--threads {args.threads} must be >= 1")
+    torch.set_num_threads(args.threads)
     args.encoders = with_references(args.encoders)
     config = _config(args)
-    sources = [load_source(spec) for spec in args.encoders]
+    sources = load_sources(args.encoders)
     kinds = list(KINDS) if args.kind == "all" else [args.kind]
     results = run_kinds(kinds, sources, config, args.out)
     clear_cache()

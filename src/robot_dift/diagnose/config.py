@@ -14,7 +14,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-from robot_dift.diagnose.features import FeatureSource
+from robot_dift.diagnose.features import NOISE_MODES, FeatureSource
 from robot_dift.sim.render import METAWORLD_CAMERAS
 
 PAIR_TYPES = ("moved", "camera", "time")
@@ -27,7 +27,9 @@ class DiagnoseConfig:
     tasks / camera / size:  MetaWorld tasks (with an object in `groundtruth.TASK_OBJECTS`), the
                             camera every kind renders, the square render side in pixels
     episodes:               layout indices of `split` (sensitivity uses the first two as its two scenes)
-    seed:                   surface-point sampling and random draws (probe offsets)
+    seed:                   surface-point sampling, random draws (probe offsets) and the keyed noise
+                            of stochastic encoders (raw DIFT)
+    encoder_noise:          that noise: "per-image" (image i of a call: key i) or "shared" (key 0 for all)
     points:                 correspondence: visible source points per frame pair
     sensitivity_points:     points per scene in the sensitivity matrices (the paper: 5)
     pairs, pair_camera:     correspondence frame pairs; the second camera of the "camera" pair
@@ -46,6 +48,7 @@ class DiagnoseConfig:
     split: str = "eval"
     layout_seed: int = 0  # base seed hashed into every layout seed
     seed: int = 0
+    encoder_noise: str = "per-image"
     points: int = 64
     sensitivity_points: int = 5
     pairs: tuple[str, ...] = PAIR_TYPES
@@ -84,6 +87,8 @@ class DiagnoseConfig:
             raise ValueError(f"{self.size=} must be in [16, 1024] pixels")
         if not self.episodes or min(self.episodes) < 0:
             raise ValueError(f"{self.episodes=} must be non-empty, non-negative layout indices")
+        if self.encoder_noise not in NOISE_MODES:
+            raise ValueError(f"{self.encoder_noise=}: choose from {', '.join(NOISE_MODES)}")
         bad = [p for p in self.pairs if p not in PAIR_TYPES]
         if bad or not self.pairs:
             raise ValueError(f"{self.pairs=}: choose from {', '.join(PAIR_TYPES)}")
@@ -118,10 +123,15 @@ class DiagnoseConfig:
 
 
 def new_result(kind: str, config: DiagnoseConfig, sources: Sequence[FeatureSource]) -> dict[str, Any]:
-    """The skeleton every kind fills: {"kind", "config", "encoders": {name: {...}}, "ground_truth", "notes"}."""
+    """The skeleton every kind fills: {"kind", "config", "encoders": {name: {...}}, "ground_truth", "notes"}.
+
+    Also seeds every stochastic source's noise from `config` (seed, encoder_noise), so a kind's
+    numbers follow from its recorded config whoever built the sources."""
     names = [s.name for s in sources]
     if len(set(names)) != len(names):
         raise ValueError(f"feature source names repeat: {names}")
+    for s in sources:
+        s.set_noise(config.seed, config.encoder_noise)
     return {
         "kind": kind,
         "config": config.to_dict(),

@@ -1,9 +1,21 @@
 """What every diagnostic reads: a `FeatureSource` turns rendered frames (+ instructions) into named maps.
 
-    source = load_source("pixels")                    # or "random", "policy:PATH", "backbone:PATH"
-    maps = source(images, texts)                      # images (N, H, W, 3) uint8, texts: N strings
-    maps["rgb"]                                       # (N, C, h, w) float32 on the CPU, one per raw map
-    maps.get("fused")                                 # (N, C, h, w) the S2-FPN output, when the source has one
+    source = load_source("pixels")          # grammar: SPEC_GRAMMAR (below)
+    maps = source(images, texts)            # images (N, H, W, 3) uint8, texts: N strings
+    maps["rgb"]                             # (N, C, h, w) float32 on the CPU, one per raw map
+    maps.get("fused")                       # (N, C, h, w) the S2-FPN output, when the source has one
+    source.primary                          # the map a policy reads: "fused", else its one/native map
+
+Specs, `[LABEL=]KIND[:ARG]` (LABEL names the row; default: the spec, with folders shortened):
+
+    pixels[:STRIDE]           raw pixels: rgb, rgb_s8 (STRIDE x area-downsampled), patch5 (primary)
+    random[:SEED]             a frozen random 3-stage conv net + random S2-FPN (architecture alone)
+    encoder:NAME[@SOURCE]     a registry encoder at the tiny preset (`resolve_encoder("tiny", NAME,
+                              SOURCE)`): random weights / the tiny random SD folder, or SOURCE's
+                              weights (an SD/teacher folder for dift, dift-clean, robot-dift; an
+                              export folder, whose S2-FPN is then the fused map)
+    backbone:EXPORT           any encoder export (`load_encoder`), with the S2-FPN a Stage I export carries
+    policy:PATH               a saved policy: its encoder, fusion, readout attention and actions
 
 A map covers the whole image (h x w cells over H x W pixels, the `metrics` pixel convention), so
 any map can be compared with the simulator's ground-truth pixels. Optional capabilities, each
@@ -11,9 +23,11 @@ declared by a flag so that a kind skips a source *with a note* instead of silent
 
     has_attention  -> attention(images, texts): (N, h, w) language-readout attention (sums to 1)
     action_cameras -> actions(views, texts, states, seed): (N, H, Da) predicted action trajectory
+    stochastic     -> set_noise(seed, mode): the keyed noise of a stochastic encoder (raw DIFT)
 
-Adding a source: subclass `FeatureSource`, implement `_features(x, texts)` (x float (n, 3, H, W) in
-[0, 1]), and register a builder in `SOURCE_BUILDERS` (spec prefix -> builder(argument, name)).
+Adding a source: subclass `FeatureSource`, implement `_features(x, texts, start)` (x float
+(n, 3, H, W) in [0, 1]; images start.. of the call), and register a builder in `SOURCE_BUILDERS`
+(spec prefix -> builder(argument, name)).
 """
 
 from __future__ import annotations
@@ -62,6 +76,11 @@ class FeatureSource(ABC):
     has_attention: bool = False
     action_cameras: tuple[str, ...] = ()  # cameras `actions` needs, in order; () = no actions
     batch_size: int = 8
+    stochastic: bool = False  # draws noise (EncoderSource of raw DIFT); seeded by set_noise
+
+    def set_noise(self, seed: int, mode: str = "per-image") -> None:
+        """Seed a stochastic source's noise (a no-op for deterministic sources)."""
+        return None
 
     @property
     def primary(self) -> str:
@@ -73,8 +92,8 @@ class FeatureSource(ABC):
         return (*self.maps, FUSED) if self.has_fused else tuple(self.maps)
 
     @abstractmethod
-    def _features(self, x: torch.Tensor, texts: list[str]) -> dict[str, torch.Tensor]:
-        """x float (n, 3, H, W) in [0, 1] -> {map: (n, C, h, w)} (+ FUSED)."""
+    def _features(self, x: torch.Tensor, texts: list[str], start: int = 0) -> dict[str, torch.Tensor]:
+        """x float (n, 3, H, W) in [0, 1], images start .. start + n - 1 of the call -> {map: (n, C, h, w)} (+ FUSED)."""
 
     @torch.no_grad()
     def __call__(self, images: np.ndarray, texts: Sequence[str]) -> dict[str, torch.Tensor]:
@@ -82,7 +101,7 @@ class FeatureSource(ABC):
         out: dict[str, list[torch.Tensor]] = {}
         for i in range(0, len(images), self.batch_size):
             feats = self._features(
-                to_float(images[i : i + self.batch_size]), list(texts[i : i + self.batch_size])
+                to_float(images[i : i + self.batch_size]), list(texts[i : i + self.batch_size]), i
             )
             for k, v in feats.items():
                 out.setdefault(k, []).append(v.detach().float().cpu())
@@ -131,7 +150,7 @@ class PixelSource(FeatureSource):
         self.name, self.stride, self.patch = name, stride, patch
         self.maps = ("rgb_s8", "rgb", f"patch{patch}")
 
-    def _features(self, x: torch.Tensor, texts: list[str]) -> dict[str, torch.Tensor]:
+    def _features(self, x: torch.Tensor, texts: list[str], start: int = 0) -> dict[str, torch.Tensor]:
         x = x - x.mean(dim=(2, 3), keepdim=True)  # (n, 3, H, W)
         n, _, h, w = x.shape
         small = F.interpolate(x, size=(max(1, h // self.stride), max(1, w // self.stride)), mode="area")
@@ -200,7 +219,7 @@ class RandomSource(FeatureSource):
         self.name, self.seed = name, seed
         self.net = RandomConvNet(seed)
 
-    def _features(self, x: torch.Tensor, texts: list[str]) -> dict[str, torch.Tensor]:
+    def _features(self, x: torch.Tensor, texts: list[str], start: int = 0) -> dict[str, torch.Tensor]:
         return self.net(x)
 
     def describe(self) -> dict:
@@ -209,69 +228,120 @@ class RandomSource(FeatureSource):
 
 # ---------------------------------------------------------------------------- model adapters
 
+NOISE_MODES = ("per-image", "shared")
 
-class BackboneSource(FeatureSource):
-    """Any `FeatureBackbone` (+ optional S2-FPN): x in [0, 1] -> backbone(x, texts) -> maps; fused = fpn(maps).
 
-    input_size: square side the backbone sees (frames are resized with the policy's own
-    `preprocess_images`); None feeds the frames at their rendered size.
-    maps: for a Robot-DIFT backbone, the U-Net taps to return (default: the backbone's own, plus
-    those the FPN reads); other backbones return their fixed `maps`.
+class EncoderSource(FeatureSource):
+    """Any registry `Encoder` (+ optional fusion, e.g. its Stage I S2-FPN): frames -> maps; fused = fpn(maps).
+
+    Frames go through the policy's own image path (`preprocess_images` to `encoder.input_size`),
+    then `encode_inputs` and `forward_inputs(inputs, texts, maps, noise)`.
+
+    maps: raw maps to return (default: the encoder's own `maps`, its `native_map` when there is no
+    fusion, and every map the fusion reads), ordered coarse to fine as the encoder lists them.
+    fpn: an `S2FPN` (its output is FUSED and the primary map), a `MapSelect` (a readout that reads
+    one raw map: that map is the primary, no FUSED), or None (primary: the encoder's native map).
+
+    A stochastic encoder (raw DIFT) gets keyed noise: image i of every call draws
+    `KeyedRandom(seed, 0, [i]).randn(noise_shape[1:], STREAM_ENCODER_NOISE)` ("per-image": frames
+    of one call get independent draws, the same frame position in two calls the same draw, so a
+    caption swap or a perturbation set is compared under common noise) or key 0 for all ("shared":
+    every frame the same draw). `set_noise` (called by `config.new_result` with the run's
+    `DiagnoseConfig.seed` / `encoder_noise`) fixes both, so every number follows from the command.
     """
 
     def __init__(
         self,
-        backbone,
+        encoder,
         fpn: nn.Module | None = None,
-        name: str = "backbone",
-        input_size: int | None = None,
+        name: str = "encoder",
         maps: Sequence[str] | None = None,
         batch_size: int = 8,
+        seed: int = 0,
+        noise: str = "per-image",
     ):
-        from robot_dift.backbone.robot_dift import RobotDiftBackbone
+        from robot_dift.readout.s2fpn import S2FPN
+        from robot_dift.readout.spatial_softmax import MapSelect
 
-        self.name, self.backbone, self.fpn, self.input_size = name, backbone.eval(), fpn, input_size
+        self.name, self.encoder, self.fpn, self.batch_size = name, encoder.eval(), fpn, batch_size
         if fpn is not None:
             fpn.eval()
-        self.batch_size = batch_size
-        self._tap_kw = isinstance(backbone, RobotDiftBackbone)
-        wanted = tuple(maps) if maps is not None else tuple(backbone.maps)
-        if fpn is not None:
-            wanted = tuple(dict.fromkeys((*wanted, *fpn.config.maps)))
-        if not self._tap_kw and maps is not None and set(maps) - set(backbone.maps):
-            raise ValueError(
-                f"{type(backbone).__name__} returns only {backbone.maps}; cannot give maps {tuple(maps)}"
-            )
-        self.maps = wanted if self._tap_kw else tuple(backbone.maps)
-        self.has_fused = fpn is not None
+        self.has_fused = isinstance(fpn, S2FPN)
+        if fpn is not None and not isinstance(fpn, S2FPN | MapSelect):
+            raise TypeError(f"fpn must be an S2FPN, a MapSelect or None; got {type(fpn).__name__}")
+        read = tuple(fpn.config.maps) if self.has_fused else (fpn.name,) if fpn is not None else ()
+        wanted = set(encoder.check_maps(maps) if maps is not None else encoder.maps) | set(read)
+        if fpn is None:
+            wanted.add(encoder.native_map)
+        self.maps = tuple(m for m in encoder.available_maps if m in wanted)
+        self._primary = None if self.has_fused else read[0] if read else encoder.native_map
+        self.set_noise(seed, noise)
+
+    @property
+    def primary(self) -> str:
+        return FUSED if self.has_fused else self._primary
+
+    @property
+    def stochastic(self) -> bool:
+        return bool(self.encoder.stochastic)
+
+    def set_noise(self, seed: int, mode: str = "per-image") -> None:
+        if mode not in NOISE_MODES:
+            raise ValueError(f"encoder noise {mode!r}; choose from {', '.join(NOISE_MODES)}")
+        self.noise_seed, self.noise_mode = int(seed), mode
+
+    def _noise(self, inputs: torch.Tensor, start: int) -> torch.Tensor | None:
+        from robot_dift.rng import STREAM_ENCODER_NOISE, KeyedRandom
+
+        shape = self.encoder.noise_shape(inputs) if self.stochastic else None
+        if shape is None:
+            return None
+        n = inputs.shape[0]
+        ids = list(range(start, start + n)) if self.noise_mode == "per-image" else [0] * n
+        return KeyedRandom(self.noise_seed, 0, ids, inputs.device).randn(shape[1:], STREAM_ENCODER_NOISE)
 
     def _prepare(self, x: torch.Tensor) -> torch.Tensor:
-        if self.input_size is None or tuple(x.shape[-2:]) == (self.input_size, self.input_size):
-            return x
-        return F.interpolate(
-            x, size=(self.input_size, self.input_size), mode="bilinear", antialias=True, align_corners=False
-        ).clamp_(0, 1)
+        from robot_dift.policy.policy import preprocess_images
 
-    def _raw(self, x: torch.Tensor, texts: list[str]) -> dict[str, torch.Tensor]:
-        x = self._prepare(x)
-        if self._tap_kw:
-            return dict(self.backbone(x, texts, maps=self.maps))
-        return dict(self.backbone(x, texts))
+        # the policy's own image path: quantise back to uint8 (exact: x came from uint8), then its resize
+        return preprocess_images((x * 255).round().to(torch.uint8), self.encoder.input_size)
 
-    def _features(self, x: torch.Tensor, texts: list[str]) -> dict[str, torch.Tensor]:
-        maps = self._raw(x, texts)
-        if self.fpn is not None:
+    def _raw(self, x: torch.Tensor, texts: list[str], start: int) -> dict[str, torch.Tensor]:
+        inputs = self.encoder.encode_inputs(self._prepare(x))
+        out = self.encoder.forward_inputs(inputs, texts, self.maps, self._noise(inputs, start))
+        return dict(out.maps)
+
+    def _features(self, x: torch.Tensor, texts: list[str], start: int = 0) -> dict[str, torch.Tensor]:
+        maps = self._raw(x, texts, start)
+        if self.has_fused:
             maps[FUSED] = self.fpn(maps)
         return maps
 
     def describe(self) -> dict:
-        d = {**super().describe(), "backbone": type(self.backbone).__name__, "input_size": self.input_size}
-        if self.fpn is not None:
-            d["fpn"] = {
-                "maps": list(self.fpn.config.maps),
-                "width": self.fpn.config.width,
-                "mode": self.fpn.config.mode,
+        enc = self.encoder
+        d = {
+            **super().describe(),
+            "primary": self.primary,
+            "encoder": enc.config.name,
+            "encoder_class": type(enc).__name__,
+            "encoder_config": enc.config.to_dict(),
+            "input_size": enc.input_size,
+            "native_map": enc.native_map,
+            "stochastic": self.stochastic,
+        }
+        if self.stochastic:
+            d["noise"] = {
+                "seed": self.noise_seed,
+                "mode": self.noise_mode,
+                "key": "robot_dift.rng.KeyedRandom(seed, 0, [image index in the call]), STREAM_ENCODER_NOISE"
+                if self.noise_mode == "per-image"
+                else "robot_dift.rng.KeyedRandom(seed, 0, [0]) for every image, STREAM_ENCODER_NOISE",
             }
+        if self.has_fused:
+            cfg = self.fpn.config
+            d["fpn"] = {"maps": list(cfg.maps), "width": cfg.width, "mode": cfg.mode}
+        elif self.fpn is not None:
+            d["readout_map"] = self.fpn.name
         return d
 
 
@@ -300,33 +370,40 @@ def readout_attention(readout, visual: torch.Tensor, text: torch.Tensor) -> tupl
     return probs, out
 
 
-class PolicySource(BackboneSource):
-    """A saved policy (`robot_dift.policy.load_policy`): its backbone, S2-FPN, readout and action head.
+class PolicySource(EncoderSource):
+    """A saved policy (`robot_dift.policy.load_policy`): its encoder, readout fusion (S2-FPN or the one
+    map a native readout reads), language readout and action head.
 
-    attention: the readout's cross-attention probabilities, mean over heads and the N_l text
-    queries, as an (N, h, w) map over the fused grid (sums to 1 per frame). Only Robot-DIFT policies
-    (S2-FPN + language readout) have it. actions: the head's DDIM trajectory for a static
-    observation (the frame repeated To times), initial noise seeded so two captions share it.
+    attention: the language readout's cross-attention probabilities, mean over heads and the N_l
+    text queries, as an (N, h, w) map over the fused grid (sums to 1 per frame). Policies with an
+    S2-FPN-family fusion and the language readout have it; a spatial-softmax readout (ResNet's
+    native) has none. actions: the head's DDIM trajectory for a static observation (the frame
+    repeated To times); the generator (encoder noise, then action noise) is seeded, so two captions share it.
     """
 
-    def __init__(self, policy, name: str = "policy", batch_size: int = 8):
+    def __init__(
+        self, policy, name: str = "policy", batch_size: int = 8, seed: int = 0, noise: str = "per-image"
+    ):
+        from robot_dift.readout.language import LanguageReadout
+
         super().__init__(
-            policy.backbone, policy.fpn, name, input_size=policy.image_size, batch_size=batch_size
+            policy.encoder,
+            policy.fpn,
+            name,
+            batch_size=batch_size,
+            seed=seed,
+            noise=noise,
         )
         self.policy = policy.eval()
-        self.has_attention = policy.fpn is not None and hasattr(policy.readout, "cross_attn")
+        self.has_attention = self.has_fused and isinstance(policy.readout, LanguageReadout)
         self.action_cameras = tuple(policy.camera_names)
-
-    def _prepare(self, x: torch.Tensor) -> torch.Tensor:
-        from robot_dift.policy.policy import preprocess_images
-
-        # the policy's own image path: quantise back to uint8, then its resize (train / eval / serve)
-        return preprocess_images((x * 255).round().to(torch.uint8), self.input_size)
 
     @torch.no_grad()
     def attention(self, images: np.ndarray, texts: Sequence[str]) -> torch.Tensor:
         if not self.has_attention:
-            raise NotImplementedError(f"policy {self.name!r} has no S2-FPN language readout")
+            raise NotImplementedError(
+                f"policy {self.name!r} has no language-readout attention (readout {type(self.policy.readout).__name__})"
+            )
         check_images(images, texts)
         fused = self(images, texts)[FUSED]  # (N, C, h, w)
         text = self.policy.readout_text(list(texts)).to(fused.dtype)  # (N, N_l, C_l)
@@ -361,10 +438,18 @@ class PolicySource(BackboneSource):
         return self.policy.predict_trajectory(obs, gen).float().cpu()  # (N, H, Da)
 
     def describe(self) -> dict:
-        return {**super().describe(), "policy": self.policy.name, "cameras": list(self.action_cameras)}
+        return {
+            **super().describe(),
+            "policy": self.policy.name,
+            "readout_kind": self.policy.config.readout_kind,
+            "readout": type(self.policy.readout).__name__,
+            "cameras": list(self.action_cameras),
+        }
 
 
 # ---------------------------------------------------------------------------- building from a spec
+
+PRESET = "tiny"  # `encoder:NAME` builds the registry entry at this preset's scale (CPU-scale diagnostics)
 
 
 def _pixels(arg: str | None, name: str) -> FeatureSource:
@@ -383,43 +468,129 @@ def _policy(arg: str | None, name: str) -> FeatureSource:
     return PolicySource(load_policy(arg), name)
 
 
-def _backbone(arg: str | None, name: str) -> FeatureSource:
-    from robot_dift.backbone.robot_dift import RobotDiftBackbone
+def export_fpn(path: str | os.PathLike, encoder) -> nn.Module | None:
+    """The S2-FPN an encoder export carries (a Stage I export: extras["fpn"] + fpn.safetensors), or None."""
+    from safetensors.torch import load_file
+
+    from robot_dift.encoders import export_extras
+    from robot_dift.hub import resolve_source
+    from robot_dift.policy.policy import FPN_FILE
     from robot_dift.readout.s2fpn import S2FPN, FPNConfig
 
+    extras = export_extras(path)
+    if not extras.get("fpn"):
+        return None
+    file = resolve_source(path, "encoder export") / f"{FPN_FILE}.safetensors"
+    if not file.is_file():
+        raise FileNotFoundError(
+            f"{path}: encoder.json records an S2-FPN but {file.name} is missing; a random S2-FPN would "
+            f"be diagnosed in its place"
+        )
+    fpn = S2FPN(FPNConfig.from_dict(extras["fpn"]), encoder.map_channels())
+    fpn.load_state_dict(load_file(str(file)))
+    return fpn
+
+
+def _backbone(arg: str | None, name: str) -> FeatureSource:
+    from robot_dift.encoders import load_encoder
+    from robot_dift.policy.policy import ENCODER_DIR, POLICY_CONFIG
+
     if not arg:
-        raise ValueError("backbone:PATH needs an exported Robot-DIFT backbone folder")
-    backbone, fpn_config, fpn_state = RobotDiftBackbone.from_pretrained(arg)
-    fpn = None
-    if fpn_config:
-        fpn = S2FPN(FPNConfig(**fpn_config), backbone.map_channels())
-        if fpn_state:
-            fpn.load_state_dict(fpn_state)
-    return BackboneSource(backbone, fpn, name)
+        raise ValueError("backbone:PATH needs an encoder export folder (e.g. a Stage I run's backbone_ema)")
+    if (Path(arg) / POLICY_CONFIG).is_file():
+        raise ValueError(
+            f"{arg} is a saved policy: use policy:{arg} (or backbone:{Path(arg) / ENCODER_DIR} for its encoder alone)"
+        )
+    encoder = load_encoder(arg)
+    return EncoderSource(encoder, export_fpn(arg, encoder), name)
+
+
+def _encoder(arg: str | None, name: str) -> FeatureSource:
+    from robot_dift.encoders import ENCODERS, build_encoder, export_config
+    from robot_dift.presets import resolve_encoder
+
+    if not arg:
+        raise ValueError(f"encoder:NAME[@SOURCE] needs a registry name: {', '.join(ENCODERS)}")
+    entry, _, source = arg.partition("@")
+    config = resolve_encoder(PRESET, entry, source or None)
+    encoder = build_encoder(config)
+    fpn = export_fpn(source, encoder) if source and export_config(source) is not None else None
+    return EncoderSource(encoder, fpn, name)
 
 
 # spec prefix -> builder(argument after the colon or None, display name)
 SOURCE_BUILDERS: dict[str, Callable[[str | None, str], FeatureSource]] = {
     "pixels": _pixels,
     "random": _random,
-    "policy": _policy,
+    "encoder": _encoder,
     "backbone": _backbone,
+    "policy": _policy,
 }
+SPEC_GRAMMAR = (
+    "[LABEL=]pixels[:STRIDE] | random[:SEED] | encoder:NAME[@SOURCE] | backbone:EXPORT | policy:PATH"
+)
 
 
-def source_name(spec: str) -> str:
-    """Display name of a spec: 'pixels', 'random:3', 'policy:<folder name>'."""
+def split_label(spec: str) -> tuple[str | None, str]:
+    """'LABEL=SPEC' -> (LABEL, SPEC); a spec without a label (no '=' before its first ':') -> (None, SPEC)."""
+    head = spec.split(":", 1)[0]
+    if "=" in head:
+        label, _, rest = spec.partition("=")
+        if not label or not rest:
+            raise ValueError(f"feature source {spec!r}: LABEL=SPEC needs both a label and a spec")
+        return label, rest
+    return None, spec
+
+
+def _path_name(path: str, parts: int = 1) -> str:
+    return "/".join(Path(path.rstrip(os.sep)).parts[-parts:])
+
+
+def source_name(spec: str, parts: int = 1) -> str:
+    """Display name of a spec: its LABEL, else 'pixels', 'random:3', 'encoder:dift@<folder>',
+    'backbone:<folder>', 'policy:<folder>' (`parts` trailing path components)."""
+    label, spec = split_label(spec)
+    if label:
+        return label
     prefix, _, arg = spec.partition(":")
     if prefix in ("policy", "backbone") and arg:
-        return f"{prefix}:{Path(arg.rstrip(os.sep)).name}"
+        return f"{prefix}:{_path_name(arg, parts)}"
+    if prefix == "encoder" and "@" in arg:
+        entry, _, source = arg.partition("@")
+        return f"encoder:{entry}@{_path_name(source, parts)}"
     return spec
 
 
+def source_names(specs: Sequence[str]) -> list[str]:
+    """Display names of several specs, unique: colliding names take more trailing path components
+    (runs/a/backbone_ema and runs/b/backbone_ema -> backbone:a/backbone_ema, backbone:b/backbone_ema)."""
+    specs = list(specs)
+    parts = [1] * len(specs)
+    for _ in range(64):
+        names = [source_name(s, p) for s, p in zip(specs, parts, strict=True)]
+        clash = [i for i, n in enumerate(names) if names.count(n) > 1]
+        if not clash:
+            return names
+        grown = False
+        for i in clash:
+            if source_name(specs[i], parts[i] + 1) != names[i]:
+                parts[i] += 1
+                grown = True
+        if not grown:
+            break
+    dup = sorted({n for n in names if names.count(n) > 1})
+    raise ValueError(f"feature sources repeat: {dup}; drop the duplicate or name them LABEL=SPEC")
+
+
 def load_source(spec: str, name: str | None = None) -> FeatureSource:
-    """Build a source from 'pixels', 'random[:SEED]', 'policy:PATH' or 'backbone:PATH'."""
-    prefix, _, arg = spec.partition(":")
+    """Build a source from a spec (`SPEC_GRAMMAR`)."""
+    label, bare = split_label(spec)
+    prefix, _, arg = bare.partition(":")
     if prefix not in SOURCE_BUILDERS:
-        raise ValueError(
-            f"unknown feature source {spec!r}; use one of {', '.join(f'{p}[:ARG]' for p in SOURCE_BUILDERS)}"
-        )
+        raise ValueError(f"unknown feature source {bare!r}; use {SPEC_GRAMMAR}")
     return SOURCE_BUILDERS[prefix](arg or None, name or source_name(spec))
+
+
+def load_sources(specs: Sequence[str]) -> list[FeatureSource]:
+    """Sources for several specs, with unique display names (`source_names`)."""
+    return [load_source(s, n) for s, n in zip(specs, source_names(specs), strict=True)]

@@ -61,6 +61,8 @@ def features_of(
         config.size,
         config.split,
         config.layout_seed,
+        config.seed,  # stochastic encoders' noise
+        config.encoder_noise,
     )
     if key not in _CACHE or _CACHE[key][0] is not source:
         log(kind, f"{source.name}: features of {len(images)} frames")
