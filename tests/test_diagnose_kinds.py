@@ -5,12 +5,14 @@ import json
 import numpy as np
 import pytest
 import torch
+from helpers import tiny_policy
 
 from robot_dift.diagnose import KINDS, kind_functions
 from robot_dift.diagnose.config import DiagnoseConfig, json_ready
 from robot_dift.diagnose.correspondence import FramePair, match_pair
-from robot_dift.diagnose.features import BackboneSource, PixelSource, PolicySource, RandomSource
+from robot_dift.diagnose.features import EncoderSource, PixelSource, PolicySource, RandomSource
 from robot_dift.diagnose.groundtruth import Scene
+from robot_dift.encoders import build_encoder
 
 TINY = dict(
     tasks=("button-press-v3",),
@@ -30,20 +32,18 @@ TINY = dict(
 
 
 @pytest.fixture(scope="module")
-def sources():
-    from robot_dift.backbone.robot_dift import RobotDiftBackbone
-    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
-    from robot_dift.presets import get_preset, resolve_sd_source
-    from robot_dift.readout.s2fpn import S2FPN, FPNConfig
+def sources(tiny_folder):
+    from robot_dift.presets import resolve_encoder
 
     torch.manual_seed(0)
-    backbone = RobotDiftBackbone.from_source(resolve_sd_source(get_preset("tiny")))
-    fpn = S2FPN(FPNConfig(width=32, groups=8), backbone.map_channels())
-    policy = RobotDiftPolicy(PolicyConfig(preset="tiny")).eval()
+    policy = tiny_policy().eval()
+    stage1 = tiny_policy().eval()  # stands in for a Stage I export: encoder + S2-FPN
+    dift = build_encoder(resolve_encoder("tiny", "dift", str(tiny_folder)))
     return [
         PixelSource(),
         RandomSource(),
-        BackboneSource(backbone, fpn, "tiny-backbone", input_size=64),
+        EncoderSource(stage1.encoder, stage1.fpn, "tiny-backbone"),
+        EncoderSource(dift, None, "tiny-dift"),
         PolicySource(policy, "tiny-policy"),
     ]
 
@@ -93,7 +93,8 @@ def test_caption_and_spatial_readings(sources):
 def test_matching_a_frame_against_itself(sources):
     """At pixel-centre query points the true pixel always reaches the best cosine (1.0), for every
     source; where features are unique (random net, tiny backbone) that makes PCK@1 exactly 1.
-    Raw RGB is not unique (many pixels share a colour): its self-match PCK is < 1 by ties alone."""
+    Raw RGB is not unique (many pixels share a colour): its self-match PCK is < 1 by ties alone.
+    Raw DIFT is a self-match only under shared noise; with per-image draws the frame differs from itself."""
     with Scene("peg-insert-side-v3", size=64) as scene:
         frame = scene.render("corner")
         pts = scene.sample_visible("corner", 16, seed=0)
@@ -102,7 +103,13 @@ def test_matching_a_frame_against_itself(sources):
     from robot_dift.diagnose import metrics
 
     for src in sources:
+        if src.stochastic:
+            src.set_noise(0, "per-image")
+            noisy = src(np.stack([frame, frame]), ["insert the peg"] * 2)[src.primary]
+            assert not torch.allclose(noisy[0], noisy[1], atol=1e-3)
+            src.set_noise(0, "shared")
         maps = src(np.stack([frame, frame]), ["insert the peg"] * 2)
+        src.set_noise(0, "per-image")
         matched = match_pair(maps, 0, 1, pair)
         for name, fmap in maps.items():
             h, w = frame.shape[:2]
