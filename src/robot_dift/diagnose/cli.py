@@ -310,8 +310,11 @@ def summary_markdown(results: dict[str, dict]) -> str:
         notes = [n for e in result["encoders"].values() for n in e.get("notes", [])] + result.get("notes", [])
         if kind == "perturbation":
             for task, gt in result["ground_truth"].items():
+                px = gt["px_per_mm"]
+                scale = ", ".join(f"{m:g} mm = {m * px:.2f} px" for m in cfg["perturb_mm"])
                 notes.append(
-                    f"{task}: {gt['px_per_mm']:.3f} px per mm of translation at this camera and size"
+                    f"{task}: {px:.3f} px per mm of translation at this camera and size ({scale}; "
+                    f"report px beside mm: below 1 px a small change is no feature failure)"
                 )
         if kind == "correspondence":
             for task, gt in result["ground_truth"].items():

@@ -53,6 +53,7 @@ TASK_OBJECTS: dict[str, str] = {
     "coffee-button-v3": "cmbutton",
     "dial-turn-v3": "dial",
     "door-close-v3": "door_link",
+    "door-lock-v3": "lock_link",
     "door-open-v3": "door_link",
     "drawer-close-v3": "drawer_link",
     "drawer-open-v3": "drawer_link",
