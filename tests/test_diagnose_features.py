@@ -135,11 +135,19 @@ def test_raw_dift_noise_is_keyed_by_seed_and_image_position(tiny_folder, images)
         src.set_noise(0, "bad")
 
 
-def test_registry_encoders_at_the_tiny_preset(images):
+def test_registry_encoders_at_the_tiny_preset(images, tiny_folder):
     dift = load_source("encoder:dift")  # the tiny random SD folder
     assert dift.stochastic and dift.describe()["input_size"] == 64
     resnet = load_source("encoder:resnet18-gn")
     assert resnet.primary == "res4" and resnet(images, ["x"] * 3)["res4"].ndim == 4
+    n2 = load_source(f"encoder:dift@{tiny_folder}#ensemble_size=2;timestep=100")  # like the grid's dift-n8
+    assert n2.encoder.config.ensemble_size == 2 and n2.encoder.config.timestep == 100
+    assert n2.name == f"encoder:dift@{Path(tiny_folder).name}#ensemble_size=2;timestep=100"
+    assert n2(images[:1], ["x"])["us6"].shape == (1, 64, 8, 8)
+    with pytest.raises(ValueError, match="write KEY=VALUE"):
+        load_source("encoder:dift#ensemble_size")
+    with pytest.raises(ValueError, match="bad field in \\['ensemble'\\].*fields: source"):
+        load_source("encoder:dift#ensemble=2")
     with pytest.raises(KeyError, match="unknown encoder .dinov22."):
         load_source("encoder:dinov22")
 

@@ -7,8 +7,8 @@
 Each kind writes DIR/KIND.json ({"kind", "config", "encoders": {name: {metric: value, "maps":
 {map: {metric: value}}}}, ...}) and DIR/KIND.png; `all` runs every kind and writes DIR/summary.md.
 Encoders (comma-separated, each `[LABEL=]SPEC`): `pixels` and `random[:SEED]` (the reference rows:
-raw pixels and a frozen random network; always added when absent), `encoder:NAME[@SOURCE]` (a
-registry encoder at the tiny preset; SOURCE: a teacher/SD folder or an export), `backbone:EXPORT`
+raw pixels and a frozen random network; always added when absent), `encoder:NAME[@SOURCE][#K=V]` (a
+registry encoder at the tiny preset; SOURCE: a teacher/SD folder or an export; K=V: config fields), `backbone:EXPORT`
 (any encoder export, with its S2-FPN when it carries one) and `policy:PATH` (a saved policy).
 Every frame, point set and encoder-noise draw follows from the options (layouts:
 --split/--episodes/--layout-seed; points and raw DIFT's noise: --seed, --encoder-noise), all

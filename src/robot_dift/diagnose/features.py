@@ -10,10 +10,11 @@ Specs, `[LABEL=]KIND[:ARG]` (LABEL names the row; default: the spec, with folder
 
     pixels[:STRIDE]           raw pixels: rgb, rgb_s8 (STRIDE x area-downsampled), patch5 (primary)
     random[:SEED]             a frozen random 3-stage conv net + random S2-FPN (architecture alone)
-    encoder:NAME[@SOURCE]     a registry encoder at the tiny preset (`resolve_encoder("tiny", NAME,
-                              SOURCE)`): random weights / the tiny random SD folder, or SOURCE's
-                              weights (an SD/teacher folder for dift, dift-clean, robot-dift; an
-                              export folder, whose S2-FPN is then the fused map)
+    encoder:NAME[@SOURCE][#K=V;..]  a registry encoder at the tiny preset (`resolve_encoder("tiny",
+                              NAME, SOURCE, **{K: V})`): random weights / the tiny random SD folder,
+                              or SOURCE's weights (an SD/teacher folder for dift, dift-clean,
+                              robot-dift; an export folder, whose S2-FPN is then the fused map);
+                              K=V set config fields, e.g. #ensemble_size=8 (values parsed as JSON)
     backbone:EXPORT           any encoder export (`load_encoder`), with the S2-FPN a Stage I export carries
     policy:PATH               a saved policy: its encoder, fusion, readout attention and actions
 
@@ -505,14 +506,43 @@ def _backbone(arg: str | None, name: str) -> FeatureSource:
     return EncoderSource(encoder, export_fpn(arg, encoder), name)
 
 
+def encoder_fields(text: str) -> dict[str, object]:
+    """'ensemble_size=8;timestep=261' -> {"ensemble_size": 8, "timestep": 261} (values as JSON when
+    they parse as JSON, else strings)."""
+    import json
+
+    fields: dict[str, object] = {}
+    for item in filter(None, (t.strip() for t in text.split(";"))):
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"encoder field {item!r}: write KEY=VALUE (several joined by ';')")
+        try:
+            fields[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            fields[key.strip()] = value
+    return fields
+
+
 def _encoder(arg: str | None, name: str) -> FeatureSource:
     from robot_dift.encoders import ENCODERS, build_encoder, export_config
     from robot_dift.presets import resolve_encoder
 
     if not arg:
-        raise ValueError(f"encoder:NAME[@SOURCE] needs a registry name: {', '.join(ENCODERS)}")
+        raise ValueError(f"encoder:NAME[@SOURCE][#K=V;...] needs a registry name: {', '.join(ENCODERS)}")
+    arg, _, extra = arg.partition("#")
     entry, _, source = arg.partition("@")
-    config = resolve_encoder(PRESET, entry, source or None)
+    fields = encoder_fields(extra)
+    try:
+        config = resolve_encoder(PRESET, entry, source or None, **fields)
+    except TypeError as err:  # a field the config class does not have
+        import dataclasses
+
+        from robot_dift.encoders import get_spec
+
+        known = [f.name for f in dataclasses.fields(get_spec(entry).config_class) if f.name != "name"]
+        raise ValueError(
+            f"encoder:{entry}: bad field in {sorted(fields)} ({err}); fields: {', '.join(known)}"
+        ) from err
     encoder = build_encoder(config)
     fpn = export_fpn(source, encoder) if source and export_config(source) is not None else None
     return EncoderSource(encoder, fpn, name)
@@ -527,7 +557,8 @@ SOURCE_BUILDERS: dict[str, Callable[[str | None, str], FeatureSource]] = {
     "policy": _policy,
 }
 SPEC_GRAMMAR = (
-    "[LABEL=]pixels[:STRIDE] | random[:SEED] | encoder:NAME[@SOURCE] | backbone:EXPORT | policy:PATH"
+    "[LABEL=]pixels[:STRIDE] | random[:SEED] | encoder:NAME[@SOURCE][#KEY=VALUE[;KEY=VALUE]] | "
+    "backbone:EXPORT | policy:PATH"
 )
 
 
@@ -556,8 +587,9 @@ def source_name(spec: str, parts: int = 1) -> str:
     if prefix in ("policy", "backbone") and arg:
         return f"{prefix}:{_path_name(arg, parts)}"
     if prefix == "encoder" and "@" in arg:
+        arg, hash_, extra = arg.partition("#")
         entry, _, source = arg.partition("@")
-        return f"encoder:{entry}@{_path_name(source, parts)}"
+        return f"encoder:{entry}@{_path_name(source, parts)}{hash_}{extra}"
     return spec
 
 
