@@ -70,7 +70,8 @@ class QuickstartConfig:
     noise_samples: int = 4
     reference_width: int = 32  # ResNet-18 layout at half width ("ResNet-18/2"); 64 = full ResNet-18
     ddim_steps: int = 8
-    eval_episodes: int = 20
+    eval_episodes: int = 50  # held-out layouts per target task (the paper's 50)
+    eval_batch_episodes: int = 8  # episodes a worker plans for in one policy call
     eval_max_steps: int = 250
     workers: int = 2
     seed: int = 0
@@ -328,6 +329,7 @@ def step_eval(cfg: QuickstartConfig, paths: dict, key: str, workers: int) -> dic
         seed=cfg.seed,
         out_dir=paths["eval"] / key,
         workers=workers,
+        batch_episodes=cfg.eval_batch_episodes,
         max_steps=cfg.eval_max_steps,
         policy_name=policy_names(cfg)[key],
         progress=True,
