@@ -79,7 +79,7 @@ def test_deterministic_encoders_are_bitwise_deterministic(name, tiny_folder, mon
     encoder = build_encoder(_config(name, tiny_folder, monkeypatch)).freeze()
     a, b = _run(encoder), _run(encoder)  # stochastic ones: the same noise
     assert all(torch.equal(a[k], b[k]) for k in a)
-    assert encoder.maps_cacheable == (not encoder.stochastic)
+    assert encoder.maps_cacheable  # frozen: deterministic maps, or a stochastic one's fixed noise draws
     assert encoder.stochastic == (name in ("dift", "sit"))
     if encoder.stochastic:
         c = _run(encoder, seed=1)

@@ -356,3 +356,24 @@ def test_non_finite_steps_are_skipped_and_counted(demo_file, tmp_path, monkeypat
     assert all(torch.equal(step1[k], step2[k]) for k in step1)  # the NaN step changed nothing
     assert all(torch.isfinite(v).all() for v in step3.values())
     assert any(not torch.equal(step2[k], step3[k]) for k in step2)  # the next finite step trained
+
+
+def test_stochastic_frozen_encoder_caches_noise_draws_and_reads_one_per_image(demo_file, tmp_path):
+    from robot_dift.constants import OBS_FEATURES
+    from robot_dift.train.stages import select_noise_draws
+
+    cfg = _cfg(demo_file, tmp_path / "dift", "stage2", {"run.steps": 2, "data.noise_draws": 3}, encoder="dift")
+    summary = train(cfg, progress=False)
+    assert summary["feature_cache"] == "maps"
+    from safetensors import safe_open
+
+    files = sorted((tmp_path / "dift" / "cache").rglob("episode_*.safetensors"))
+    with safe_open(str(files[0]), "pt") as f:
+        assert f.get_tensor("us8").shape[1] == 3  # (T, K=3, C, H, W)
+    maps = {"us8": torch.arange(2 * 2 * 2 * 3, dtype=torch.float32).reshape(2, 2, 2, 3, 1, 1, 1).expand(-1, -1, -1, -1, 4, 2, 2)}
+    picked = select_noise_draws({OBS_FEATURES: maps}, KeyedRandom(0, 5, [0, 1]))[OBS_FEATURES]["us8"]
+    assert picked.shape == (2, 2, 2, 4, 2, 2)
+    again = select_noise_draws({OBS_FEATURES: maps}, KeyedRandom(0, 5, [0, 1]))[OBS_FEATURES]["us8"]
+    assert torch.equal(picked, again)  # keyed: the same step reads the same draws
+    draw = (picked[..., 0, 0, 0] - maps["us8"][:, :, :, 0, 0, 0, 0])  # which draw each image read
+    assert set(draw.flatten().tolist()) <= {0.0, 1.0, 2.0}

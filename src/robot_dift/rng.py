@@ -24,6 +24,7 @@ STREAM_ACTION_TIMESTEP = 1
 STREAM_TAU = 2
 STREAM_TAU_NOISE = 3
 STREAM_ENCODER_NOISE = 4
+STREAM_FEATURE_DRAW = 5  # which cached noise draw of a stochastic frozen encoder a step reads
 
 
 def key(seed: int, step: int, index: int, stream: int) -> int:

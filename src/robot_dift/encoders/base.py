@@ -188,8 +188,9 @@ class Encoder(nn.Module, ABC):
 
     @property
     def maps_cacheable(self) -> bool:
-        """Frozen and deterministic: its maps can be computed once per frame and cached."""
-        return self.frozen and not self.stochastic
+        """Frozen and each frame's maps a function of that frame alone: computed once per frame and
+        cached (a stochastic encoder's for a fixed set of noise draws; see train/stages.py)."""
+        return self.frozen
 
     def fingerprint_module(self) -> nn.Module:
         """The module whose weights decide the maps (hashed to key feature caches)."""

@@ -53,6 +53,9 @@ class DataConfig(Config):
     cameras: tuple[str, ...] | None = None  # None: the first dataset's cameras
     feature_cache: bool = True  # cache frozen parts per frame: encoder inputs (VAE latents) / frozen maps
     cache_dir: str | None = None  # default: <out>/cache
+    # a frozen stochastic encoder (raw DIFT): noise draws whose maps are cached per frame; each training
+    # step reads one of them per image (keyed), evaluation draws fresh noise every plan
+    noise_draws: int = 4
 
     def __post_init__(self):
         paths = (self.paths,) if isinstance(self.paths, str) else self.paths
@@ -61,6 +64,8 @@ class DataConfig(Config):
             raise ValueError("no training data: give at least one dataset path")
         if self.cameras is not None:
             set_frozen(self, "cameras", tuple(self.cameras))
+        if self.noise_draws < 1:
+            raise ValueError(f"noise_draws={self.noise_draws} must be >= 1")
 
 
 @dataclass(frozen=True)

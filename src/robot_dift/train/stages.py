@@ -27,6 +27,7 @@ continues exactly (step, lambda(t), LR, EMA, data order, optimiser state).
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -44,7 +45,7 @@ from robot_dift.data.windows import WindowConfig, WindowedDataset, collate_windo
 from robot_dift.io_utils import write_json_atomic
 from robot_dift.policy.ema import make_ema
 from robot_dift.policy.policy import RobotDiftPolicy, preprocess_images
-from robot_dift.rng import KeyedRandom
+from robot_dift.rng import STREAM_FEATURE_DRAW, KeyedRandom
 from robot_dift.train.config import TrainConfig
 from robot_dift.train.runner import CONFIG_FILE, StepRunner
 
@@ -62,6 +63,22 @@ def global_batch_indices(step: int, num_samples: int, batch_size: int, seed: int
     return np.asarray(out, dtype=np.int64)
 
 
+def select_noise_draws(batch: dict, rng: KeyedRandom) -> dict:
+    """Cached maps of a stochastic encoder hold K noise draws per image, {map: (B, To, V, K, C, H, W)}:
+    read one draw per image, keyed by (seed, step, sample, image), as if that noise had been drawn now."""
+    features = batch.get(OBS_FEATURES)
+    if features is None or next(iter(features.values())).ndim != 7:
+        return batch
+    b, to, v, k = next(iter(features.values())).shape[:4]
+    pick = rng.expand(to * v).randint(0, k, STREAM_FEATURE_DRAW).cpu().reshape(b, to, v)  # (B, To, V)
+    index = pick[..., None, None, None, None]  # (B, To, V, 1, 1, 1, 1)
+    chosen = {
+        name: m.gather(3, index.expand(-1, -1, -1, 1, *m.shape[4:])).squeeze(3)
+        for name, m in features.items()
+    }  # {map: (B, To, V, C, H, W)}
+    return {**batch, OBS_FEATURES: chosen}
+
+
 class TrainModule(nn.Module):
     """The policy (+ the encoder's Stage I alignment); forward = the stage's loss on one micro-batch."""
 
@@ -74,6 +91,7 @@ class TrainModule(nn.Module):
     ) -> tuple[torch.Tensor, dict[str, Any]]:
         cfg = self.config
         rng = KeyedRandom(cfg.run.seed, step, sample_ids, self.policy.device)
+        batch = select_noise_draws(batch, rng)
         extra = self.distiller.maps if self.distiller is not None else ()
         loss_policy, features = self.policy.compute_loss(batch, rng=rng, extra_maps=extra)
         logs: dict[str, Any] = {"loss/policy": loss_policy.detach()}
@@ -140,8 +158,9 @@ def build_train_module(cfg: TrainConfig, readers) -> tuple[TrainModule, TrainCon
 
 
 def cache_mode(cfg: TrainConfig, policy: RobotDiftPolicy) -> str:
-    """What is cached per frame: "maps" (a frozen, deterministic encoder's maps), "inputs" (a frozen
-    costly input stage, e.g. VAE latents), or "none"."""
+    """What is cached per frame: "maps" (a frozen encoder's maps; for a stochastic one, those of
+    `data.noise_draws` fixed noise draws, one read per image and step), "inputs" (a frozen costly
+    input stage, e.g. VAE latents, under a trained encoder), or "none"."""
     if not cfg.data.feature_cache:
         return "none"
     if policy.encoder.maps_cacheable:
@@ -176,11 +195,11 @@ def build_datasets(cfg: TrainConfig, policy: RobotDiftPolicy, readers, accelerat
                 {"image_size": size, "input_size": encoder.input_size, "inputs": type(encoder).__name__},
             )
         elif mode == "maps":
+            preprocess = {"image_size": size, "maps": list(policy.read_maps), "text": "instruction"}
+            if encoder.stochastic:
+                preprocess["noise_draws"] = cfg.data.noise_draws
             cache = FrameFeatureCache(
-                cache_root,
-                reader.fingerprint,
-                model_fingerprint(encoder.fingerprint_module()),
-                {"image_size": size, "maps": list(policy.read_maps), "text": "instruction"},
+                cache_root, reader.fingerprint, model_fingerprint(encoder.fingerprint_module()), preprocess
             )
             key = OBS_FEATURES
         if cache is not None:
@@ -206,17 +225,35 @@ def _build_cache(
         cache.build(reader, encode, cameras, batch_size=64, progress=progress)
         return
     maps = policy.read_maps
+    encoder = policy.encoder
+    draws = cache.preprocess.get("noise_draws")  # a stochastic encoder: K fixed draws per frame
     for episode in range(reader.num_episodes):  # maps conditioned on each episode's own instruction
         caption = reader.instruction(episode)
+        for cam in cameras:  # one noise stream per (episode, camera), read in frame order: resumable
+            g = torch.Generator().manual_seed(
+                int(hashlib.blake2b(f"{episode}/{cam}".encode(), digest_size=7).hexdigest(), 16)
+            )
 
-        def encode(frames: np.ndarray, caption: str = caption) -> dict[str, torch.Tensor]:
-            x = preprocess_images(resize_frames(frames, (size, size)), policy.encoder.input_size)
-            out = policy.encoder(x.to(policy.device), [caption] * len(x), maps=maps)
-            return {k: v.cpu() for k, v in out.items()}
+            def encode(frames: np.ndarray, caption: str = caption, g=g) -> dict[str, torch.Tensor]:
+                x = preprocess_images(resize_frames(frames, (size, size)), encoder.input_size).to(
+                    policy.device
+                )
+                inputs = encoder.encode_inputs(x)
+                texts = [caption] * len(x)
+                if not draws:
+                    return {k: v.cpu() for k, v in encoder.forward_inputs(inputs, texts, maps).maps.items()}
+                shape = encoder.noise_shape(inputs)
+                outs = [
+                    encoder.forward_inputs(
+                        inputs, texts, maps, torch.randn(shape, generator=g).to(inputs)
+                    ).maps
+                    for _ in range(draws)
+                ]
+                return {k: torch.stack([o[k] for o in outs], dim=1).cpu() for k in maps}  # (n, K, C, H, W)
 
-        cache.build(
-            reader, encode, cameras, batch_size=64, progress=progress and episode == 0, episodes=[episode]
-        )
+            cache.build(
+                reader, encode, [cam], batch_size=64, progress=progress and episode == 0, episodes=[episode]
+            )
 
 
 def make_accelerator(cfg: TrainConfig):
