@@ -84,7 +84,8 @@ def served(args: argparse.Namespace) -> contextlib.AbstractContextManager:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    from robot_dift.sim.base import EnvConfig, make_env
+    from robot_dift.sim.base import EnvConfig
+    from robot_dift.sim.registry import make_env
 
     with served(args) as (host, port), PolicyClient(host, port, wait_for_server_s=30) as client:
         meta = client.get_server_metadata()

@@ -63,7 +63,9 @@ def _source(name, exports, monkeypatch):
 
 
 @pytest.mark.parametrize("name", sorted(ENCODERS))
-def test_every_encoder_trains_exports_reloads_evaluates_and_serves(name, demo_file, exports, tmp_path, monkeypatch):
+def test_every_encoder_trains_exports_reloads_evaluates_and_serves(
+    name, demo_file, exports, tmp_path, monkeypatch
+):
     from robot_dift.eval.rollout import evaluate
     from robot_dift.serve.client import PolicyClient
     from robot_dift.serve.server import ServerConfig, serve_in_background
@@ -77,7 +79,12 @@ def test_every_encoder_trains_exports_reloads_evaluates_and_serves(name, demo_fi
         encoder=name,
         encoder_source=_source(name, exports, monkeypatch),
         readout_kind=readout,
-        overrides={"run.steps": 3, "optim.batch_size": 2, "run.tracker": "none", "policy.head.num_inference_steps": 2},
+        overrides={
+            "run.steps": 3,
+            "optim.batch_size": 2,
+            "run.tracker": "none",
+            "policy.head.num_inference_steps": 2,
+        },
     )
     job = TrainJob(cfg, progress=False)
     summary = job.run()

@@ -35,7 +35,8 @@ class RecordingEnv:
 
 
 def test_metaworld_episode_over_loopback():
-    from robot_dift.sim.base import EnvConfig, make_env
+    from robot_dift.sim.base import EnvConfig
+    from robot_dift.sim.registry import make_env
 
     config = DummyPolicyConfig(
         camera_names=("corner", "gripperPOV"), image_size=48, use_state=True, state_dim=4

@@ -6,9 +6,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from robot_dift.sim.base import EnvConfig, SimulatorUnavailableError, make_env
+from robot_dift.sim.base import EnvConfig, SimulatorUnavailableError
 from robot_dift.sim.instructions import METAWORLD_INSTRUCTIONS, task_of_instruction
 from robot_dift.sim.layouts import SPLIT_SPAN, layout_seed, split_of_seed
+from robot_dift.sim.registry import make_env
 from robot_dift.sim.render import METAWORLD_CAMERAS, orient_image, project_points
 
 

@@ -362,7 +362,9 @@ def test_stochastic_frozen_encoder_caches_noise_draws_and_reads_one_per_image(de
     from robot_dift.constants import OBS_FEATURES
     from robot_dift.train.stages import select_noise_draws
 
-    cfg = _cfg(demo_file, tmp_path / "dift", "stage2", {"run.steps": 2, "data.noise_draws": 3}, encoder="dift")
+    cfg = _cfg(
+        demo_file, tmp_path / "dift", "stage2", {"run.steps": 2, "data.noise_draws": 3}, encoder="dift"
+    )
     summary = train(cfg, progress=False)
     assert summary["feature_cache"] == "maps"
     from safetensors import safe_open
@@ -370,10 +372,14 @@ def test_stochastic_frozen_encoder_caches_noise_draws_and_reads_one_per_image(de
     files = sorted((tmp_path / "dift" / "cache").rglob("episode_*.safetensors"))
     with safe_open(str(files[0]), "pt") as f:
         assert f.get_tensor("us8").shape[1] == 3  # (T, K=3, C, H, W)
-    maps = {"us8": torch.arange(2 * 2 * 2 * 3, dtype=torch.float32).reshape(2, 2, 2, 3, 1, 1, 1).expand(-1, -1, -1, -1, 4, 2, 2)}
+    maps = {
+        "us8": torch.arange(2 * 2 * 2 * 3, dtype=torch.float32)
+        .reshape(2, 2, 2, 3, 1, 1, 1)
+        .expand(-1, -1, -1, -1, 4, 2, 2)
+    }
     picked = select_noise_draws({OBS_FEATURES: maps}, KeyedRandom(0, 5, [0, 1]))[OBS_FEATURES]["us8"]
     assert picked.shape == (2, 2, 2, 4, 2, 2)
     again = select_noise_draws({OBS_FEATURES: maps}, KeyedRandom(0, 5, [0, 1]))[OBS_FEATURES]["us8"]
     assert torch.equal(picked, again)  # keyed: the same step reads the same draws
-    draw = (picked[..., 0, 0, 0] - maps["us8"][:, :, :, 0, 0, 0, 0])  # which draw each image read
+    draw = picked[..., 0, 0, 0] - maps["us8"][:, :, :, 0, 0, 0, 0]  # which draw each image read
     assert set(draw.flatten().tolist()) <= {0.0, 1.0, 2.0}

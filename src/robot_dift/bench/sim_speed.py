@@ -38,7 +38,8 @@ CAMERAS = ("corner", "gripperPOV")
 # ---------------------------------------------------------------------------- env steps/s
 def _step_loop(task: str, size: int, steps: int, render: bool, barrier=None, seed: int = 0) -> dict:
     """Step one env `steps` times with random actions (after 20 warm-up steps); returns timings."""
-    from robot_dift.sim.base import EnvConfig, make_env
+    from robot_dift.sim.base import EnvConfig
+    from robot_dift.sim.registry import make_env
 
     env = make_env(EnvConfig(task, cameras=CAMERAS, image_size=size, render_images=render, max_steps=500))
     rng = np.random.default_rng(seed)

@@ -175,7 +175,8 @@ def _worker_init(policy_factory: PolicyFactory, device: str | None, threads: int
 
 def _worker_env(task: str, slot: int, config: EvalConfig):
     """The worker's environment for (task, slot): one instance per concurrently running episode."""
-    from robot_dift.sim.base import EnvConfig, make_env
+    from robot_dift.sim.base import EnvConfig
+    from robot_dift.sim.registry import make_env
 
     envs = _WORKER["envs"]
     if (task, slot) not in envs:

@@ -1,4 +1,5 @@
-"""What every simulator adapter shares: its config, its observation contract, and `make_env`.
+"""What every simulator adapter shares: its config and its observation contract (`make_env` lives in
+`robot_dift.sim.registry`).
 
 Every adapter (MetaWorld, LIBERO, RoboCasa) is a `gymnasium.Env` whose observations are
 
@@ -66,24 +67,6 @@ class EnvConfig:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps=}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed=}")
-
-
-def make_env(config: EnvConfig):
-    """Build the adapter for `config.task` (imports the simulator only when it is needed)."""
-    backend = backend_of(config.task)
-    if backend == "metaworld":
-        from robot_dift.sim.metaworld_env import MetaWorldEnv
-
-        return MetaWorldEnv(config)
-    if backend == "libero":
-        from robot_dift.sim.libero_env import LiberoEnv
-
-        return LiberoEnv(config)
-    if backend == "robocasa":
-        from robot_dift.sim.robocasa_env import RoboCasaEnv
-
-        return RoboCasaEnv(config)
-    raise ValueError(f"no simulator adapter for backend {backend!r} (task {config.task!r})")
 
 
 def require_module(module: str, install_hint: str, simulator: str):

@@ -21,13 +21,12 @@ from __future__ import annotations
 
 import difflib
 import os
-from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 from robot_dift.sim.base import EnvConfig, SimulatorUnavailableError, require_module
 from robot_dift.sim.layouts import layout_seed
+from robot_dift.sim.robosuite_base import RobosuiteEnv
 
 SETTLE_STEPS = 10
 _NOOP = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
@@ -42,15 +41,14 @@ def _libero_modules():
     return benchmark, libero_root.get_libero_path, envs.OffScreenRenderEnv
 
 
-class LiberoEnv(gym.Env):
+class LiberoEnv(RobosuiteEnv):
     """One LIBERO task with the observation contract of `robot_dift.sim.base`."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    simulator = "LIBERO"
+    terminate_on_success = True  # LIBERO's episodes end at success
 
     def __init__(self, config: EnvConfig):
         benchmark, get_libero_path, OffScreenRenderEnv = _libero_modules()
-        self.config = config
-        self.task = config.task
         suite_name, task_name = config.task.split("/", 1)
         suites = benchmark.get_benchmark_dict()
         if suite_name not in suites:
@@ -64,7 +62,6 @@ class LiberoEnv(gym.Env):
             )
         self._task_id = names.index(task_name)
         task = suite.get_task(self._task_id)
-        self.instruction = str(task.language)
         bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
         assets = get_libero_path("assets")
         for what, path in (("task file (bddl)", bddl), ("asset folder", assets)):
@@ -75,38 +72,15 @@ class LiberoEnv(gym.Env):
                     f"or point ~/.libero/config.yaml at a copy."
                 )
         self._init_states = suite.get_task_init_states(self._task_id) if config.split == "eval" else None
-        self.camera_names = tuple(config.cameras)
-        self.image_size = config.image_size
-        self._env = OffScreenRenderEnv(
+        env = OffScreenRenderEnv(
             bddl_file_name=bddl,
-            camera_names=list(self.camera_names),
-            camera_heights=self.image_size,
-            camera_widths=self.image_size,
+            camera_names=list(config.cameras),
+            camera_heights=config.image_size,
+            camera_widths=config.image_size,
         )
-        self.action_dim = 7
-        self.state_dim = 9
-        s = self.image_size
-        self.observation_space = gym.spaces.Dict(
-            {
-                "images": gym.spaces.Dict(
-                    {cam: gym.spaces.Box(0, 255, (s, s, 3), np.uint8) for cam in self.camera_names}
-                ),
-                "state": gym.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
-                "instruction": gym.spaces.Text(max_length=512),
-            }
-        )
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
-        self._raw: dict | None = None
-        self._steps = 0
-        self._next_episode = 0
+        self._setup(config, env, -np.ones(7), np.ones(7), str(task.language))
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        options = dict(options or {})
-        episode = options.pop("episode", None)
-        if options or seed is not None:
-            raise ValueError("LiberoEnv.reset takes only options={'episode': i}")
-        episode = self._next_episode if episode is None else int(episode)
-        self._next_episode = episode + 1
+    def _reset_env(self, episode: int) -> tuple[dict, int | None]:
         if self._init_states is not None:
             if episode >= len(self._init_states):
                 raise ValueError(
@@ -114,47 +88,20 @@ class LiberoEnv(gym.Env):
                     f"episode {episode} does not exist"
                 )
             self._env.reset()
-            raw = self._env.set_init_state(self._init_states[episode])
-            seed_used = None
+            raw, seed_used = self._env.set_init_state(self._init_states[episode]), None
         else:
             seed_used = layout_seed(self.task, "train", episode, self.config.seed)
             self._env.seed(seed_used)
             raw = self._env.reset()
         for _ in range(SETTLE_STEPS):
             raw, _, _, _ = self._env.step(_NOOP)
-        self._raw, self._steps = raw, 0
-        return self._observation(), {"success": False, "episode": episode, "layout_seed": seed_used}
+        return raw, seed_used
 
-    def step(self, action: np.ndarray):
-        if self._raw is None:
-            raise RuntimeError("call reset() before step()")
-        action = np.asarray(action, dtype=np.float32).reshape(-1)
-        if action.shape != (self.action_dim,) or not np.all(np.isfinite(action)):
-            raise ValueError(f"LIBERO actions are finite ({self.action_dim},) arrays, got {action}")
-        raw, reward, _, _ = self._env.step(np.clip(action, -1.0, 1.0))
-        self._raw = raw
-        self._steps += 1
-        success = bool(self._env.check_success())
-        truncated = self._steps >= self.config.max_steps
-        return self._observation(), float(reward), success, truncated, {"success": success}
-
-    def expert_action(self) -> np.ndarray:
-        raise NotImplementedError("LIBERO ships no scripted experts; use its recorded demonstrations")
+    def _success(self) -> bool:
+        return self._env.check_success()
 
     def sim_state(self) -> np.ndarray:
         return np.asarray(self._env.get_sim_state(), dtype=np.float64)
-
-    def render(self) -> np.ndarray:
-        return self._observation()["images"][self.camera_names[0]]
-
-    def close(self) -> None:
-        self._env.close()
-
-    def _observation(self) -> dict[str, Any]:
-        raw = self._raw
-        images = {cam: np.ascontiguousarray(raw[f"{cam}_image"][::-1]) for cam in self.camera_names}
-        state = np.concatenate([raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"]])
-        return {"images": images, "state": state.astype(np.float32), "instruction": self.instruction}
 
 
 __all__ = ["LiberoEnv", "SimulatorUnavailableError"]

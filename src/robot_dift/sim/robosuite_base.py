@@ -1,0 +1,107 @@
+"""What the robosuite-based adapters (LIBERO, RoboCasa) share: observations, reset options, steps.
+
+Both wrap a robosuite environment whose observations are a dict of `<camera>_image` arrays
+(OpenGL bottom-up rows, flipped to upright here) and robot proprioception; `state` = end-effector
+position (3) + quaternion (4) + gripper joint positions (2). A subclass builds `self._env` and
+implements `_reset_env(episode) -> (raw observation, layout seed or None)` and `_success()`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from robot_dift.sim.base import EnvConfig
+
+STATE_DIM = 9
+
+
+class RobosuiteEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    simulator = "robosuite"
+    clip_actions = True  # clip to [-1, 1] before stepping (the controller's normalised range)
+    terminate_on_success = False  # report success as gymnasium's `terminated`
+
+    def _setup(self, config: EnvConfig, env: Any, action_low, action_high, instruction: str = "") -> None:
+        """Called by the subclass's __init__ once `env` (the robosuite environment) exists."""
+        self.config, self.task, self._env = config, config.task, env
+        self.camera_names = tuple(config.cameras)
+        self.image_size = config.image_size
+        self.action_dim = int(np.asarray(action_low).size)
+        self.state_dim = STATE_DIM
+        self.instruction = instruction
+        s = self.image_size
+        self.observation_space = gym.spaces.Dict(
+            {
+                "images": gym.spaces.Dict(
+                    {cam: gym.spaces.Box(0, 255, (s, s, 3), np.uint8) for cam in self.camera_names}
+                ),
+                "state": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
+                "instruction": gym.spaces.Text(max_length=512),
+            }
+        )
+        self.action_space = gym.spaces.Box(
+            np.asarray(action_low, np.float32), np.asarray(action_high, np.float32)
+        )
+        self._raw: dict | None = None
+        self._steps = 0
+        self._next_episode = 0
+
+    # -- subclass hooks ----------------------------------------------------------------------------
+    def _reset_env(self, episode: int) -> tuple[dict, int | None]:
+        raise NotImplementedError
+
+    def _success(self) -> bool:
+        raise NotImplementedError
+
+    # -- gymnasium API ------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        options = dict(options or {})
+        episode = options.pop("episode", None)
+        if options or seed is not None:
+            raise ValueError(f"{type(self).__name__}.reset takes only options={{'episode': i}}")
+        episode = self._next_episode if episode is None else int(episode)
+        self._next_episode = episode + 1
+        self._raw, seed_used = self._reset_env(episode)
+        self._steps = 0
+        return self._observation(), {"success": False, "episode": episode, "layout_seed": seed_used}
+
+    def step(self, action: np.ndarray):
+        if self._raw is None:
+            raise RuntimeError("call reset() before step()")
+        action = np.asarray(action, dtype=np.float32).reshape(-1)
+        if action.shape != (self.action_dim,) or not np.all(np.isfinite(action)):
+            raise ValueError(f"{self.simulator} actions are finite ({self.action_dim},) arrays, got {action}")
+        if self.clip_actions:
+            action = np.clip(action, -1.0, 1.0)
+        raw, reward, _, _ = self._env.step(action)
+        self._raw = raw
+        self._steps += 1
+        success = bool(self._success())
+        truncated = self._steps >= self.config.max_steps
+        return (
+            self._observation(),
+            float(reward),
+            success and self.terminate_on_success,
+            truncated,
+            {"success": success},
+        )
+
+    def expert_action(self) -> np.ndarray:
+        raise NotImplementedError(
+            f"{self.simulator} ships no scripted experts; use its recorded demonstrations"
+        )
+
+    def render(self) -> np.ndarray:
+        return self._observation()["images"][self.camera_names[0]]
+
+    def close(self) -> None:
+        self._env.close()
+
+    def _observation(self) -> dict[str, Any]:
+        raw = self._raw
+        images = {cam: np.ascontiguousarray(raw[f"{cam}_image"][::-1]) for cam in self.camera_names}
+        state = np.concatenate([raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"]])
+        return {"images": images, "state": state.astype(np.float32), "instruction": self.instruction}
