@@ -241,6 +241,9 @@ def resolve_train(
             f"robot-dift, robot-dino). Other encoders train with stage2"
         )
     freeze = stage == "stage2" and spec.stage2 == "frozen"
+    exported = export_extras(enc.source).get("fpn") if enc.source and Path(enc.source).is_dir() else None
+    if exported and exported.get("mode", "s2fpn") != readout_kind:
+        init_fpn_from_export = False  # another readout: there is no Stage I S2-FPN of its kind to continue
     policy = resolve_policy(
         preset,
         enc,
