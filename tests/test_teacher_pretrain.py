@@ -8,16 +8,10 @@ import torch
 
 from robot_dift.data import Episode, open_dataset, write_robomimic_hdf5
 from robot_dift.data.windows import resize_frames
-from robot_dift.train.teacher_pretrain import (
-    REPORT_FILE,
-    SAMPLES_FILE,
-    SOURCE_FILE,
-    TeacherConfig,
-    latent_scaling_factor,
-    lr_factor,
-    pretrain_teacher,
-    vae_loss,
-)
+from robot_dift.teacher import REPORT_FILE, SAMPLES_FILE, SOURCE_FILE, TeacherConfig, pretrain_teacher
+from robot_dift.teacher.diffusion import latent_scaling_factor, vae_loss
+from robot_dift.teacher.phase import lr_factor
+from robot_dift.train.runner import checkpoint_dirs
 
 TINY = dict(
     image_size=32,
@@ -67,8 +61,9 @@ def teacher(demos, tmp_path_factory):
 
 
 def test_folder_loads_like_sd21_and_gives_feature_maps(teacher):
-    from robot_dift.backbone.robot_dift import RobotDiftBackbone
     from robot_dift.backbone.sd import load_clip_text, load_sd_components
+    from robot_dift.encoders import build_encoder
+    from robot_dift.encoders.robot_dift import RobotDiftConfig
 
     comps = load_sd_components(teacher)
     assert comps.unet.config.sample_size == 8 and comps.vae.config.sample_size == 32
@@ -81,9 +76,11 @@ def test_folder_loads_like_sd21_and_gives_feature_maps(teacher):
     tokenizer, text = load_clip_text(teacher / "clip_text")
     assert text.config.hidden_size == 64 and tokenizer("hi").input_ids
 
-    backbone = RobotDiftBackbone.from_source(teacher)
+    encoder = build_encoder(RobotDiftConfig(source=str(teacher))).eval()  # the Student starts from it
+    assert encoder.input_size == 32  # the teacher's VAE resolution
     images = torch.rand(3, 3, 32, 32)  # (N, 3, H, W) in [0, 1]
-    maps = backbone(images, ["press the button down from above"] * 3)
+    with torch.no_grad():
+        maps = encoder(images, ["press the button down from above"] * 3)
     assert list(maps) == ["us3", "us6", "us8"]
     assert maps["us8"].shape == (3, 64, 4, 4) and maps["us3"].shape == (3, 64, 2, 2)
     assert all(torch.isfinite(m).all() for m in maps.values())
@@ -126,7 +123,7 @@ def test_scaling_factor_is_one_over_std_of_training_latents(teacher, demos):
 def test_interrupted_run_resumes_and_continues_to_more_steps(demos, tmp_path, teacher, monkeypatch):
     from safetensors.torch import load_file
 
-    import robot_dift.train.teacher_pretrain as tp
+    import robot_dift.teacher.pretrain as tp
 
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
@@ -134,7 +131,7 @@ def test_interrupted_run_resumes_and_continues_to_more_steps(demos, tmp_path, te
     monkeypatch.setattr(tp, "save_samples_png", interrupt)  # dies after both stages, before the folder
     with pytest.raises(KeyboardInterrupt):
         pretrain_teacher([demos], tmp_path / "t", progress=False, **dict(TINY, unet_steps=2))
-    assert not (tmp_path / "t").exists() and (tmp_path / "t.partial" / "unet.pt").is_file()
+    assert not (tmp_path / "t").exists() and checkpoint_dirs(tmp_path / "t.partial" / "unet")
     monkeypatch.undo()
 
     # the same command with more U-Net steps continues from the checkpoints instead of restarting
@@ -205,7 +202,8 @@ def test_pure_functions_by_hand():
 
 def test_frames_from_hdf5_and_lerobot_together(demos, tmp_path):
     from robot_dift.data import episodes_from_reader, write_lerobot_v3
-    from robot_dift.train.teacher_pretrain import _manifest, build_frame_set
+    from robot_dift.teacher.frames import build_frame_set
+    from robot_dift.teacher.pretrain import teacher_manifest
 
     lerobot = tmp_path / "lerobot"
     write_lerobot_v3(lerobot, episodes_from_reader(open_dataset(demos)), fps=10)
@@ -221,6 +219,6 @@ def test_frames_from_hdf5_and_lerobot_together(demos, tmp_path):
     err = (fs.frames[:half].float() - fs.frames[half:].float()).abs().mean()
     assert float(err) < 12.0
     # the resume manifest changes when a dataset is rewritten
-    before = _manifest(config, [demos, lerobot])
+    before = teacher_manifest(config, [demos, lerobot])
     (lerobot / "meta" / "info.json").write_text((lerobot / "meta" / "info.json").read_text() + " ")
-    assert _manifest(config, [demos, lerobot])["datasets"] != before["datasets"]
+    assert teacher_manifest(config, [demos, lerobot])["datasets"] != before["datasets"]

@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("robot_dift.eval.rollout", "closed-loop evaluation of a policy on a task suite"),
     "serve": ("robot_dift.serve.server", "websocket policy server (openpi wire convention)"),
     "bench": ("robot_dift.bench.cli", "benchmarks (latency, simulator speed, server load)"),
-    "pretrain-teacher": ("robot_dift.train.teacher_pretrain", "train the tiny LDM teacher (tiny preset)"),
+    "pretrain-teacher": ("robot_dift.teacher.cli", "train the tiny LDM teacher (tiny preset)"),
     "train": ("robot_dift.train.cli", "two-stage training: stage1 / stage2"),
     "quickstart": ("robot_dift.quickstart", "the whole method at CPU scale, end to end"),
 }

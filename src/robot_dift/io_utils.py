@@ -39,3 +39,42 @@ def write_json_atomic(path: str | os.PathLike, data, indent: int = 2) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary sibling path to write; on success it is fsynced and renamed onto `path`.
+
+    The temporary name keeps `path`'s suffix (writers such as matplotlib choose the format by it)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    with atomic_file(path) as tmp:
+        tmp.write_text(text)
+
+
+def save_torch_atomic(obj, path: str | os.PathLike) -> None:
+    """`torch.save` into `path` atomically (fsynced)."""
+    import torch
+
+    with atomic_file(path) as tmp:
+        torch.save(obj, tmp)
+
+
+def save_safetensors_atomic(tensors: dict, path: str | os.PathLike, metadata: dict | None = None) -> None:
+    """`safetensors.torch.save_file` into `path` atomically (fsynced); tensors made contiguous."""
+    from safetensors.torch import save_file
+
+    with atomic_file(path) as tmp:
+        save_file({k: v.detach().contiguous() for k, v in tensors.items()}, str(tmp), metadata=metadata)

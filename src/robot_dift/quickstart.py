@@ -232,7 +232,7 @@ def step_teacher(cfg: QuickstartConfig, paths: dict) -> str:
     if cfg.sd_source:
         _log(f"teacher: using {cfg.sd_source} (no tiny-teacher pretraining)")
         return cfg.sd_source
-    from robot_dift.train.teacher_pretrain import pretrain_teacher
+    from robot_dift.teacher import pretrain_teacher
 
     if _done(paths["teacher"] / "robot_dift_source.json"):
         _log(f"teacher: {paths['teacher']} exists, skipped")

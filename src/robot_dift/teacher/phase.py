@@ -1,0 +1,183 @@
+"""One training phase of a pretraining command on the step runner (`robot_dift.train.runner`).
+
+The tiny teacher's VAE and U-Net phases and the encoder objectives all run here: a single-process
+accelerate `Accelerator` (CPU unless CUDA is there), AdamW with a linear LR warmup (`lr_factor`),
+the runner's gradient clipping, non-finite skip, EMA step, atomic checkpoints every
+`save_every_s` seconds and at the end, resume, and a time budget (shown by its progress bar).
+Every batch is a pure function of (seed, step) (`global_batch_indices`, keyed noise), so a resume
+continues exactly without saving generator state. Every step is logged to `metrics.jsonl`; the
+phase's loss curve is read back from it (it spans resumes).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from robot_dift.rng import key
+from robot_dift.train.runner import METRICS_FILE, STATE_FILE, RunConfig, StepRunner, checkpoint_dirs
+from robot_dift.train.stages import global_batch_indices
+
+__all__ = ["PhaseResult", "global_batch_indices", "keyed_uniform", "lr_factor", "run_phase"]
+
+
+def lr_factor(step: int, warmup_steps: int) -> float:
+    """Linear warmup from 1/warmup to 1 over `warmup_steps` optimizer steps, then constant."""
+    if warmup_steps <= 0:
+        return 1.0
+    return min(1.0, (step + 1) / warmup_steps)
+
+
+def keyed_uniform(
+    seed: int, step: int, ids: Sequence[int], shape: Sequence[int], stream: int
+) -> torch.Tensor:
+    """(len(ids), *shape) uniform [0, 1) float32; row i depends on (seed, step, ids[i], stream) only
+    (`robot_dift.rng.key`, as `KeyedRandom` draws its normals)."""
+    rows = [
+        torch.rand(tuple(shape), generator=torch.Generator().manual_seed(key(seed, step, int(i), stream)))
+        for i in ids
+    ]
+    return torch.stack(rows)
+
+
+def make_accelerator():
+    from accelerate import Accelerator
+
+    return Accelerator(cpu=not torch.cuda.is_available())
+
+
+@dataclass
+class PhaseResult:
+    """What a phase did, across resumes; `summary` is its block of the report."""
+
+    steps: int
+    resumed_from: int
+    stopped_by: Literal["steps", "time_budget"]
+    seconds: float  # wall time of this call's training loop
+    train_seconds_total: float  # across resumes
+    skipped_nonfinite: int
+    rows: list[dict[str, float]] = field(default_factory=list)  # metrics.jsonl, one row per step
+
+    def summary(self, columns: Mapping[str, str], points: int = 40) -> dict[str, Any]:
+        """Steps, speed and a downsampled loss curve (mean of each window of steps); `columns` maps
+        a report name to its metrics key (e.g. {"loss": "loss/total"})."""
+        names = list(columns)
+        arr = np.asarray(
+            [[r["step"], *(r.get(columns[n], np.nan) for n in names)] for r in self.rows], dtype=np.float64
+        ).reshape(-1, 1 + len(names))
+        curve = []
+        if len(arr):
+            for part in np.array_split(arr, min(points, len(arr))):
+                curve.append([int(part[-1, 0])] + [round(float(v), 6) for v in part[:, 1:].mean(0)])
+        new = self.steps - self.resumed_from
+
+        def mean_of(part: np.ndarray) -> dict[str, float] | None:
+            return (
+                dict(zip(names, (round(float(v), 6) for v in part.mean(0)), strict=True))
+                if len(part)
+                else None
+            )
+
+        k = max(1, len(arr) // 10)
+        return {
+            "steps": self.steps,
+            "resumed_from": self.resumed_from,
+            "stopped_by": self.stopped_by,
+            "seconds": round(self.seconds, 2),
+            "train_seconds_total": round(self.train_seconds_total, 2),
+            "steps_per_s": round(new / self.seconds, 4) if self.seconds > 0 and new > 0 else None,
+            "skipped_nonfinite": self.skipped_nonfinite,
+            "first_10pct": mean_of(arr[:k, 1:]),
+            "last_10pct": mean_of(arr[-k:, 1:]),
+            "curve_columns": ["step", *names],
+            "curve": curve,
+        }
+
+
+def read_metrics(run_dir: Path) -> list[dict[str, float]]:
+    path = run_dir / METRICS_FILE
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def checkpoint_extra(run_dir: Path) -> dict[str, Any] | None:
+    """The `extra_state` of a phase's newest checkpoint (None: no checkpoint)."""
+    checkpoints = checkpoint_dirs(run_dir)
+    if not checkpoints:
+        return None
+    return json.loads((checkpoints[-1] / STATE_FILE).read_text()).get("extra", {})
+
+
+def run_phase(
+    name: str,
+    run_dir: Path,
+    model: torch.nn.Module,
+    step_fn: Callable[[int, Any], tuple[torch.Tensor, Mapping[str, Any]]],
+    *,
+    steps: int,
+    lr: float,
+    warmup_steps: int,
+    seed: int,
+    weight_decay: float = 0.0,
+    grad_clip: float | None = 1.0,
+    budget_s: float | None = None,
+    reserve_steps: float = 0.0,
+    ema: Any | None = None,
+    extra_state: Mapping[str, Any] | None = None,
+    save_every_s: float | None = 60.0,
+    config: Any | None = None,
+    progress: bool = True,
+    accelerator: Any | None = None,
+    optimizer_factory: Callable[[list[torch.nn.Parameter]], torch.optim.Optimizer] | None = None,
+) -> PhaseResult:
+    """Train `model` (its parameters that require grad) for `steps` optimizer steps or `budget_s`
+    seconds, resuming from `run_dir`'s newest checkpoint; `step_fn(step, accelerator) -> (loss, logs)`.
+
+    `optimizer_factory` replaces AdamW(lr, weight_decay) (e.g. parameter groups); the LR schedule
+    is always the linear warmup. Returns the phase's result (curve across resumes)."""
+    if steps == 0:  # nothing to train (the model keeps its initial weights)
+        return PhaseResult(0, 0, "steps", 0.0, 0.0, 0)
+    acc = accelerator or make_accelerator()
+    params = [p for p in model.parameters() if p.requires_grad]
+    if optimizer_factory is not None:
+        optimizer = optimizer_factory(params)
+    else:
+        optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup_steps))
+    model, optimizer = acc.prepare(model, optimizer)
+    run = RunConfig(
+        out=str(run_dir),
+        steps=steps,
+        seed=seed,
+        log_every=1,
+        save_every=steps,  # ... and at the end; by time with `save_every_s`
+        save_every_s=save_every_s,
+        keep_checkpoints=1,
+        time_budget_s=budget_s,
+        tracker="none",
+    )
+    runner = StepRunner(
+        run, acc, model, optimizer, schedule, ema, grad_clip=grad_clip, name=name, config=config,
+        extra_state=extra_state, reserve_steps=reserve_steps, progress=progress,
+    )  # fmt: skip
+    try:
+        result = runner.run(lambda step, micro: step_fn(step, acc), resume=True)
+    finally:
+        model.eval()
+    totals = result["totals"]
+    return PhaseResult(
+        steps=result["steps"],
+        resumed_from=result["resumed_from"],
+        stopped_by="time_budget" if result["stopped_early"] else "steps",
+        seconds=result["loop_s"],
+        train_seconds_total=totals["train_s"],
+        skipped_nonfinite=totals["skipped_steps"],
+        rows=read_metrics(run_dir),
+    )

@@ -1,0 +1,281 @@
+"""`pretrain_teacher`: frames -> VAE -> latents -> U-Net -> evaluation -> a diffusers folder.
+
+    0. frames     `teacher.frames` (datasets + random layouts), cached in `<out>.partial/frames.npz`
+    1. VAE        `teacher.diffusion.train_vae` (step runner in `<out>.partial/vae/`)
+    2. latents    posterior modes of every frame; scaling factor = 1 / std of the training ones
+    3. U-Net      `teacher.diffusion.train_unet` (step runner in `<out>.partial/unet/`, with the EMA)
+    4. evaluate   `teacher.evaluate` on held-out frames; `ship` picks the EMA or the raw U-Net
+    5. export     `<out>/`: unet/ vae/ text_encoder/ tokenizer/ scheduler/ clip_text/ +
+                  robot_dift_source.json + teacher_report.json + samples.png, written atomically
+
+Time budget: after the frames, the VAE gets `vae_time_fraction` of what is left before a final
+reserve (max(5 s, 2 %) for the export); the U-Net runs to that reserve, keeping time for the
+evaluation (`reserve_steps`: its forwards counted in training steps). A phase that reached its
+steps is not retrained by a resume; asking for more steps than a kept checkpoint holds
+(`keep_checkpoints=True`) trains on from it. A VAE trained further since the U-Net's checkpoint
+restarts the U-Net.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from robot_dift.backbone.text import CachedTextEncoder
+from robot_dift.io_utils import atomic_dir, save_torch_atomic, write_json_atomic
+from robot_dift.teacher.diffusion import (
+    CONTENT_FIELDS,
+    TeacherConfig,
+    encode_latents,
+    latent_scaling_factor,
+    train_unet,
+    train_vae,
+)
+from robot_dift.teacher.evaluate import evaluate_teacher
+from robot_dift.teacher.frames import load_or_build_frame_set
+from robot_dift.teacher.phase import checkpoint_extra
+from robot_dift.teacher.report import save_samples_png, to_uint8_hwc
+from robot_dift.teacher.workdir import (
+    TimeBudget,
+    check_datasets,
+    check_out_dir,
+    check_overrides,
+    dataset_fingerprint,
+    prepare_work_dir,
+    work_dir_of,
+)
+
+SOURCE_FILE = "robot_dift_source.json"
+REPORT_FILE = "teacher_report.json"
+SAMPLES_FILE = "samples.png"
+SOURCE_KIND = "tiny-teacher"
+
+
+def is_teacher_folder(path: Path) -> bool:
+    try:
+        return json.loads((path / SOURCE_FILE).read_text()).get("kind") == SOURCE_KIND
+    except (OSError, ValueError):
+        return False
+
+
+def teacher_manifest(config: TeacherConfig, datasets: Sequence[str | os.PathLike]) -> dict:
+    """What a resume must match: content fields, dataset fingerprints, architectures."""
+    content = {k: getattr(config, k) for k in CONTENT_FIELDS}
+    if not config.random_layout_frames:  # the task and camera lists matter only with random frames
+        content["random_layout_tasks"] = content["random_layout_cameras"] = None
+    return {
+        "content": content,
+        "datasets": [dataset_fingerprint(p) for p in datasets],
+        "vae": config.vae_config(),
+        "unet": config.unet_config(),
+    }
+
+
+def pretrain_teacher(
+    datasets: Sequence[str | os.PathLike],
+    out_dir: str | os.PathLike,
+    config: TeacherConfig | None = None,
+    *,
+    progress: bool = True,
+    resume: bool = True,
+    overwrite: bool = False,
+    **overrides,
+) -> Path:
+    """Train the tiny latent diffusion teacher on the datasets' frames; returns `out_dir`.
+
+    `overrides` are TeacherConfig fields (image_size=64, vae_steps=..., unet_steps=...,
+    random_layout_frames=..., seed=..., time_budget_s=...). An existing `out_dir` is only replaced
+    with `overwrite=True`, or when `<out_dir>.partial/` holds a run being resumed.
+    """
+    check_overrides(TeacherConfig, overrides, "pretrain_teacher")
+    config = (config or TeacherConfig()).replace(**overrides)
+    budget = TimeBudget(config.time_budget_s)
+    datasets = check_datasets(datasets)
+    out_dir = Path(out_dir)
+    work = work_dir_of(out_dir)
+    check_out_dir(out_dir, resume, overwrite, "tiny teacher", is_teacher_folder(out_dir))
+
+    from diffusers import UNet2DConditionModel
+
+    from robot_dift.backbone.sd import SDComponents, build_tiny_clip_text, build_tiny_components
+    from robot_dift.policy.ema import make_ema
+
+    prepare_work_dir(work, teacher_manifest(config, datasets), resume)
+    wall: dict[str, float] = {}
+
+    # 0. frames --------------------------------------------------------------------------------
+    t = time.monotonic()
+    frame_set = load_or_build_frame_set(work / "frames.npz", datasets, config, progress)
+    wall["data"] = time.monotonic() - t
+    train_frames, train_caps = frame_set.split(val=False)
+    val_frames, val_caps = frame_set.split(val=True)
+    train_mask = ~frame_set.is_val
+
+    # the VAE gets vae_time_fraction of what is left after the data and before a final reserve
+    end = budget.deadline(reserve_s=max(5.0, 0.02 * config.time_budget_s) if config.time_budget_s else 0.0)
+    vae_deadline = None if end is None else time.monotonic() + config.vae_time_fraction * TimeBudget.left(end)
+
+    # models: SD2.1 block types at CPU widths, all seeded (text encoder and tokenizer ship as built)
+    components = build_tiny_components(
+        config.seed,
+        unet_config={"sample_size": config.latent_size},
+        vae_config={"sample_size": config.image_size},
+    )
+    vae, unet, scheduler = components.vae, components.unet, components.scheduler
+    text = CachedTextEncoder(components.tokenizer, components.text_encoder)  # frozen, as SD's is
+
+    # 1. VAE -----------------------------------------------------------------------------------
+    t = time.monotonic()
+    vae_result = train_vae(vae, train_frames, config, work / "vae", TimeBudget.left(vae_deadline), progress)
+    vae.requires_grad_(False).eval()
+    wall["vae"] = time.monotonic() - t
+
+    # 2. latents -------------------------------------------------------------------------------
+    t = time.monotonic()
+    latents_path = work / "latents.pt"
+    cached = torch.load(latents_path, weights_only=True) if latents_path.is_file() else None
+    if cached is not None and int(cached["vae_step"]) == vae_result.steps:
+        raw_latents = cached["latents"]
+    else:
+        raw_latents = encode_latents(
+            vae, frame_set.frames, config.vae_precision, progress=progress
+        )  # unscaled
+        save_torch_atomic({"latents": raw_latents, "vae_step": torch.tensor(vae_result.steps)}, latents_path)
+    scaling_factor = latent_scaling_factor(raw_latents[train_mask])
+    vae.register_to_config(scaling_factor=scaling_factor)
+    latents = raw_latents * scaling_factor  # z0 = mode(q(z|x)) * scaling_factor, (N, 4, s, s)
+    wall["latents"] = time.monotonic() - t
+
+    # 3. U-Net ---------------------------------------------------------------------------------
+    t = time.monotonic()
+    text_emb = text(frame_set.captions).float()  # (n_captions, 77, D)
+    empty_emb = text([""]).float()  # (1, 77, D)
+    unet_dir, unet_extra = work / "unet", {"vae_step": vae_result.steps}
+    if checkpoint_extra(unet_dir) not in (None, unet_extra):
+        print(
+            "pretrain-teacher: the VAE was trained further since the U-Net checkpoint; the U-Net restarts",
+            file=sys.stderr,
+        )
+        shutil.rmtree(unet_dir)
+    ema = make_ema(unet.parameters(), power=config.ema_power, max_decay=config.ema_max_decay)
+    # the evaluation's U-Net forwards (4 models x timesteps x frames, CFG sampling), in training steps
+    # (a forward costs ~1/3 of a training step; 1/2 leaves a margin)
+    eval_forwards = (
+        4 * len(config.eval_timesteps) * config.eval_frames + 2 * config.num_samples * config.sample_steps
+    )
+    unet_result = train_unet(
+        unet, scheduler, latents[train_mask], train_caps, text_emb, empty_emb, config, unet_dir,
+        TimeBudget.left(end), progress, ema, unet_extra,
+        reserve_steps=eval_forwards / (2 * config.unet_batch_size),
+    )  # fmt: skip
+    unet.requires_grad_(False).eval()
+    ema_unet = UNet2DConditionModel.from_config(unet.config).requires_grad_(False).eval()
+    ema_unet.load_state_dict(unet.state_dict())
+    ema.copy_to(ema_unet.parameters())
+    wall["unet"] = time.monotonic() - t
+
+    # 4. evaluation on held-out frames ---------------------------------------------------------
+    t = time.monotonic()
+    random_unet = build_tiny_components(
+        config.seed,
+        unet_config={"sample_size": config.latent_size},
+        vae_config={"sample_size": config.image_size},
+    ).unet.eval()  # the random weights the teacher started from
+    ev = evaluate_teacher(
+        config, vae, unet, ema_unet, random_unet, scheduler, val_frames, val_caps,
+        latents[frame_set.is_val], train_frames, text_emb, empty_emb,
+    )  # fmt: skip
+    del random_unet
+    shipped_unet = ema_unet if ev.shipped == "ema" else unet
+    wall["eval"] = time.monotonic() - t
+
+    # 5. the folder ----------------------------------------------------------------------------
+    t = time.monotonic()
+    n_params = lambda m: int(sum(p.numel() for p in m.parameters()))  # noqa: E731
+    latent_shape = list(latents.shape[1:])
+    sample_captions = [frame_set.captions[c] for c in ev.sample_captions]
+    source = {
+        "kind": SOURCE_KIND,
+        "seed": config.seed,
+        "image_size": config.image_size,
+        "latent_shape": latent_shape,
+        "scaling_factor": scaling_factor,
+        "steps": {"vae": vae_result.steps, "unet": unet_result.steps},
+        "unet_weights": ev.shipped,
+        "data": frame_set.sources,
+        "captions": frame_set.captions,
+        "config": config.to_dict(),
+    }
+    report = {
+        "kind": SOURCE_KIND,
+        "out_dir": str(out_dir.resolve()),
+        "data": {
+            "train_frames": int(train_mask.sum()),
+            "held_out_frames": int(frame_set.is_val.sum()),
+            "image_size": config.image_size,
+            "latent_shape": latent_shape,
+            "captions": len(frame_set.captions),
+            "sources": frame_set.sources,
+        },
+        "vae": {
+            **vae_result.summary({"mse": "mse", "kl": "kl"}),
+            "params": n_params(vae),
+            "batch_size": config.vae_batch_size,
+            "precision": config.vae_precision,
+        },
+        "latents": {
+            "scaling_factor": scaling_factor,
+            "unscaled_std": 1.0 / scaling_factor,
+            "unscaled_mean": float(raw_latents[train_mask].mean()),
+        },
+        "unet": {
+            **unet_result.summary({"loss": "loss/total"}),
+            "params": n_params(unet),
+            "batch_size": config.unet_batch_size,
+            "precision": config.unet_precision,
+            "shipped_weights": ev.shipped,
+        },
+        "held_out": {
+            "frames": ev.frames,
+            "recon_mse": ev.recon_mse,
+            "mean_frame_mse": ev.mean_frame_mse,
+            "denoise_loss": ev.denoise,
+        },
+        "samples": {
+            "file": SAMPLES_FILE,
+            "captions": sample_captions,
+            "ddim_steps": config.sample_steps,
+            "guidance_scale": config.guidance_scale,
+        },
+        "torch_threads": torch.get_num_threads(),
+        "wall_time_s": {},
+    }
+    with atomic_dir(out_dir) as tmp:
+        SDComponents(
+            shipped_unet, vae, components.text_encoder, components.tokenizer, scheduler
+        ).save_pretrained(tmp)
+        clip_tokenizer, clip_text = build_tiny_clip_text(config.seed + 1)  # as write_tiny_folder does
+        clip_text.save_pretrained(tmp / "clip_text" / "text_encoder")
+        clip_tokenizer.save_pretrained(tmp / "clip_text" / "tokenizer")
+        write_json_atomic(tmp / SOURCE_FILE, source)
+        images = {k: to_uint8_hwc(v) for k, v in ev.images.items()}
+        save_samples_png(
+            tmp / SAMPLES_FILE, images["frames"], images["recons"], images["samples"], sample_captions,
+            f"tiny teacher: VAE {vae_result.steps} steps, U-Net {unet_result.steps} steps; "
+            f"held-out recon MSE {ev.recon_mse:.4f}",
+        )  # fmt: skip
+        wall["export"] = time.monotonic() - t
+        wall["total"] = time.monotonic() - budget.start
+        report["wall_time_s"] = {k: round(v, 2) for k, v in wall.items()}
+        write_json_atomic(tmp / REPORT_FILE, report)
+    done = vae_result.stopped_by == "steps" and unet_result.stopped_by == "steps"
+    if done and not config.keep_checkpoints:
+        shutil.rmtree(work, ignore_errors=True)
+    return out_dir
