@@ -20,6 +20,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("robot_dift.serve.server", "websocket policy server (openpi wire convention)"),
     "bench": ("robot_dift.bench.cli", "benchmarks (latency, simulator speed, server load)"),
     "pretrain-teacher": ("robot_dift.teacher.cli", "train the tiny LDM teacher (tiny preset)"),
+    "pretrain-encoder": (
+        "robot_dift.teacher.cli",
+        "pretrain a stand-in ViT encoder (DINO) on simulator frames",
+    ),
     "train": ("robot_dift.train.cli", "two-stage training: stage1 / stage2"),
     "quickstart": ("robot_dift.quickstart", "the whole method at CPU scale, end to end"),
 }

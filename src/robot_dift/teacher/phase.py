@@ -123,9 +123,11 @@ def run_phase(
     *,
     steps: int,
     lr: float,
-    warmup_steps: int,
     seed: int,
+    warmup_steps: int = 0,
+    lr_lambda: Callable[[int], float] | None = None,
     weight_decay: float = 0.0,
+    decay_1d: bool = True,
     grad_clip: float | None = 1.0,
     budget_s: float | None = None,
     reserve_steps: float = 0.0,
@@ -135,22 +137,26 @@ def run_phase(
     config: Any | None = None,
     progress: bool = True,
     accelerator: Any | None = None,
-    optimizer_factory: Callable[[list[torch.nn.Parameter]], torch.optim.Optimizer] | None = None,
 ) -> PhaseResult:
     """Train `model` (its parameters that require grad) for `steps` optimizer steps or `budget_s`
     seconds, resuming from `run_dir`'s newest checkpoint; `step_fn(step, accelerator) -> (loss, logs)`.
 
-    `optimizer_factory` replaces AdamW(lr, weight_decay) (e.g. parameter groups); the LR schedule
-    is always the linear warmup. Returns the phase's result (curve across resumes)."""
+    `decay_1d=False` exempts 1-d parameters (biases, norms) from weight decay. The LR is `lr` times `lr_lambda(step)` (default: the linear warmup `lr_factor`). Returns the
+    phase's result (curve across resumes)."""
     if steps == 0:  # nothing to train (the model keeps its initial weights)
         return PhaseResult(0, 0, "steps", 0.0, 0.0, 0)
     acc = accelerator or make_accelerator()
     params = [p for p in model.parameters() if p.requires_grad]
-    if optimizer_factory is not None:
-        optimizer = optimizer_factory(params)
-    else:
-        optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup_steps))
+    groups = [{"params": params}]
+    if not decay_1d:  # biases, norm weights (and other 1-d parameters) without weight decay, as DINO
+        groups = [
+            {"params": [p for p in params if p.ndim > 1]},
+            {"params": [p for p in params if p.ndim <= 1], "weight_decay": 0.0},
+        ]
+    optimizer = torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay)
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lr_lambda or (lambda s: lr_factor(s, warmup_steps))
+    )
     model, optimizer = acc.prepare(model, optimizer)
     run = RunConfig(
         out=str(run_dir),
