@@ -120,7 +120,7 @@ def test_schedules_at_their_endpoints():
     )
     m = [teacher_momentum(k, 100) for k in range(100)]
     assert all(a <= b for a, b in zip(m, m[1:], strict=False))
-    cfg = DinoConfig()  # 0.04 -> 0.07 over 30 % of the steps
+    cfg = DinoConfig(warmup_teacher_temp=0.04, teacher_temp=0.07)  # the paper: 0.04 -> 0.07 over 30 %
     assert teacher_temperature(0, 100, cfg) == pytest.approx(0.04)
     assert teacher_temperature(29, 100, cfg) == pytest.approx(0.07)
     assert teacher_temperature(30, 100, cfg) == teacher_temperature(99, 100, cfg) == pytest.approx(0.07)

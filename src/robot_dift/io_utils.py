@@ -59,22 +59,9 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
     os.replace(tmp, path)
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    with atomic_file(path) as tmp:
-        tmp.write_text(text)
-
-
 def save_torch_atomic(obj, path: str | os.PathLike) -> None:
     """`torch.save` into `path` atomically (fsynced)."""
     import torch
 
     with atomic_file(path) as tmp:
         torch.save(obj, tmp)
-
-
-def save_safetensors_atomic(tensors: dict, path: str | os.PathLike, metadata: dict | None = None) -> None:
-    """`safetensors.torch.save_file` into `path` atomically (fsynced); tensors made contiguous."""
-    from safetensors.torch import save_file
-
-    with atomic_file(path) as tmp:
-        save_file({k: v.detach().contiguous() for k, v in tensors.items()}, str(tmp), metadata=metadata)

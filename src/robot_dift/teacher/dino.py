@@ -14,11 +14,14 @@ crops x1, x2 and several local crops, `teacher.crops`):
     theta_t <- lambda theta_t + (1 - lambda) theta_s   teacher = EMA of the student (Sec. 3.1)
 
 with lambda following a cosine schedule from 0.996 to 1, tau_t a linear warmup from 0.04 to 0.07
-over the first 30 % of training, tau_s = 0.1 (Sec. 4 / appendix). The teacher gets no gradient
+over the first 30 % of training, tau_s = 0.1 (Sec. 4 / appendix; here tau_t defaults to 0.02, see
+`DinoConfig`). The teacher gets no gradient
 and runs in eval mode; the student is trained with AdamW (LR: linear warmup, then cosine to
 `min_lr`), on the step runner, the teacher's update being the runner's EMA step.
 
-Deliberate CPU-scale simplifications (all stated in docs/teacher.md): weight decay is a constant
+Deliberate CPU-scale changes (all stated in docs/teacher.md): a sharper teacher (tau_t 0.02) and
+milder crops (`cpu_crops`), measured to stay out of uniform collapse where the paper's values drift
+into it within a few hundred steps on tabletop frames; weight decay is a constant
 0.04 (DINO: cosine 0.04 -> 0.4), no drop-path, the last layer is not frozen during the first
 epoch, a global gradient-norm clip of 3 (DINO clips each parameter's norm at 3).
 
@@ -42,19 +45,31 @@ from robot_dift.config import Config
 from robot_dift.teacher.crops import MultiCropConfig
 
 
+def cpu_crops() -> MultiCropConfig:
+    """Milder crops than DINO's for tabletop frames at 64 px (docs/teacher.md measured both)."""
+    return MultiCropConfig(
+        n_local=2, global_scale=(0.5, 1.0), local_scale=(0.25, 0.5), jitter_p=0.3, hue=0.0, gray_p=0.05,
+        blur_p=(0.5, 0.1, 0.2), solarize_p=0.0,
+    )  # fmt: skip
+
+
 @dataclass(frozen=True)
 class DinoConfig(Config):
+    """The CPU-scale defaults differ from the paper's where docs/teacher.md measured the paper's values
+    drift to uniform collapse here within the budget: the teacher temperature (paper 0.04 -> 0.07,
+    here 0.02), and the crops (`cpu_crops`; the paper's are `MultiCropConfig()`)."""
+
     out_dim: int = 1024  # K prototypes (DINO: 65536)
     hidden_dim: int = 256  # head MLP width (DINO: 2048)
     bottleneck_dim: int = 64  # L2-normalised bottleneck (DINO: 256)
     norm_last_layer: bool = True  # the prototypes' norm fixed at 1 (DINO's default; False: a learned norm g)
     student_temp: float = 0.1
-    teacher_temp: float = 0.07  # after the warmup
-    warmup_teacher_temp: float = 0.04
+    teacher_temp: float = 0.02  # after the warmup (DINO: 0.04 -> 0.07)
+    warmup_teacher_temp: float = 0.02
     warmup_teacher_temp_fraction: float = 0.3  # of the steps (DINO: 30 of 100 epochs)
     center_momentum: float = 0.9
     momentum_teacher: float = 0.996  # -> 1 with a cosine schedule
-    crops: MultiCropConfig = field(default_factory=MultiCropConfig)
+    crops: MultiCropConfig = field(default_factory=cpu_crops)
 
     def __post_init__(self):
         for name in ("out_dim", "hidden_dim", "bottleneck_dim"):

@@ -58,12 +58,8 @@ OBJECTIVES: dict[str, type] = {"dino": DinoObjective}  # name -> objective class
 REPORT_FILE = "pretrain_report.json"
 REPORT_KIND = "encoder-stand-in"
 HORIZON_FILE = "horizon.json"
-# The stand-in ViT: transformers Dinov2Model at CPU width, 8 px patches (64 px frames: 8 x 8 tokens).
-# Wider and shallower than the registry's TINY_DINO (hidden 32, 12 layers): see docs/teacher.md.
-STAND_IN_ARCH: dict[str, Any] = dict(
-    hidden_size=64, num_hidden_layers=6, num_attention_heads=2, intermediate_size=128, patch_size=8
-)
 CALIBRATION_STEPS = 2  # timed steps (after one untimed) that measure the speed for the horizon
+HORIZON_MARGIN = 0.75  # the horizon's share of the steps the calibrated speed affords
 CONTENT_FIELDS = (
     "objective",
     "image_size",
@@ -78,6 +74,14 @@ CONTENT_FIELDS = (
 )
 
 
+def tiny_dino_arch() -> dict[str, Any]:
+    """The registry's CPU-scale DINO architecture (`TINY_DINO`: hidden 32, 12 layers, 2 heads, 8 px
+    patches), so that `dinov2` / `robot-dino` at the tiny preset get the architecture they expect."""
+    from robot_dift.encoders.registry import TINY_DINO
+
+    return dict(TINY_DINO)
+
+
 @dataclass(frozen=True)
 class EncoderPretrainConfig(Config):
     """Everything that decides a pretrained stand-in encoder (written into its report)."""
@@ -86,12 +90,12 @@ class EncoderPretrainConfig(Config):
     image_size: int = 64  # frames and global crops; the export's input_size
     steps: int | None = None  # optimiser steps the schedules run over; None: what the time budget allows
     batch_size: int = 32  # images per step (each gives 2 global + n_local views)
-    lr: float = 1e-3  # peak AdamW LR, after a linear warmup; cosine to lr * min_lr_ratio
+    lr: float = 2e-4  # peak AdamW LR, after a linear warmup; cosine to lr * min_lr_ratio (docs/teacher.md)
     min_lr_ratio: float = 0.01
     warmup_fraction: float = 0.1  # of the steps (DINO: 10 of 100 epochs)
     weight_decay: float = 0.04
     grad_clip: float = 3.0
-    arch: dict[str, Any] = field(default_factory=lambda: dict(STAND_IN_ARCH))  # Dinov2Config fields
+    arch: dict[str, Any] = field(default_factory=lambda: tiny_dino_arch())  # Dinov2Config fields
     dino: DinoConfig = field(default_factory=DinoConfig)
     val_fraction: float = 0.1
     frame_stride: int = 1
@@ -348,7 +352,9 @@ def pretrain_encoder(
     else:
         step_s = calibrate_step_s(objective_class, config, train_frames, normalize)
         affordable = TimeBudget.left(end) / step_s - n_final
-        steps = max(1, int(0.95 * affordable / (1 + n_eval / config.eval_every)))
+        # 0.75: a margin for the machine's load changing (a short calibration read 0.33 s/step where
+        # the 420 s run then averaged 0.47); a budget stop leaves the schedules unfinished
+        steps = max(1, int(HORIZON_MARGIN * affordable / (1 + n_eval / config.eval_every)))
         write_json_atomic(horizon_path, {"steps": steps, "calibrated_step_s": step_s})
     wall["calibrate"] = time.monotonic() - t
 

@@ -22,9 +22,16 @@ import torch
 
 from robot_dift.rng import key
 from robot_dift.train.runner import METRICS_FILE, STATE_FILE, RunConfig, StepRunner, checkpoint_dirs
-from robot_dift.train.stages import global_batch_indices
 
 __all__ = ["PhaseResult", "global_batch_indices", "keyed_uniform", "lr_factor", "run_phase"]
+
+
+def global_batch_indices(step: int, num_samples: int, batch_size: int, seed: int) -> np.ndarray:
+    """Stage I/II's `train.stages.global_batch_indices` (imported on first use: `train.stages` pulls in
+    the whole policy stack, which `robot-dift pretrain-* --help` need not load)."""
+    from robot_dift.train.stages import global_batch_indices as indices
+
+    return indices(step, num_samples, batch_size, seed)
 
 
 def lr_factor(step: int, warmup_steps: int) -> float:
