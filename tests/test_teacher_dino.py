@@ -139,7 +139,8 @@ def test_head_last_layer_is_weight_normalised():
     with torch.no_grad():
         head.last_layer_v.mul_(7.0)  # the scale of v does not matter: W = v / ||v||
     x = torch.randn(3, 16)
-    out = head(x)
+    with torch.no_grad():
+        out = head(x)
     assert out.shape == (3, 32) and float(out.abs().max()) <= 1.0 + 1e-5  # unit vectors . unit rows
 
 
