@@ -266,6 +266,7 @@ def step_teacher(cfg: QuickstartConfig, paths: dict) -> str:
         vae_batch_size=cfg.teacher_vae_batch,
         vae_time_fraction=cfg.teacher_vae_fraction,
         warmup_steps=cfg.teacher_warmup_steps,
+        frame_stride=cfg.teacher_frame_stride,
     )
     return str(paths["teacher"])
 

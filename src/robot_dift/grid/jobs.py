@@ -23,7 +23,7 @@ def run_demos(params: dict[str, Any], out: Path) -> None:
 
 
 def run_teacher(params: dict[str, Any], out: Path) -> None:
-    from robot_dift.train.teacher_pretrain import pretrain_teacher
+    from robot_dift.teacher import pretrain_teacher
 
     pretrain_teacher(
         params["datasets"],
@@ -61,7 +61,15 @@ def run_dino(params: dict[str, Any], out: Path) -> None:
         "--time-budget",
         str(params["time_budget_s"]),
     ]
-    cmd += ["--size", str(params["image_size"]), "--seed", str(params["seed"])]
+    cmd += [
+        "--size",
+        str(params["image_size"]),
+        "--seed",
+        str(params["seed"]),
+        "--threads",
+        "1",
+        "--no-progress",
+    ]
     subprocess.run(cmd, check=True)
 
 

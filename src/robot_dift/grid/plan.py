@@ -190,6 +190,7 @@ class GridPlan:
             "run.save_every": 250,
             "run.tracker": "none",
             "data.cameras": d.cameras,
+            "data.cache_dir": str(self.path("cache")),  # content-keyed: jobs with one frozen encoder share it
             "policy.image_size": d.image_size,
             "policy.use_state": d.use_state,
             "policy.head.num_inference_steps": b.ddim_steps,

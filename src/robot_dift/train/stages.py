@@ -27,6 +27,8 @@ continues exactly (step, lambda(t), LR, EMA, data order, optimiser state).
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import time
 from collections.abc import Sequence
@@ -195,7 +197,10 @@ def build_datasets(cfg: TrainConfig, policy: RobotDiftPolicy, readers, accelerat
                 {"image_size": size, "input_size": encoder.input_size, "inputs": type(encoder).__name__},
             )
         elif mode == "maps":
-            preprocess = {"image_size": size, "maps": list(policy.read_maps), "text": "instruction"}
+            # the encoder's default maps with the read ones: arms that read a subset (single-scale
+            # readouts) of one frozen encoder share one cache when they share a cache_dir
+            cached = tuple(m for m in encoder.available_maps if m in {*encoder.maps, *policy.read_maps})
+            preprocess = {"image_size": size, "maps": list(cached), "text": "instruction"}
             if encoder.stochastic:
                 preprocess["noise_draws"] = cfg.data.noise_draws
             cache = FrameFeatureCache(
@@ -204,7 +209,8 @@ def build_datasets(cfg: TrainConfig, policy: RobotDiftPolicy, readers, accelerat
             key = OBS_FEATURES
         if cache is not None:
             if accelerator.is_main_process:
-                _build_cache(cache, mode, reader, policy, progress)
+                with _build_lock(cache):  # another job building the same cache: wait, then reuse it
+                    _build_cache(cache, mode, reader, policy, progress)
             accelerator.wait_for_everyone()
         datasets.append(
             WindowedDataset(reader, wcfg, feature_cache=cache, progress=progress, feature_key=key)
@@ -213,6 +219,18 @@ def build_datasets(cfg: TrainConfig, policy: RobotDiftPolicy, readers, accelerat
 
 
 @torch.no_grad()
+@contextlib.contextmanager
+def _build_lock(cache: FrameFeatureCache):
+    """An exclusive lock on a cache directory while it is built (jobs sharing a cache_dir run at once)."""
+    cache.directory.mkdir(parents=True, exist_ok=True)
+    with open(cache.directory / ".build.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def _build_cache(
     cache: FrameFeatureCache, mode: str, reader, policy: RobotDiftPolicy, progress: bool
 ) -> None:
@@ -224,7 +242,7 @@ def _build_cache(
 
         cache.build(reader, encode, cameras, batch_size=64, progress=progress)
         return
-    maps = policy.read_maps
+    maps = tuple(cache.preprocess["maps"])
     encoder = policy.encoder
     draws = cache.preprocess.get("noise_draws")  # a stochastic encoder: K fixed draws per frame
     for episode in range(reader.num_episodes):  # maps conditioned on each episode's own instruction
