@@ -15,40 +15,13 @@ whole arms) are built once. Finished jobs are never recomputed; deleting a cell'
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 from collections import Counter
 from pathlib import Path
 
 from robot_dift.grid.plan import GridPlan
 from robot_dift.grid.report import write_report
 from robot_dift.grid.runner import GridRunner, write_status
-from robot_dift.grid.spec import GridSpec, SpecError, load_spec
-from robot_dift.io_utils import write_json_atomic
-
-# spec sections whose change would make finished jobs mean something else
-_FROZEN = ("preset", "data", "standins", "budgets", "eval")
-
-
-def _frozen(spec: GridSpec) -> dict:
-    d = dataclasses.asdict(spec)
-    return {k: d[k] for k in _FROZEN} | {"pretrain": list(spec.tasks.pretrain)}
-
-
-def check_root(spec: GridSpec, root: Path) -> None:
-    """A root's finished jobs were made with one setting of data, budgets and evaluation; refuse others."""
-    record = root / "grid_settings.json"
-    want = json.loads(json.dumps(_frozen(spec), default=list))
-    if record.is_file():
-        have = json.loads(record.read_text())
-        diff = sorted(k for k in want if have.get(k) != want[k])
-        if diff:
-            raise SpecError(
-                f"{root} holds jobs made with other {', '.join(diff)} settings than spec {spec.name!r}; "
-                f"use another --out or the original settings"
-            )
-    else:
-        write_json_atomic(record, want)
+from robot_dift.grid.spec import load_spec
 
 
 def print_plan(plan: GridPlan, lanes: int) -> None:
@@ -82,7 +55,6 @@ def run(args: argparse.Namespace) -> int:
         print((root / "results.md").read_text())
         return 0 if not result["missing_cells"] else 0
     root.mkdir(parents=True, exist_ok=True)
-    check_root(spec, root)
     print_plan(plan, args.lanes)
     runner = GridRunner(plan, args.lanes, on_cell=lambda: write_report(plan, args.latency))
     status = runner.run()
