@@ -12,6 +12,8 @@ import importlib
 import os
 import sys
 
+from robot_dift.errors import USER_ERRORS, one_line
+
 # command -> (module exposing register_cli, one-line summary)
 COMMANDS: dict[str, tuple[str, str]] = {
     "encoders": ("robot_dift.encoders.cli", "the encoder registry: names, maps, readouts, sources"),
@@ -35,9 +37,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a bad option reported on one line (its usage is one `--help` away)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
 def _top_parser() -> argparse.ArgumentParser:
     epilog = "commands:\n" + "\n".join(f"  {name:<18}{summary}" for name, (_, summary) in COMMANDS.items())
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="robot-dift",
         description="Robot-DIFT command line. `robot-dift COMMAND --help` explains each command.",
         epilog=epilog,
@@ -48,6 +57,9 @@ def _top_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # the libraries' own load/save progress bars ("Loading weights", "Writing model shards") are
+    # noise in a command's output; the project's bars (training, evaluation) are its own tqdm
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in COMMANDS:
         parser = _top_parser()
@@ -64,18 +76,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"robot-dift: command {argv[0]!r} is not available in this build ({err})", file=sys.stderr)
             return 2
         raise
-    parser = argparse.ArgumentParser(prog="robot-dift")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="robot-dift")
+    sub = parser.add_subparsers(dest="command", required=True)  # sub-parsers are _Parser too
     module.register_cli(sub)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as err:
+    except USER_ERRORS as err:
         if os.environ.get("ROBOT_DIFT_DEBUG"):
             raise
-        msg = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(
-            f"robot-dift {argv[0]}: error: {msg}\n(set ROBOT_DIFT_DEBUG=1 for the traceback)", file=sys.stderr
+            f"robot-dift {argv[0]}: error: {one_line(err)} (ROBOT_DIFT_DEBUG=1 shows the traceback)",
+            file=sys.stderr,
         )
         return 2
 

@@ -16,8 +16,10 @@ import socket
 from pathlib import Path
 from urllib.parse import urlparse
 
+from robot_dift.errors import UserFacingError
 
-class WeightsUnavailableError(FileNotFoundError):
+
+class WeightsUnavailableError(UserFacingError, FileNotFoundError):
     """The weights a command needs are neither in a local folder nor obtainable from the hub."""
 
 

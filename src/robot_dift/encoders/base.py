@@ -38,11 +38,17 @@ import torch
 from torch import nn
 
 from robot_dift.config import Config, set_frozen
+from robot_dift.errors import UserFacingError
 from robot_dift.io_utils import write_json_atomic
 
 ENCODER_FILE = "encoder.json"  # what an export folder holds: {"name", "config", "format"}
 EXPORT_FORMAT = 1
 READOUTS = ("s2fpn", "concat", "single", "native")
+
+
+class EncoderUnavailableError(UserFacingError, ImportError):
+    """An encoder's third-party package is not installed; the message names what to install."""
+
 
 # registry name -> config class, filled as the family modules define their config classes
 _CONFIG_CLASSES: dict[str, type[EncoderConfig]] = {}

@@ -90,6 +90,9 @@ def build_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
+    for path in args.images:  # before any model is loaded
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"image {path!r} does not exist")
     encoder, source = build_from_args(args)
     encoder.eval()
     maps = encoder.check_maps(args.maps or encoder.maps)

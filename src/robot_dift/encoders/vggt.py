@@ -50,7 +50,13 @@ from einops import rearrange
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from robot_dift.encoders.base import Encoder, EncoderConfig, EncoderOutput, check_images_unit
+from robot_dift.encoders.base import (
+    Encoder,
+    EncoderConfig,
+    EncoderOutput,
+    EncoderUnavailableError,
+    check_images_unit,
+)
 from robot_dift.hub import resolve_source
 from robot_dift.io_utils import write_json_atomic
 
@@ -60,10 +66,6 @@ AGGREGATOR_CONFIG = "aggregator_config.json"
 _CHECKPOINT_FILES = ("model.safetensors", "pytorch_model.bin")
 # VGGT.__init__(img_size=518, patch_size=14, embed_dim=1024) builds Aggregator(**these), the rest defaults
 VGGT_1B_AGGREGATOR = dict(img_size=518, patch_size=14, embed_dim=1024)
-
-
-class EncoderUnavailableError(ImportError):
-    """An encoder's third-party package is not installed; the message names what to install."""
 
 
 @dataclass(frozen=True)

@@ -19,11 +19,12 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from robot_dift.errors import UserFacingError
 from robot_dift.grid.plan import GridPlan, Job
 from robot_dift.io_utils import write_json_atomic
 
 
-class GridLockedError(RuntimeError):
+class GridLockedError(UserFacingError, RuntimeError):
     """Another grid runner holds this root."""
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from robot_dift.errors import UserFacingError
 from robot_dift.sim.layouts import Split, check_split
 from robot_dift.sim.suites import backend_of, check_task
 
@@ -27,7 +28,7 @@ DEFAULT_CAMERAS: dict[str, tuple[str, ...]] = {
 }
 
 
-class SimulatorUnavailableError(RuntimeError):
+class SimulatorUnavailableError(UserFacingError, RuntimeError):
     """A simulator's package or assets are missing on this machine (the message says which)."""
 
 
