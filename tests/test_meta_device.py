@@ -67,7 +67,11 @@ def test_stage1_step_on_meta(encoder):
 
 
 @pytest.mark.parametrize("encoder", sorted(ENCODERS))
-def test_stage2_step_and_inference_on_meta(encoder):
+def test_stage2_step_and_inference_on_meta(encoder, monkeypatch):
+    if ENCODERS[encoder].requires:  # VGGT / FastVGGT: the adapter's code path on stand-in aggregators
+        from test_encoders_vggt import FakeAggregator, FakeFastAggregator, _install
+
+        _install(monkeypatch, FakeFastAggregator if encoder == "fastvggt" else FakeAggregator)
     freeze = ENCODERS[encoder].stage2 == "frozen"
     module = _module("stage2", encoder, freeze_encoder=freeze)
     loss, _ = module(_batch(), step=0, sample_ids=[0, 1])
