@@ -220,3 +220,11 @@ def test_an_episode_does_not_depend_on_its_batch(tmp_path, monkeypatch):
         sorted(map(key, read_records(tmp_path / "six"))),
     )
     assert one == six and len(one) == 6
+
+
+def test_a_worker_that_cannot_load_the_policy_reports_why(tmp_path):
+    from robot_dift.policy import load_policy
+
+    factory = functools.partial(load_policy, str(tmp_path / "no-policy"))
+    with pytest.raises(FileNotFoundError, match="no-policy"):  # the worker's own error, not a broken pool
+        evaluate(factory, [TASK_NAME], episodes=2, out_dir=tmp_path / "e", workers=2, max_steps=8, progress=False)

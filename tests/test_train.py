@@ -386,7 +386,14 @@ def test_stochastic_frozen_encoder_caches_noise_draws_and_reads_one_per_image(de
 
 
 def test_stage2_with_another_readout_starts_it_fresh(demo_file, stage1_export, tmp_path):
-    cfg = _cfg(demo_file, tmp_path / "c", "stage2", {"run.steps": 1}, encoder_source=str(stage1_export), readout_kind="concat")
+    cfg = _cfg(
+        demo_file,
+        tmp_path / "c",
+        "stage2",
+        {"run.steps": 1},
+        encoder_source=str(stage1_export),
+        readout_kind="concat",
+    )
     assert not cfg.policy.init_fpn_from_export and cfg.policy.fpn.mode == "s2fpn"  # the policy builds concat
     policy = load_policy(train(cfg, progress=False)["policy"])
     assert policy.config.fpn.mode == "concat" and policy.config.readout_kind == "concat"

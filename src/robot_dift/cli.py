@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import shlex
 import sys
 
 from robot_dift.errors import USER_ERRORS, one_line
@@ -80,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)  # sub-parsers are _Parser too
     module.register_cli(sub)
     args = parser.parse_args(argv)
+    args.command_line = shlex.join(["robot-dift", *argv])  # results record the exact command
     try:
         return int(args.func(args) or 0)
     except USER_ERRORS as err:

@@ -84,7 +84,9 @@ def run_bench(args: argparse.Namespace) -> dict:
         raise ValueError(f"--batches {args.batches!r}: every batch size must be >= 1")
     policies = {}
     if args.policy:
-        policy_path = str(Path(args.policy).resolve())
+        from robot_dift.hub import resolve_source
+
+        policy_path = str(resolve_source(args.policy, "--policy").resolve())
         policies["policy"] = functools.partial(load_policy, policy_path)
     if not args.no_expert:
         policies["scripted-expert"] = functools.partial(

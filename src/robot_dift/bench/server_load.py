@@ -700,7 +700,9 @@ def run(args: argparse.Namespace) -> int:
         rounds=args.rounds,
     )
     report = run_benchmark(config, show_progress=not args.no_progress)
-    report["command"] = "python -m robot_dift.bench.server_load " + " ".join(getattr(args, "argv_given", []))
+    report["command"] = "robot-dift bench load " + " ".join(
+        sys.argv[3:] if sys.argv[1:3] == ["bench", "load"] else sys.argv[1:]
+    )
     _write_json_atomic(args.out, report)
     print(format_table(report))
     print(f"wrote {args.out}")
@@ -708,9 +710,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register_cli(subparsers: argparse._SubParsersAction) -> None:
-    """Adds `server-load` to a benchmark command's subparsers (e.g. `robot-dift bench server-load`)."""
+    """Adds `load` to the benchmark command's subparsers (`robot-dift bench load`)."""
     p = subparsers.add_parser(
-        "server-load",
+        "load",
         help="policy server throughput and latency under concurrent clients",
         description=__doc__.split("\n\n", 1)[0],
     )
@@ -719,15 +721,9 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m robot_dift.bench.server_load",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    args.argv_given = list(sys.argv[1:] if argv is None else argv)
-    return run(args)
+    from robot_dift.cli import main as cli_main
+
+    return cli_main(["bench", "load", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -273,21 +274,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-episodes", type=int, default=4, help="evaluation episodes per task (default 4)")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m robot_dift.bench.sim_speed", description=__doc__.split("\n\n")[0]
-    )
-    add_arguments(p)
-    args = p.parse_args(argv)
+def run_cli(args: argparse.Namespace) -> int:
+    from robot_dift.io_utils import write_json_atomic
+
     result = run(args)
     path = Path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, path)
+    write_json_atomic(path, result)
     print(format_table(result))
     print(f"\nwrote {path}")
     return 0
+
+
+def register_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "sim", help="MetaWorld env steps/s, demo and eval episodes/min", description=__doc__.split("\n\n")[0]
+    )
+    add_arguments(p)
+    p.set_defaults(func=run_cli)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from robot_dift.cli import main as cli_main
+
+    return cli_main(["bench", "sim", *(argv if argv is not None else sys.argv[1:])])
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -183,12 +184,11 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
+def run_cli(args: argparse.Namespace) -> int:
     from robot_dift.io_utils import write_json_atomic
 
-    args = build_parser().parse_args(argv)
     if args.steps < 1 or args.warmup < 0:
-        raise SystemExit(f"--steps must be >= 1 and --warmup >= 0, got {args.steps}, {args.warmup}")
+        raise ValueError(f"--steps must be >= 1 and --warmup >= 0, got {args.steps}, {args.warmup}")
     result = run_bench(args)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -198,6 +198,23 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     print(json.dumps(result["ratios"], indent=1))
     return 0
+
+
+def register_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="Stage I / Stage II / reference samples/s with and without the feature caches",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    build_parser(p)
+    p.set_defaults(func=run_cli)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from robot_dift.cli import main as cli_main
+
+    return cli_main(["bench", "train", *(argv if argv is not None else sys.argv[1:])])
 
 
 if __name__ == "__main__":

@@ -45,6 +45,7 @@ from robot_dift.eval.records import RECORDS, RecordWriter, check_config, read_re
 from robot_dift.eval.report import results_markdown, summarize
 from robot_dift.io_utils import write_json_atomic, write_text_atomic
 from robot_dift.sim import _workers
+from robot_dift.sim.registry import check_available, make_env
 from robot_dift.sim.suites import backend_of
 
 POLICY_INFO = "policy.json"
@@ -169,14 +170,16 @@ def _worker_init(policy_factory: PolicyFactory, device: str | None, threads: int
 
     torch.set_num_threads(threads)
     _WORKER.clear()
-    _WORKER["policy"] = load_policy_checked(policy_factory, device, dtype)
+    try:
+        _WORKER["policy"] = load_policy_checked(policy_factory, device, dtype)
+    except Exception as err:  # raised again by the first job, so the caller sees it (not a broken pool)
+        _WORKER["init_error"] = err
     _WORKER["envs"] = {}
 
 
 def _worker_env(task: str, slot: int, config: EvalConfig):
     """The worker's environment for (task, slot): one instance per concurrently running episode."""
     from robot_dift.sim.base import EnvConfig
-    from robot_dift.sim.registry import make_env
 
     envs = _WORKER["envs"]
     if (task, slot) not in envs:
@@ -198,6 +201,8 @@ def run_jobs(jobs: Sequence[tuple[str, int]], config: EvalConfig) -> list[tuple[
     """Run (task, episode) jobs in this worker, batched; writes their videos; returns (record, policy info)."""
     from robot_dift.eval.video import write_mp4
 
+    if "init_error" in _WORKER:
+        raise _WORKER["init_error"]
     policy = _WORKER["policy"]
     settings = EpisodeSettings(
         config.seed, config.max_steps_for, config.n_action_steps, config.render == "all"
@@ -291,6 +296,8 @@ def evaluate(
         policy_name=policy_name,
         device=device,
     )
+    for task in dict.fromkeys(config.tasks):  # a missing simulator fails before any work
+        check_available(task)
     out = Path(out_dir)
     rank, world, dist_device, barrier = _distributed()
     device = device or dist_device

@@ -492,8 +492,18 @@ def _run_cli(args: argparse.Namespace) -> int:
         )
     except ValueError as err:
         raise SystemExit(f"robot-dift serve: {err}") from None
-    serve_policy(policy, args.host, args.port, config)
+    try:
+        serve_policy(policy, args.host, args.port, config)
+    except OSError as err:  # the address is taken, or the host is not this machine's
+        raise ValueError(f"cannot listen on {args.host}:{args.port}: {err.strerror or err}") from None
     return 0
+
+
+def _port(text: str) -> int:
+    port = int(text)
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port {port} must be in 0..65535 (0 = any free port)")
+    return port
 
 
 def _positive_float(text: str) -> float:
@@ -554,7 +564,7 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "so listen on other interfaces only inside a trusted network)",
     )
     p.add_argument(
-        "--port", type=int, default=8000, help="TCP port (default 8000, openpi's default; 0 = any free)"
+        "--port", type=_port, default=8000, help="TCP port (default 8000, openpi's default; 0 = any free)"
     )
     p.add_argument(
         "--max-message-mb",

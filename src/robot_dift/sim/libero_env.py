@@ -33,6 +33,11 @@ _NOOP = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
 _INSTALL = "pip install libero  (then run once with network access so it fetches its assets)"
 
 
+def check_available() -> None:
+    """LIBERO's package imports (its assets are checked when a task is built)."""
+    _libero_modules()
+
+
 def _libero_modules():
     require_module("libero", _INSTALL, "LIBERO")
     benchmark = require_module("libero.libero.benchmark", _INSTALL, "LIBERO")

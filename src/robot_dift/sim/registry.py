@@ -24,6 +24,17 @@ BACKENDS: dict[str, tuple[str, str]] = {
 }
 
 
+def check_available(task: str) -> None:
+    """Raise `SimulatorUnavailableError` (naming what to install) unless `task`'s simulator imports here.
+
+    Cheap (imports, no scene is built): evaluation calls it for every task before it starts."""
+    module, _ = BACKENDS[backend_of(task)]
+    adapter = importlib.import_module(module)
+    check = getattr(adapter, "check_available", None)
+    if check is not None:
+        check()
+
+
 def make_env(config: EnvConfig):
     """Build the adapter for `config.task` (imports the simulator only when it is needed)."""
     backend = backend_of(config.task)

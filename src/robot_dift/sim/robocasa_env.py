@@ -31,6 +31,12 @@ _INSTALL = "pip install robosuite robocasa (see robocasa.ai for the matching rob
 OBJECT_INSTANCE_SPLIT = {"train": "A", "eval": "B"}
 
 
+def check_available() -> None:
+    """robosuite's and RoboCasa's packages import (the kitchen assets are checked when a task is built)."""
+    require_module("robosuite", _INSTALL, "RoboCasa")
+    require_module("robocasa", _INSTALL, "RoboCasa")
+
+
 class RoboCasaEnv(RobosuiteEnv):
     """One RoboCasa task with the observation contract of `robot_dift.sim.base`."""
 
