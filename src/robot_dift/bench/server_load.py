@@ -700,9 +700,7 @@ def run(args: argparse.Namespace) -> int:
         rounds=args.rounds,
     )
     report = run_benchmark(config, show_progress=not args.no_progress)
-    report["command"] = "robot-dift bench load " + " ".join(
-        sys.argv[3:] if sys.argv[1:3] == ["bench", "load"] else sys.argv[1:]
-    )
+    report["command"] = getattr(args, "command_line", None)
     _write_json_atomic(args.out, report)
     print(format_table(report))
     print(f"wrote {args.out}")
