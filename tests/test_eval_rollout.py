@@ -227,4 +227,6 @@ def test_a_worker_that_cannot_load_the_policy_reports_why(tmp_path):
 
     factory = functools.partial(load_policy, str(tmp_path / "no-policy"))
     with pytest.raises(FileNotFoundError, match="no-policy"):  # the worker's own error, not a broken pool
-        evaluate(factory, [TASK_NAME], episodes=2, out_dir=tmp_path / "e", workers=2, max_steps=8, progress=False)
+        evaluate(
+            factory, [TASK_NAME], episodes=2, out_dir=tmp_path / "e", workers=2, max_steps=8, progress=False
+        )

@@ -397,3 +397,41 @@ def test_stage2_with_another_readout_starts_it_fresh(demo_file, stage1_export, t
     assert not cfg.policy.init_fpn_from_export and cfg.policy.fpn.mode == "s2fpn"  # the policy builds concat
     policy = load_policy(train(cfg, progress=False)["policy"])
     assert policy.config.fpn.mode == "concat" and policy.config.readout_kind == "concat"
+
+
+def test_train_speed_bench_times_the_training_step(demo_file, stage1_export, tmp_path):
+    from robot_dift.cli import main
+
+    out = tmp_path / "bench" / "train_speed.json"
+    argv = ["bench", "train", "--data", demo_file, "--backbone", str(stage1_export), "--size", "32"]
+    assert (
+        main(
+            [
+                *argv,
+                "--steps",
+                "2",
+                "--warmup",
+                "1",
+                "--noise-samples",
+                "2",
+                "--resnet-width",
+                "16",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    result = json.loads(out.read_text())
+    rows = result["rows"]
+    assert list(rows) == ["stage1/inputs", "stage1/none", "stage2/maps", "stage2/none", "reference"]
+    assert [rows[k]["feature_cache"] for k in rows] == ["inputs", "none", "maps", "none", "none"]
+    assert all(
+        r["samples_per_s"] > 0 and r["noise_samples_per_obs"] == 2 and r["steps_timed"] == 2
+        for r in rows.values()
+    )
+    assert rows["stage2/maps"]["trainable_params"] == rows["stage2/none"]["trainable_params"]
+    assert result["ratios"]["stage1_cache_vs_no_cache"] > 0 and result["command"].startswith(
+        "robot-dift bench train"
+    )
+    assert "stage1/inputs" in out.with_suffix(".md").read_text()

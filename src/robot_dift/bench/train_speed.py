@@ -1,23 +1,24 @@
 """Training throughput with and without the frozen-feature caches -> JSON + a table.
 
-    python -m robot_dift.bench.train_speed --data runs/quickstart/demos/pretrain.hdf5 \
-        --sd-source runs/quickstart/teacher --backbone runs/quickstart/stage1/backbone_ema \
-        --stage2-data runs/quickstart/demos/target.hdf5 --out runs/bench/train_speed.json
+    robot-dift bench train --data runs/quickstart/demos/pretrain.hdf5 --sd-source runs/quickstart/teacher \
+        --backbone runs/quickstart/stage1/backbone_ema --stage2-data runs/quickstart/demos/target.hdf5 \
+        --out runs/bench/train_speed.json
     robot-dift bench train --data demos.hdf5 --out train_speed.json        (tiny random teacher)
 
-Each row builds the stage's model and dataset exactly as `robot-dift train` does (`build_train_module`,
-`_datasets`, `collate_windows`, Adam + grad clip) and times optimiser steps on
-keyed batches, one process:
+Each row IS a `robot-dift train` run (`train.stages.TrainJob`: the same config resolution, model,
+datasets and caches, and the step runner's own step - keyed batch, loss, backward, grad clip,
+Adam, EMA, LR schedule) for --warmup + --steps steps into a fresh folder, one process; the step
+times are read from its metrics (one line per step), so the benchmark cannot drift from training:
 
-  * stage1 / latents   Stage I with the VAE latents cached per frame (the training default)
+  * stage1 / inputs    Stage I with the VAE latents cached per frame (the training default)
   * stage1 / none      Stage I encoding every image with the VAE in every step
-  * stage2 / student_maps, stage2 / none   Stage II on a frozen --backbone (needs --backbone)
-  * reference          Stage II with Diffusion Policy's ResNet-18-GN encoder (--resnet-width)
+  * stage2 / maps, stage2 / none   Stage II on a frozen --backbone (needs --backbone)
+  * reference          Stage II with Diffusion Policy's ResNet-18-GN encoder (--resnet-width), from scratch
 
 Per row: median and p90 step seconds after --warmup steps, samples/s, and the one-time data
-preparation (cache building into a fresh folder, so it is paid here; the training default reuses
-a cache keyed by dataset and weights). Ratios: cached vs uncached samples/s, and the number of
-steps after which the cache has paid for its own building. Use --threads 1 on a loaded machine.
+preparation (cache building into a fresh folder, so it is paid here; training reuses a cache keyed
+by dataset and weights). Ratios: cached vs uncached samples/s, and the number of steps after which
+the cache has paid for its own building. Use --threads 1 on a loaded machine.
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ import json
 import platform
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -35,94 +35,90 @@ import torch
 
 
 def _measure(cfg, steps: int, warmup: int) -> dict:
-    from accelerate import Accelerator
+    from robot_dift.train.stages import TrainJob
 
-    from robot_dift.data import open_dataset
-    from robot_dift.data.windows import collate_windows
-    from robot_dift.train.loop import _datasets, build_train_module, global_batch_indices
-
-    accelerator = Accelerator(cpu=True)
-    readers = [open_dataset(p) for p in cfg.data]
-    module, cameras = build_train_module(cfg, readers)
-    t = time.perf_counter()
-    dataset, mode = _datasets(cfg, module.policy, readers, cameras, accelerator, progress=False)
-    prep = time.perf_counter() - t
-    params = [p for p in module.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=cfg.lr)
-    module.train()
-    times = []
-    for step in range(warmup + steps):
-        indices = global_batch_indices(step, len(dataset), cfg.batch_size, cfg.seed)
-        t = time.perf_counter()
-        batch = collate_windows([dataset[int(i)] for i in indices])
-        loss, _ = module(batch, step, list(range(cfg.batch_size)))
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        if step >= warmup:
-            times.append(time.perf_counter() - t)
+    job = TrainJob(cfg, progress=False)
+    summary = job.run()
+    rows = [
+        json.loads(x) for x in (Path(cfg.run.out) / "metrics.jsonl").read_text().splitlines() if x.strip()
+    ]
+    loop = np.array([0.0] + [r["loop_s"] for r in rows])
+    times = np.diff(loop)[warmup:]  # one step each (log_every = 1)
+    params = [p for p in job.accelerator.unwrap_model(job.module).parameters() if p.requires_grad]
     med = float(np.median(times))
     return {
         "stage": cfg.stage,
-        "encoder": cfg.encoder,
-        "feature_cache": mode,
-        "batch_size": cfg.batch_size,
-        "noise_samples_per_obs": cfg.noise_samples_per_obs,
-        "steps_timed": steps,
+        "encoder": cfg.policy.encoder.name,
+        "feature_cache": summary["feature_cache"],
+        "batch_size": cfg.optim.batch_size,
+        "noise_samples_per_obs": cfg.policy.head.noise_samples_per_obs,
+        "steps_timed": len(times),
         "median_step_s": med,
         "p90_step_s": float(np.percentile(times, 90)),
-        "samples_per_s": cfg.batch_size / med,
-        "data_prep_s": prep,
+        "samples_per_s": cfg.optim.batch_size / med,
+        "data_prep_s": summary["data_prep_s"],
         "trainable_params": sum(p.numel() for p in params),
     }
 
 
-def _cached_and_not(stage: str, cached: str, data: tuple[str, ...], batch: int, **source) -> list:
-    """The (name, TrainConfig fields) rows of one stage with its feature cache on, then off."""
-    return [
-        (f"{stage}/{name}", dict(stage=stage, data=data, feature_cache=on, batch_size=batch, **source))
-        for name, on in ((cached, True), ("none", False))
-    ]
-
-
 def run_bench(args: argparse.Namespace) -> dict:
-    from robot_dift.train.loop import TrainConfig
+    from robot_dift.presets import resolve_train
 
     torch.set_num_threads(args.threads)
-    common = dict(
-        preset=args.preset,
-        cameras=tuple(args.cameras.split(",")) if args.cameras else None,
-        image_size=args.size,
-        use_state=args.state,
-        noise_samples_per_obs=args.noise_samples,
-        tracker="none",
-        seed=0,
+    common = {
+        "run.steps": args.warmup + args.steps,
+        "run.log_every": 1,
+        "run.save_every": 10**9,
+        "run.tracker": "none",
+        "run.seed": 0,
+        "run.num_threads": args.threads,
+        "policy.use_state": args.state,
+        "policy.head.noise_samples_per_obs": args.noise_samples,
+        **({"data.cameras": tuple(args.cameras.split(","))} if args.cameras else {}),
+        **({"policy.image_size": args.size} if args.size else {}),
+    }
+    data2 = tuple(args.stage2_data or args.data)
+    plan = []
+    for name, on in (("inputs", True), ("none", False)):
+        plan.append(
+            (
+                f"stage1/{name}",
+                "stage1",
+                tuple(args.data),
+                args.stage1_batch,
+                on,
+                {"encoder_source": args.sd_source},
+            )
+        )
+    if args.backbone:
+        for name, on in (("maps", True), ("none", False)):
+            plan.append(
+                (f"stage2/{name}", "stage2", data2, args.stage2_batch, on, {"encoder_source": args.backbone})
+            )
+    plan.append(
+        (
+            "reference",
+            "stage2",
+            data2,
+            args.stage2_batch,
+            True,
+            {
+                "encoder": "resnet18-gn",
+                "encoder_fields": {"width": args.resnet_width},
+                "readout_kind": "native",
+            },
+        )
     )
     rows: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        plan = _cached_and_not(
-            "stage1", "latents", tuple(args.data), args.stage1_batch, sd_source=args.sd_source
-        )
-        data2 = tuple(args.stage2_data or args.data)
-        if args.backbone:
-            plan += _cached_and_not(
-                "stage2", "student_maps", data2, args.stage2_batch, backbone_dir=args.backbone
-            )
-        plan.append(
-            (
-                "reference",
-                dict(
-                    stage="stage2",
-                    data=data2,
-                    encoder="dp_resnet",
-                    resnet_width=args.resnet_width,
-                    batch_size=args.stage2_batch,
-                ),
-            )
-        )
-        for i, (name, kw) in enumerate(plan):
-            cfg = TrainConfig(out=f"{tmp}/run{i}", cache_dir=f"{tmp}/cache{i}", **common, **kw)
+        for i, (name, stage, data, batch, cache, kw) in enumerate(plan):
+            overrides = {
+                **common,
+                "optim.batch_size": batch,
+                "data.feature_cache": cache,
+                "data.cache_dir": f"{tmp}/cache{i}",
+            }
+            cfg = resolve_train(stage, args.preset, data=data, out=f"{tmp}/run{i}", overrides=overrides, **kw)
             print(f"[bench train] {name} ...", flush=True)
             rows[name] = _measure(cfg, args.steps, args.warmup)
             print(
@@ -131,7 +127,7 @@ def run_bench(args: argparse.Namespace) -> dict:
                 flush=True,
             )
     ratios = {}
-    for stage, cached in (("stage1", "latents"), ("stage2", "student_maps")):
+    for stage, cached in (("stage1", "inputs"), ("stage2", "maps")):
         a, b = rows.get(f"{stage}/{cached}"), rows.get(f"{stage}/none")
         if a and b:
             saved = b["median_step_s"] - a["median_step_s"]
@@ -143,7 +139,8 @@ def run_bench(args: argparse.Namespace) -> dict:
         "rows": rows,
         "ratios": ratios,
         "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": args.threads},
-        "args": {k: v for k, v in vars(args).items() if k != "func"},
+        "command": getattr(args, "command_line", None),
+        "args": {k: v for k, v in vars(args).items() if k not in ("func", "command_line")},
     }
 
 
