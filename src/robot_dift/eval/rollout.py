@@ -34,7 +34,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -199,6 +199,11 @@ def _worker_env(task: str, slot: int, config: EvalConfig):
 
 def run_jobs(jobs: Sequence[tuple[str, int]], config: EvalConfig) -> list[tuple[dict, dict]]:
     """Run (task, episode) jobs in this worker, batched; writes their videos; returns (record, policy info)."""
+    return list(iter_jobs(jobs, config))
+
+
+def iter_jobs(jobs: Sequence[tuple[str, int]], config: EvalConfig) -> Iterator[tuple[dict, dict]]:
+    """`run_jobs`, yielding each (record, policy info) as its episode ends."""
     from robot_dift.eval.video import write_mp4
 
     if "init_error" in _WORKER:
@@ -207,7 +212,6 @@ def run_jobs(jobs: Sequence[tuple[str, int]], config: EvalConfig) -> list[tuple[
     settings = EpisodeSettings(
         config.seed, config.max_steps_for, config.n_action_steps, config.render == "all"
     )
-    out = []
     for record, frames in run_episodes(
         policy,
         jobs,
@@ -221,8 +225,7 @@ def run_jobs(jobs: Sequence[tuple[str, int]], config: EvalConfig) -> list[tuple[
             rel = Path("videos") / record["task"] / f"episode_{record['episode']:03d}_{outcome}.mp4"
             write_mp4(frames, Path(config.out_dir) / rel, fps=config.fps)
             record["video"] = str(rel)
-        out.append((record, policy_info(policy)))
-    return out
+        yield record, policy_info(policy)
 
 
 def _close_worker() -> None:
@@ -338,9 +341,9 @@ def evaluate(
             _WORKER.clear()
             _WORKER["policy"] = load_policy_checked(policy_factory, device, config.dtype)
             _WORKER["envs"] = {}
-            try:
-                for i in range(0, len(pending), chunk):
-                    finish(run_jobs(pending[i : i + chunk], config))
+            try:  # in this process: each record is written (and counted) as its episode ends
+                for result in iter_jobs(pending, config):
+                    finish([result])
             finally:
                 _close_worker()
         elif pending:
