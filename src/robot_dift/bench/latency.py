@@ -66,6 +66,7 @@ MODELS: dict[str, tuple[str, str]] = {
     "robot_dift": ("robot_dift", "VAE + Student to us8 + S2-FPN + readout"),
     "robot_dift_maps": ("robot_dift", "VAE + Student to us8 (maps only)"),
     "robot_dift_full_unet": ("robot_dift", "robot_dift, whole U-Net"),
+    "robot_dift_tiny_latents": ("robot_dift", "robot_dift with the fast latent encoder (TAESD design)"),
     "robot_dift_no_text_cache": ("robot_dift", "robot_dift, text encoders every call"),
     "robot_dift_autocast": ("naive", "robot_dift, fp32 weights + autocast per call"),
     "robot_dift_naive": ("naive", "whole U-Net + autocast per call + no text cache"),
@@ -96,6 +97,7 @@ class LatencyConfig:
     threads: int | None = None  # torch intra-op threads in each worker; None: torch's default
     weights: WeightsMode = "auto"
     sd_source: str | None = None  # SD2.1 folder / hub id (paper preset); None: the preset's
+    latent_encoder_source: str | None = None  # tiny latent encoder folder / hub id; None: random weights
     compile: bool = False  # torch.compile the fast path (prepare_for_inference(compile=True))
     cuda_graphs: bool = False  # ... with mode="reduce-overhead" (CUDA graphs; CUDA only)
     seed: int = 0
@@ -226,56 +228,95 @@ class _Measure:
     teardown: Callable[[], Any] | None = None
 
 
-def _robot_dift_parts(config: LatencyConfig, dtype, device, weights_note: list[str]):
-    """Backbone (Robot-DIFT, Student = copy of the U-Net) and readout text tower for the preset."""
+def _latent_encoder(config: LatencyConfig, vae, dtype, notes: list[str]):
+    """The fast latent encoder (TAESD design): `--latent-encoder-source` when given, else random weights
+    at TAESD's architecture for the VAE's latent shape (cost does not depend on the weights)."""
+    from robot_dift.backbone.latents import TinyLatentEncoder, load_tiny_autoencoder, tiny_autoencoder_for
+    from robot_dift.backbone.sd import default_dtype
+
+    if config.latent_encoder_source:
+        notes.append(f"tiny latent encoder from {config.latent_encoder_source}")
+        from robot_dift.hub import resolve_source
+
+        path = resolve_source(config.latent_encoder_source, "tiny latent encoder")
+        return TinyLatentEncoder(load_tiny_autoencoder(path, dtype))
+    notes.append("tiny latent encoder: AutoencoderTiny (TAESD) architecture, random weights")
+    with default_dtype(dtype):
+        return TinyLatentEncoder(tiny_autoencoder_for(vae, seed=config.seed))
+
+
+def _robot_dift_parts(config: LatencyConfig, dtype, device, weights_note: list[str], tiny_latents=False):
+    """Robot-DIFT encoders (Student = the U-Net itself, no copy; the VAE and, with `tiny_latents`, the
+    fast latent encoder in front of the same U-Net) and the readout text tower for the preset.
+    Returns ({"vae": encoder[, "tiny": encoder]}, readout text)."""
     import torch
     from transformers import CLIPTextConfig, CLIPTextModel
 
-    from robot_dift.backbone.baselines import build_random_sd_components, default_dtype
-    from robot_dift.backbone.robot_dift import RobotDiftBackbone
-    from robot_dift.backbone.sd import byte_tokenizer, load_clip_text
+    from robot_dift.backbone.sd import (
+        build_random_sd_components,
+        byte_tokenizer,
+        default_dtype,
+        load_clip_text,
+    )
     from robot_dift.backbone.text import CachedTextEncoder
-    from robot_dift.presets import get_preset, resolve_clip_text_source, resolve_sd_source
+    from robot_dift.encoders import build_encoder
+    from robot_dift.encoders.latent_diffusion import LatentDiffusionEncoder, default_input_size
+    from robot_dift.encoders.robot_dift import RobotDiftConfig, RobotDiftEncoder
+    from robot_dift.presets import clip_text_source, get_preset, resolve_encoder
 
     preset = get_preset(config.preset)
     torch.manual_seed(config.seed)
     if config.preset == "tiny":
-        source = resolve_sd_source(preset)
-        weights_note.append(f"tiny random-weight folder {source}")
-        backbone = RobotDiftBackbone.from_source(source)
-        return backbone, CachedTextEncoder(*load_clip_text(resolve_clip_text_source(preset)))
-    sd = _local_weights(config.sd_source or preset.sd_source, config.weights, "SD2.1")
-    if sd:
-        weights_note.append(f"SD components from {sd}")
-        backbone = RobotDiftBackbone.from_source(sd, torch_dtype=dtype)
+        enc_config = resolve_encoder(preset, "robot-dift")
+        weights_note.append(f"tiny random-weight folder {enc_config.source}")
+        encoder = build_encoder(enc_config)
+        readout_text = CachedTextEncoder(*load_clip_text(clip_text_source(preset)))
     else:
-        weights_note.append("SD2.1 architecture from configs, random weights (byte tokenizer)")
-        backbone = RobotDiftBackbone(build_random_sd_components(torch_dtype=dtype), copy_student=False)
-    clip = _local_weights(preset.clip_text_source, config.weights, "CLIP text")
-    if clip:
-        weights_note.append(f"readout text tower from {clip}")
-        readout_text = CachedTextEncoder(*load_clip_text(clip, torch_dtype=dtype))
-    else:
-        weights_note.append("readout text: CLIP ViT-B/32 text architecture, random weights")
-        with default_dtype(dtype):
-            readout_text = CachedTextEncoder(byte_tokenizer(), CLIPTextModel(CLIPTextConfig()))
-    return backbone, readout_text
+        sd = _local_weights(config.sd_source or preset.sd_source, config.weights, "SD2.1")
+        enc_config = RobotDiftConfig(source=sd, input_size=preset.image_size)
+        if sd:
+            weights_note.append(f"SD components from {sd}")
+            encoder = build_encoder(enc_config, torch_dtype=dtype)
+        else:
+            weights_note.append("SD2.1 architecture from configs, random weights (byte tokenizer)")
+            components = build_random_sd_components(torch_dtype=dtype)
+            encoder = RobotDiftEncoder(components, enc_config, default_input_size(enc_config, components))
+        clip = _local_weights(preset.clip_text_source, config.weights, "CLIP text")
+        if clip:
+            weights_note.append(f"readout text tower from {clip}")
+            readout_text = CachedTextEncoder(*load_clip_text(clip, torch_dtype=dtype))
+        else:
+            weights_note.append("readout text: CLIP ViT-B/32 text architecture, random weights")
+            with default_dtype(dtype):
+                readout_text = CachedTextEncoder(byte_tokenizer(), CLIPTextModel(CLIPTextConfig()))
+    encoders = {"vae": encoder}
+    if tiny_latents:  # the same U-Net, VAE and text tower behind the fast latent encoder
+        assert isinstance(encoder, LatentDiffusionEncoder)
+        tiny = _latent_encoder(config, encoder.latents.vae, dtype, weights_note)
+        encoders["tiny"] = RobotDiftEncoder(
+            encoder.components(encoder.student.unet),
+            encoder.config.replace(latent_encoder="tiny", source=None),
+            encoder.input_size,
+            float(encoder.student.timestep.detach()),
+            latent_encoder=tiny,
+        )
+    return encoders, readout_text
 
 
-def _policies(config, backbone, readout_text, dtype_name, device) -> dict:
+def _policies(config, encoder, readout_text, dtype_name, device) -> dict:
     import torch
 
     from robot_dift.policy.inference import prepare_for_inference
-    from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy
+    from robot_dift.policy.policy import RobotDiftPolicy
+    from robot_dift.presets import resolve_policy
 
     out = {}
     for v in config.views:
         torch.manual_seed(config.seed)
-        policy = RobotDiftPolicy(
-            PolicyConfig(preset=config.preset, camera_names=CAMERAS[:v]),
-            backbone=backbone,
-            readout_text=readout_text,
+        policy_config = resolve_policy(
+            config.preset, encoder.config, clip_text="readout_text", camera_names=CAMERAS[:v]
         )
+        policy = RobotDiftPolicy(policy_config, encoder=encoder, readout_text=readout_text)
         out[v] = prepare_for_inference(
             policy, dtype_name, compile=config.compile, cuda_graphs=config.cuda_graphs, device=device
         )
@@ -283,13 +324,13 @@ def _policies(config, backbone, readout_text, dtype_name, device) -> dict:
 
 
 def _clear_text(policy) -> None:
-    policy.backbone.text.clear_cache()
+    policy.encoder.text.clear_cache()
     policy.readout_text.clear_cache()
 
 
 def _warm_text(policy, views: int) -> None:
     """Encode the benchmark caption into both text caches (outside the timed call)."""
-    policy.backbone.text_embeddings([TASK_TEXT] * views, views)
+    policy.encoder.text_embeddings([TASK_TEXT] * views, views)
     policy.readout_text([TASK_TEXT])
 
 
@@ -312,13 +353,21 @@ def _measures_robot_dift(config, dtype_name, dtype, device, notes) -> list[_Meas
     from robot_dift.constants import OBS_IMAGES, TASK
     from robot_dift.policy.inference import InferenceSession
 
-    backbone, readout_text = _robot_dift_parts(config, dtype, device, notes)
+    tiny_latents = "robot_dift_tiny_latents" in config.models
+    encoders, readout_text = _robot_dift_parts(config, dtype, device, notes, tiny_latents=tiny_latents)
+    backbone = encoders["vae"]
     policies = _policies(config, backbone, readout_text, dtype_name, device)
     any_policy = next(iter(policies.values()))
     size = any_policy.image_size
     to = any_policy.n_obs_steps
     extractor = backbone.student.extractor
     measures = []
+    if tiny_latents:
+        for v, policy in _policies(config, encoders["tiny"], readout_text, dtype_name, device).items():
+            every = (encoders["tiny"], readout_text, policy.fpn, policy.readout)
+            frames = _frames(1, v, size, device)
+            fn = lambda p=policy, f=frames: p.encode_frames(f, [TASK_TEXT])
+            measures.append(_Measure("robot_dift_tiny_latents", v, fn, every, v, size))
     for v, policy in policies.items():
         frames = _frames(1, v, size, device)  # (1, V, 3, S, S) uint8
         images = _unit_images(v, size, device)  # (V, 3, S, S) in [0, 1]
@@ -405,7 +454,8 @@ def _measures_naive(config, dtype_name, dtype, device, notes) -> list[_Measure]:
 
     import torch
 
-    fp32_backbone, readout_text = _robot_dift_parts(config, torch.float32, device, notes)
+    encoders, readout_text = _robot_dift_parts(config, torch.float32, device, notes)
+    fp32_backbone = encoders["vae"]
     naive_config = dataclasses.replace(config, compile=False, cuda_graphs=False)
     policies = _policies(naive_config, fp32_backbone, readout_text, "fp32", device)  # weights stay fp32
     extractor = fp32_backbone.student.extractor
@@ -445,34 +495,39 @@ def _measures_naive(config, dtype_name, dtype, device, notes) -> list[_Measure]:
 def _measures_dift(config, dtype_name, dtype, device, notes) -> list[_Measure]:
     import torch
 
-    from robot_dift.backbone.baselines import DiftBackbone, DiftConfig, build_random_sd_components
-    from robot_dift.backbone.sd import load_sd_components
+    from robot_dift.backbone.sd import build_random_sd_components, load_sd_components
+    from robot_dift.encoders.dift import DiftConfig, DiftEncoder
     from robot_dift.policy.inference import cast_module, use_sdpa_attention
-    from robot_dift.presets import get_preset, resolve_sd_source
+    from robot_dift.presets import get_preset, sd_source
 
     preset = get_preset(config.preset)
     torch.manual_seed(config.seed)
     if config.preset == "tiny":
-        components = load_sd_components(resolve_sd_source(preset))
+        components = load_sd_components(sd_source(preset))
         notes.append("tiny random-weight SD components")
     else:
         sd = _local_weights(config.sd_source or preset.sd_source, config.weights, "SD2.1")
         notes.append(f"SD components from {sd}" if sd else "SD2.1 architecture from configs, random weights")
         components = load_sd_components(sd, dtype) if sd else build_random_sd_components(torch_dtype=dtype)
-    models = {n: DiftBackbone(components, DiftConfig(ensemble_size=n)) for n in (1, 8)}
+    size = preset.image_size
+    models = {
+        n: DiftEncoder(components, DiftConfig(name="dift", ensemble_size=n, input_size=size), size)
+        for n in (1, 8)
+    }
     for m in models.values():
         cast_module(use_sdpa_attention(m.to(device).eval().requires_grad_(False)), dtype)
-    size = preset.image_size
     measures = []
     for v in config.views:
         images = _unit_images(v, size, device)
         for n, model in models.items():
-            gen = torch.Generator(device=device)
+            f = model.latents.downsample_factor
+            shape = (v, n, int(components.vae.config.latent_channels), size // f, size // f)
+            noise = torch.randn(shape, generator=torch.Generator().manual_seed(0)).to(device, dtype)
             measures.append(
                 _Measure(
                     f"dift_n{n}",
                     v,
-                    lambda m=model, x=images, g=gen, v=v: m(x, [TASK_TEXT] * v, generator=g.manual_seed(0)),
+                    lambda m=model, x=images, e=noise, v=v: m(x, [TASK_TEXT] * v, noise=e),
                     (model,),
                     v * n,
                     size,
@@ -485,28 +540,25 @@ def _measures_vit(family: str):
     def build(config, dtype_name, dtype, device, notes) -> list[_Measure]:
         import torch
 
-        from robot_dift.backbone import baselines as B
+        from robot_dift.encoders import build_encoder, get_spec
+        from robot_dift.encoders.vit import FAMILIES
         from robot_dift.policy.inference import cast_module, use_sdpa_attention
 
-        cls, tiny_cfg, name = {
-            "dinov2": (B.DinoV2Backbone, B.TINY_DINOV2_CONFIG, "dinov2_b14"),
-            "siglip": (B.SiglipVisionBackbone, B.TINY_VIT_CONFIG, "siglip_b16"),
-            "clip": (B.ClipVisionBackbone, B.TINY_VIT_CONFIG, "clip_b16"),
-        }[family]
+        name = {"dinov2": "dinov2_b14", "siglip": "siglip_b16", "clip": "clip_b16"}[family]
+        spec = get_spec(family)
         torch.manual_seed(config.seed)
         if config.preset == "tiny":
             size = TINY_VIT_SIZE
-            model = cls.from_config(tiny_cfg, image_size=size)
-            notes.append(f"tiny {cls.__name__} config, random weights")
+            enc_config = spec.config("tiny", input_size=size)
+            notes.append(f"tiny {family} config, random weights")
         else:
             size = PAPER_VIT_SIZE
-            local = _local_weights(cls.default_source, config.weights, cls.__name__)
-            if local:
-                notes.append(f"{cls.__name__} weights from {local}")
-                model = cls.from_pretrained(local, image_size=size, torch_dtype=dtype)
-            else:
-                notes.append(f"{cls.__name__} B-size config, random weights")
-                model = cls.from_config(None, image_size=size, torch_dtype=dtype)
+            local = _local_weights(FAMILIES[family].default_source, config.weights, family)
+            enc_config = spec.config("paper", source=local, input_size=size)
+            notes.append(
+                f"{family} weights from {local}" if local else f"{family} B-size config, random weights"
+            )
+        model = build_encoder(enc_config, torch_dtype=dtype)
         cast_module(use_sdpa_attention(model.to(device).eval().requires_grad_(False)), dtype)
         inputs = {v: _unit_images(v, size, device) for v in config.views}  # (V, 3, S, S) in [0, 1]
         return [_Measure(name, v, lambda x=inputs[v]: model(x), (model,), v, size) for v in config.views]
@@ -586,7 +638,7 @@ def _worker(config_dict: dict, family: str, dtype_name: str, conn) -> None:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         import torch
 
-        import robot_dift.backbone.baselines  # noqa: F401  (imports counted in the memory base)
+        import robot_dift.encoders  # noqa: F401  (imports counted in the memory base)
         import robot_dift.policy.policy  # noqa: F401
         from robot_dift.policy.inference import resolve_dtype
 
@@ -900,6 +952,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--sd-source", default=None, help="SD2.1 diffusers folder or hub id (paper preset)")
     p.add_argument(
+        "--latent-encoder-source",
+        default=None,
+        help="the robot_dift_tiny_latents row's AutoencoderTiny folder / hub id (madebyollin/taesd, a "
+        "distill-latent-encoder output); default: TAESD's architecture with random weights",
+    )
+    p.add_argument(
         "--compile",
         action="store_true",
         help="torch.compile the Robot-DIFT fast path (compiles during warm-up: use --warmup 3; slower on CPU here)",
@@ -922,6 +980,7 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         weights=args.weights,
         sd_source=args.sd_source,
+        latent_encoder_source=args.latent_encoder_source,
         compile=args.compile,
         cuda_graphs=args.cuda_graphs,
     )

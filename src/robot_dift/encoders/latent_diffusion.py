@@ -5,6 +5,11 @@ section 2) - deterministic and the costliest part on a CPU, so `inputs_cacheable
 go through the diffusion model's own frozen text encoder (cached per caption). The export folder
 is a complete diffusers layout (unet/ vae/ text_encoder/ tokenizer/ scheduler/), loadable by
 `load_sd_components` like SD2.1 itself.
+
+The input stage can be the fast TAESD-style encoder instead of the VAE (`latent_encoder`, e.g.
+Robot-DIFT's `latent_encoder="tiny"`): same z0 units, ~10x cheaper; the SD VAE is still kept (in
+`vae/`, so the folder stays a complete diffusers layout) and gives the Teacher its latents when
+asked (`teacher_latents`).
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from robot_dift.backbone.latents import LatentEncoder
+from robot_dift.backbone.latents import LatentEncoder, TinyLatentEncoder
 from robot_dift.backbone.sd import SDComponents, load_sd_components
 from robot_dift.backbone.text import CachedTextEncoder
 from robot_dift.encoders.base import Encoder, check_images_unit
@@ -35,9 +40,29 @@ class LatentDiffusionEncoder(Encoder):
 
     inputs_cacheable = True
 
-    def __init__(self, components: SDComponents, input_size: int, text_conditioning: bool = True):
+    def __init__(
+        self,
+        components: SDComponents,
+        input_size: int,
+        text_conditioning: bool = True,
+        latent_encoder: TinyLatentEncoder | None = None,
+    ):
         super().__init__()
-        self.latents = LatentEncoder(components.vae)
+        if latent_encoder is None:
+            self.latents = LatentEncoder(components.vae)  # what makes z0: the SD VAE
+        else:
+            self.latents = latent_encoder  # what makes z0: the fast encoder
+            self.sd_vae_latents = LatentEncoder(components.vae)  # kept for the export and the Teacher
+            vae = self.sd_vae_latents
+            if (latent_encoder.downsample_factor, latent_encoder.latent_channels) != (
+                vae.downsample_factor,
+                int(vae.vae.config.latent_channels),
+            ):
+                raise ValueError(
+                    f"the latent encoder makes {latent_encoder.latent_channels} channels at 1/"
+                    f"{latent_encoder.downsample_factor}, the VAE {vae.vae.config.latent_channels} at 1/"
+                    f"{vae.downsample_factor}: its latents do not fit the U-Net"
+                )
         self.text = CachedTextEncoder(components.tokenizer, components.text_encoder)
         self.scheduler = components.scheduler  # kept so an export is a complete diffusers folder
         self.input_size = int(input_size)
@@ -45,6 +70,11 @@ class LatentDiffusionEncoder(Encoder):
         f = self.latents.downsample_factor
         if self.input_size % f:
             raise ValueError(f"input_size={self.input_size} must be divisible by the VAE's factor {f}")
+
+    @property
+    def vae_latents(self) -> LatentEncoder:
+        """The SD VAE's latent encoder (the one that makes z0 unless a fast encoder replaced it)."""
+        return self.sd_vae_latents if isinstance(self.latents, TinyLatentEncoder) else self.latents
 
     @property
     def text_conditioned(self) -> bool:
@@ -62,7 +92,7 @@ class LatentDiffusionEncoder(Encoder):
         return self.latents(images, "0_1")
 
     def input_fingerprint_module(self):
-        return self.latents  # the VAE alone decides z0
+        return self.latents  # the latent encoder alone decides z0
 
     def text_embeddings(self, texts: Sequence[str] | None, n: int) -> torch.Tensor:
         """(n, L, D) U-Net conditioning: the captions (cached), or the empty prompt."""
@@ -73,7 +103,9 @@ class LatentDiffusionEncoder(Encoder):
         return self.text(list(texts))
 
     def components(self, unet) -> SDComponents:
-        return SDComponents(unet, self.latents.vae, self.text.text_model, self.text.tokenizer, self.scheduler)
+        return SDComponents(
+            unet, self.vae_latents.vae, self.text.text_model, self.text.tokenizer, self.scheduler
+        )
 
     def save_components(self, path: Path, unet) -> None:
         self.components(unet).save_pretrained(path)

@@ -12,6 +12,22 @@ text encoder, tokenizer, scheduler) plus the learned timestep; no Teacher, no he
     encoder = RobotDiftEncoder.build(config)           # fresh Student: theta <- theta_0
     encoder.save_pretrained("runs/stage1/backbone_ema")  # Stage I export
     encoder = RobotDiftEncoder.build(config.replace(source="runs/stage1/backbone_ema"))
+
+The fast latent encoder (`latent_encoder="tiny"`): z0 comes from a TAESD-style AutoencoderTiny
+encoder (`robot_dift.backbone.latents.TinyLatentEncoder`) instead of the SD VAE, ~10x cheaper on a
+CPU. Where it comes from: an export's own `latent_encoder/` (the one its Student was trained on;
+it wins), else `latent_encoder_source` - a `robot-dift distill-latent-encoder` output or any
+TAESD-format folder / hub id (`madebyollin/taesd`). The export then carries it in
+`latent_encoder/` beside the complete diffusers layout (the SD VAE stays in `vae/`).
+
+In Stage I the Teacher sees the SD VAE's latents by default (`teacher_latents="vae"`): the
+Teacher's targets stay SD's own features of the frame, and the Student learns to produce them
+from the tiny encoder's latents, absorbing its error. `teacher_latents="student"` feeds the Teacher
+the Student's (tiny) latents instead: cheaper (no VAE pass, even when the latents are cached once),
+but the targets then move with the tiny encoder's error. With the VAE's latents, the input stage
+of a Stage I run yields both latents stacked on channels, so the latent cache holds both.
+
+    config = RobotDiftConfig(source=SD21, latent_encoder="tiny", latent_encoder_source="runs/taesd")
 """
 
 from __future__ import annotations
@@ -19,10 +35,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 from safetensors.torch import load_file, save_file
+from torch import nn
 
+from robot_dift.backbone.latents import LATENT_ENCODER_DIR, TinyLatentEncoder, load_tiny_autoencoder
 from robot_dift.backbone.sd import SDComponents
 from robot_dift.backbone.student import StudentUNet
 from robot_dift.backbone.unet_maps import validate_map_names
@@ -33,6 +52,8 @@ from robot_dift.encoders.latent_diffusion import LatentDiffusionEncoder, default
 from robot_dift.hub import resolve_source
 
 STUDENT_WEIGHTS = "student.safetensors"  # the learned timestep (the U-Net is in unet/)
+LATENT_ENCODERS = ("vae", "tiny")
+TEACHER_LATENTS = ("vae", "student")
 
 
 @dataclass(frozen=True)
@@ -44,11 +65,25 @@ class RobotDiftConfig(EncoderConfig):
     learn_timestep: bool = True
     text_conditioning: bool = True  # the caption, else the empty prompt
     early_stop: bool = True  # stop the U-Net after the deepest requested map
+    latent_encoder: Literal["vae", "tiny"] = "vae"  # what makes z0: the SD VAE or the TAESD-style encoder
+    latent_encoder_source: str | None = None  # the tiny encoder's folder / hub id (an export carries its own)
+    teacher_latents: Literal["vae", "student"] = "vae"  # Stage I: the Teacher's z0 (matters with "tiny")
 
     def __post_init__(self):
         super().__post_init__()
         if self.maps is not None:
             validate_map_names(self.maps)
+        if self.latent_encoder not in LATENT_ENCODERS:
+            raise ValueError(f"latent_encoder={self.latent_encoder!r}; allowed: {', '.join(LATENT_ENCODERS)}")
+        if self.teacher_latents not in TEACHER_LATENTS:
+            raise ValueError(
+                f"teacher_latents={self.teacher_latents!r}; allowed: {', '.join(TEACHER_LATENTS)}"
+            )
+        if self.latent_encoder_source is not None and self.latent_encoder != "tiny":
+            raise ValueError(
+                f"latent_encoder_source={self.latent_encoder_source!r} is read only with latent_encoder='tiny' "
+                f"(got latent_encoder={self.latent_encoder!r})"
+            )
 
 
 class RobotDiftEncoder(LatentDiffusionEncoder):
@@ -61,9 +96,18 @@ class RobotDiftEncoder(LatentDiffusionEncoder):
         config: RobotDiftConfig,
         input_size: int,
         timestep: float | None = None,
+        latent_encoder: TinyLatentEncoder | None = None,
     ):
-        super().__init__(components, input_size, config.text_conditioning)
+        if (latent_encoder is not None) != (config.latent_encoder == "tiny"):
+            raise ValueError(
+                f"latent_encoder={config.latent_encoder!r} "
+                + ("needs a TinyLatentEncoder" if latent_encoder is None else "takes no TinyLatentEncoder")
+            )
+        super().__init__(components, input_size, config.text_conditioning, latent_encoder)
         self.config = config
+        self.teacher_inputs = (
+            False  # Stage I with teacher_latents="vae": z0 of both encoders (make_distiller)
+        )
         self.student = StudentUNet(
             components.unet,
             config.timestep_init if timestep is None else timestep,
@@ -85,7 +129,31 @@ class RobotDiftEncoder(LatentDiffusionEncoder):
         record = read_encoder_json(path)
         if record is not None:  # an export: the Student's learned timestep comes with it
             timestep = float(load_file(str(path / STUDENT_WEIGHTS))["timestep"][0])
-        return cls(components, config, default_input_size(config, components), timestep)
+        latent_encoder = None
+        if config.latent_encoder == "tiny":
+            folder = cls.latent_encoder_folder(config, path, record)
+            latent_encoder = TinyLatentEncoder(load_tiny_autoencoder(folder, torch_dtype))
+        return cls(components, config, default_input_size(config, components), timestep, latent_encoder)
+
+    @staticmethod
+    def latent_encoder_folder(config: RobotDiftConfig, path: Path, record: dict | None) -> Path:
+        """Where the tiny encoder of `config` loads from: the export's own latent_encoder/, else
+        latent_encoder_source; a clear error when neither has one."""
+        own = path / LATENT_ENCODER_DIR
+        if record is not None and record["config"].get("latent_encoder") == "tiny":
+            if not own.is_dir():
+                raise FileNotFoundError(
+                    f"{path} is a Robot-DIFT export made with latent_encoder='tiny' but lacks its "
+                    f"{LATENT_ENCODER_DIR}/ folder (the tiny encoder its Student was trained on)"
+                )
+            return own
+        if config.latent_encoder_source is None:
+            raise ValueError(
+                "latent_encoder='tiny' needs latent_encoder_source: a folder written by `robot-dift "
+                "distill-latent-encoder --out DIR`, or a TAESD-format AutoencoderTiny folder / hub id "
+                "(madebyollin/taesd)"
+            )
+        return resolve_source(config.latent_encoder_source, "tiny latent encoder")
 
     def map_channels(self) -> dict[str, int]:
         channels = self.student.map_channels()
@@ -100,9 +168,30 @@ class RobotDiftEncoder(LatentDiffusionEncoder):
     ) -> EncoderOutput:
         """Student maps s^(k) from clean latents z0 (N, c, h, w) (e.g. from a latent cache)."""
         maps = self.check_maps(maps or self.maps)
-        text_emb = self.text_embeddings(texts, inputs.shape[0]).to(inputs.device)  # (N, L, D)
-        out = self.student(inputs, text_emb, maps)
-        return EncoderOutput(out, inputs=inputs, context=text_emb)
+        z0 = teacher_z0 = inputs  # (N, c, h, w)
+        if self.teacher_inputs:  # Stage I, teacher_latents="vae": [tiny z0, VAE z0] on channels
+            c = self.latents.latent_channels
+            if inputs.shape[1] != 2 * c:
+                raise ValueError(
+                    f"expected the tiny and the VAE latents stacked (N, {2 * c}, h, w); got {tuple(inputs.shape)}"
+                )
+            z0, teacher_z0 = inputs[:, :c], inputs[:, c:]
+        text_emb = self.text_embeddings(texts, z0.shape[0]).to(z0.device)  # (N, L, D)
+        out = self.student(z0, text_emb, maps)
+        return EncoderOutput(out, inputs=teacher_z0, context=text_emb)
+
+    def encode_inputs(self, images: torch.Tensor) -> torch.Tensor:
+        """(N, 3, S, S) float [0, 1] -> z0 (N, c, S/f, S/f); in a Stage I run whose Teacher reads the
+        VAE's latents, [z0 of the tiny encoder, z0 of the VAE] (N, 2c, S/f, S/f)."""
+        z0 = super().encode_inputs(images)
+        if not self.teacher_inputs:
+            return z0
+        return torch.cat([z0, self.vae_latents(images, "0_1").to(z0.dtype)], dim=1)
+
+    def input_fingerprint_module(self) -> nn.Module:
+        if self.teacher_inputs:
+            return nn.ModuleList([self.latents, self.vae_latents])  # both decide the cached inputs
+        return self.latents
 
     def save_weights(self, path: Path) -> None:
         self.save_components(path, self.student.unet)
@@ -110,7 +199,23 @@ class RobotDiftEncoder(LatentDiffusionEncoder):
             {"timestep": self.student.timestep.detach().float().reshape(1).contiguous()},
             str(path / STUDENT_WEIGHTS),
         )
+        if isinstance(self.latents, TinyLatentEncoder):
+            self.latents.vae.save_pretrained(path / LATENT_ENCODER_DIR)
+
+    def save_pretrained(self, path, extras=None, tensors=None) -> Path:
+        """The export folder; with the tiny encoder, in latent_encoder/ (the record points there)."""
+        config = self.config
+        self.config = config.replace(latent_encoder_source=None)  # the export's own folder wins on load
+        try:
+            return super().save_pretrained(path, extras, tensors)
+        finally:
+            self.config = config
 
     def make_distiller(self, config):
-        """Manifold Distillation: the Teacher is a frozen copy of the Student as it is now (theta_0)."""
+        """Manifold Distillation: the Teacher is a frozen copy of the Student as it is now (theta_0).
+
+        With the tiny encoder and teacher_latents="vae", the input stage from now on also yields the
+        VAE's latents, which the Teacher reads (`EncoderOutput.inputs`)."""
+        if self.config.latent_encoder == "tiny" and self.config.teacher_latents == "vae":
+            self.teacher_inputs = True
         return ManifoldDistillation.from_student(self.student.unet, self.scheduler, config)

@@ -1,0 +1,1 @@
+"""Fast latent encoders: distil a TAESD-style encoder from a latent-diffusion model's VAE."""

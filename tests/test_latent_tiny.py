@@ -1,0 +1,194 @@
+"""The fast latent encoder: TAESD's output convention, Robot-DIFT with latent_encoder="tiny" (load,
+export, reload, errors, the Teacher's latents), and the distillation command (train, resume, export)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from diffusers import AutoencoderTiny
+
+from robot_dift.backbone.latents import (
+    LATENT_ENCODER_DIR,
+    TinyLatentEncoder,
+    load_tiny_autoencoder,
+    tiny_autoencoder_config,
+    tiny_autoencoder_for,
+)
+from robot_dift.backbone.sd import check_model_folder
+from robot_dift.data.base import Episode
+from robot_dift.data.hdf5 import write_robomimic_hdf5
+from robot_dift.encoders import build_encoder, load_encoder
+from robot_dift.encoders.robot_dift import RobotDiftConfig
+from robot_dift.presets import resolve_encoder, resolve_train
+from robot_dift.rng import KeyedRandom
+
+
+@pytest.fixture(scope="module")
+def taesd_folder(tmp_path_factory, tiny_components):
+    """A TAESD-layout folder (diffusers AutoencoderTiny, scaling_factor 1.0) for the tiny VAE's latents."""
+    path = tmp_path_factory.mktemp("taesd") / "taesd"
+    tiny_autoencoder_for(tiny_components.vae, width=16, seed=3).save_pretrained(path)
+    return path
+
+
+def test_tiny_output_convention_is_diffusers_encode_times_scaling_factor():
+    torch.manual_seed(0)
+    ae = AutoencoderTiny(**tiny_autoencoder_config(4, 4, 16))
+    assert ae.config.scaling_factor == 1.0  # TAESD: the encoder returns SD-scaled latents itself
+    x01 = torch.rand(2, 3, 32, 32)
+    z = TinyLatentEncoder(ae)(x01, "0_1")
+    # diffusers: AutoencoderTiny.encode takes [-1, 1] (EncoderTiny maps it to TAESD's [0, 1] inside)
+    assert torch.equal(z, ae.encode(x01 * 2 - 1).latents * ae.config.scaling_factor)
+    assert z.shape == (2, 4, 8, 8)
+    scaled = AutoencoderTiny(**{**tiny_autoencoder_config(4, 4, 16), "scaling_factor": 0.5})
+    scaled.load_state_dict(ae.state_dict())
+    assert torch.allclose(TinyLatentEncoder(scaled)(x01), 0.5 * z)
+    assert tiny_autoencoder_config(8)["num_encoder_blocks"] == (1, 3, 3, 3)  # TAESD's default for SD
+    with pytest.raises(ValueError, match="downsample_factor=3"):
+        tiny_autoencoder_config(3)
+    with pytest.raises(ValueError, match="divisible by the encoder factor 4"):
+        TinyLatentEncoder(ae)(torch.rand(1, 3, 30, 30))
+    with pytest.raises(ValueError, match="must lie in"):
+        TinyLatentEncoder(ae)(torch.rand(1, 3, 32, 32) * 2)
+
+
+def test_robot_dift_with_tiny_latents_loads_exports_and_reloads(tmp_path, taesd_folder):
+    config = resolve_encoder(
+        "tiny", "robot-dift", latent_encoder="tiny", latent_encoder_source=str(taesd_folder)
+    )
+    encoder = build_encoder(config).eval()
+    assert isinstance(encoder.latents, TinyLatentEncoder)
+    images = torch.rand(2, 3, 64, 64)
+    z0 = encoder.encode_inputs(images)
+    assert torch.equal(z0, load_tiny_autoencoder(taesd_folder).encode(images * 2 - 1).latents)
+    assert z0.shape == encoder.vae_latents(images).shape  # the U-Net's latent shape
+    maps = encoder(images, ["press the button"] * 2)
+    encoder.save_pretrained(tmp_path / "export")
+    check_model_folder(tmp_path / "export")  # still a complete diffusers layout (the SD VAE in vae/)
+    assert (tmp_path / "export" / LATENT_ENCODER_DIR / "config.json").is_file()
+    record = json.loads((tmp_path / "export" / "encoder.json").read_text())["config"]
+    assert record["latent_encoder"] == "tiny" and record["latent_encoder_source"] is None
+    reloaded = load_encoder(tmp_path / "export").eval()
+    assert torch.equal(reloaded.encode_inputs(images), z0)  # the export's own latent_encoder/
+    again = reloaded(images, ["press the button"] * 2)
+    assert all(torch.allclose(again[k], maps[k], atol=1e-6) for k in maps)
+    # the preset resolve path (Stage II on the export, or a fresh stage): the option reaches the policy
+    cfg = resolve_train(
+        "stage2", "tiny", data=("x.hdf5",), out=str(tmp_path / "r"), encoder_source=str(tmp_path / "export")
+    )
+    assert cfg.policy.encoder.latent_encoder == "tiny"
+
+    import shutil
+
+    shutil.rmtree(tmp_path / "export" / LATENT_ENCODER_DIR)
+    with pytest.raises(FileNotFoundError, match="lacks its latent_encoder/"):
+        load_encoder(tmp_path / "export")
+
+
+def test_tiny_latent_option_errors(tiny_folder, tmp_path):
+    with pytest.raises(ValueError, match="needs latent_encoder_source"):
+        build_encoder(RobotDiftConfig(source=str(tiny_folder), latent_encoder="tiny"))
+    with pytest.raises(FileNotFoundError, match="no tiny latent encoder in"):
+        build_encoder(
+            RobotDiftConfig(
+                source=str(tiny_folder), latent_encoder="tiny", latent_encoder_source=str(tmp_path)
+            )
+        )
+    with pytest.raises(ValueError, match="read only with latent_encoder='tiny'"):
+        RobotDiftConfig(source=str(tiny_folder), latent_encoder_source=str(tmp_path))
+    with pytest.raises(ValueError, match="latent_encoder='taesd'"):
+        RobotDiftConfig(latent_encoder="taesd")
+
+
+@pytest.mark.parametrize("teacher_latents", ["vae", "student"])
+def test_the_teacher_reads_the_latents_it_is_told_to(taesd_folder, teacher_latents):
+    from robot_dift.distill.manifold import DistillConfig
+
+    config = resolve_encoder(
+        "tiny",
+        latent_encoder="tiny",
+        latent_encoder_source=str(taesd_folder),
+        teacher_latents=teacher_latents,
+    )
+    encoder = build_encoder(config)
+    images = torch.rand(2, 3, 64, 64)
+    assert encoder.encode_inputs(images).shape[1] == 4  # no distiller: only the Student's latents
+    distiller = encoder.make_distiller(DistillConfig(maps=("us3", "us6"), head_cond_dim=32, head_blocks=1))
+    x = encoder.encode_inputs(images)
+    tiny, vae = encoder.latents(images), encoder.vae_latents(images)
+    out = encoder.forward_inputs(x, ["a", "b"], maps=("us3", "us6"))
+    if teacher_latents == "vae":
+        assert x.shape[1] == 8 and torch.equal(
+            out.inputs, vae
+        )  # [tiny, VAE] stacked; the Teacher's is the VAE's
+    else:
+        assert x.shape[1] == 4 and torch.equal(out.inputs, tiny)
+    student = build_encoder(config).forward_inputs(tiny, ["a", "b"], maps=("us3", "us6")).maps  # no distiller
+    assert all(
+        torch.allclose(out.maps[k], student[k], atol=1e-6) for k in student
+    )  # the Student sees tiny z0
+    loss, _ = distiller.align(out, KeyedRandom(0, 0, [0, 1]))
+    assert torch.isfinite(loss)
+
+
+@pytest.fixture(scope="module")
+def frames_file(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    path = tmp_path_factory.mktemp("data") / "demos.hdf5"
+    eps = [
+        Episode(
+            actions=rng.uniform(-1, 1, (12, 4)).astype(np.float32),
+            images={c: rng.integers(0, 256, (12, 32, 32, 3), dtype=np.uint8) for c in ("corner", "wrist")},
+            instruction="press the button",
+        )
+        for _ in range(3)
+    ]
+    write_robomimic_hdf5(path, eps, env_args={"env_name": "synthetic", "type": "test", "env_kwargs": {}})
+    return str(path)
+
+
+def test_distill_trains_resumes_and_its_export_reloads(frames_file, tmp_path, tiny_folder):
+    from robot_dift.latent.distill import LatentDistillConfig, distill_latent_encoder
+    from robot_dift.train.runner import RunConfig
+
+    def cfg(steps, out, budget=None):
+        run = RunConfig(out=str(out), steps=steps, save_every=2, log_every=1, tracker="none", time_budget_s=budget)
+        return LatentDistillConfig(
+            sd_source=str(tiny_folder), run=run, data=(frames_file,), width=16, batch_size=4, val_fraction=0.34,
+            timing_repeats=1,
+        )  # fmt: skip
+
+    first = distill_latent_encoder(cfg(4, tmp_path / "a", budget=0.0), progress=False)  # stops after 1 step
+    assert first["steps"] == 1 and first["frames"]["held_out"] == 24  # one of 3 episodes x 2 cameras x 12
+    resumed = distill_latent_encoder(cfg(4, tmp_path / "a"), resume=True, progress=False)
+    straight = distill_latent_encoder(cfg(4, tmp_path / "b"), progress=False)
+    assert resumed["held_out"] == pytest.approx(straight["held_out"], rel=1e-5)  # resume == uninterrupted
+    assert set(resumed["map_cosine"]) >= {"us3", "us6", "us8"} and -1 <= resumed["map_cosine"]["us8"] <= 1
+    assert set(resumed["encoder_cpu_ms_2_frames"]) == {"vae/fp32", "vae/bf16", "tiny/fp32", "tiny/bf16"}
+    # the export reloads and gives identical latents to the job's own model
+    from robot_dift.latent.distill import DistillJob
+
+    job = DistillJob(cfg(4, tmp_path / "b"), progress=False)
+    job.runner.resume()
+    images = job.frames.images[:3]
+    expected = job.predict(np.arange(3))
+    reloaded = TinyLatentEncoder(load_tiny_autoencoder(tmp_path / "b"))(images, "uint8")
+    assert torch.equal(reloaded, expected)
+    record = json.loads((tmp_path / "b" / LATENT_ENCODER_DIR / "latent_encoder.json").read_text())
+    assert record["kind"] == "distilled" and record["steps"] == 4
+    # and Robot-DIFT takes the run folder as its latent_encoder_source
+    encoder = build_encoder(
+        resolve_encoder("tiny", latent_encoder="tiny", latent_encoder_source=str(tmp_path / "b"))
+    )
+    assert torch.equal(encoder.encode_inputs(images.float() / 255), reloaded)
+
+
+def test_distill_cli_dispatch(capsys):
+    from robot_dift import cli
+
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["distill-latent-encoder", "--help"])
+    assert exc.value.code == 0 and "--random-frames" in capsys.readouterr().out
+    assert cli.main(["distill-latent-encoder", "--out", "x"]) == 2  # no frames
+    assert "no frames" in capsys.readouterr().err
