@@ -30,6 +30,9 @@ def test_ratios_and_savings_by_hand():
         _record("dift_n8", 2, "bf16", 300.0),
         _record("policy_chunk", 2, "bf16", 150.0),
         _record("policy_chunk_session", 2, "bf16", 100.0),
+        _record("dinov2_b14", 2, "fp32", 40.0),
+        _record("head_onnx", None, "fp32", 10.0),
+        _record("robot_dift_onnx", 2, "fp32", 120.0),
     ]
     L.add_ratios(records)
     by = {(r["model"], r["dtype"]): r for r in records}
@@ -40,7 +43,9 @@ def test_ratios_and_savings_by_hand():
         by["dift_n8", "bf16"]["ratio_to_dinov2"] == pytest.approx(10.0)
         and by["dift_n8", "bf16"]["ratio_to_naive"] is None
     )
-    assert by["robot_dift", "fp32"]["ratio_to_dinov2"] is None  # no fp32 DINOv2 row to divide by
+    assert by["robot_dift", "fp32"]["ratio_to_dinov2"] == pytest.approx(204 / 40)
+    assert by["robot_dift_onnx", "fp32"]["ratio_to_dinov2"] == pytest.approx(3.0)
+    assert by["head_onnx", "fp32"]["ratio_to_dinov2"] is None  # not a backbone row
     assert by["policy_chunk", "bf16"]["ratio_to_dinov2"] is None  # not a backbone row
     summary = {(s["what"], s["dtype"]): s for s in L.optimisation_summary(records)}
     assert summary["truncation after us8", "bf16"]["speedup"] == pytest.approx(1.25)
@@ -62,6 +67,17 @@ def test_config_validation_and_jobs():
     )
     assert config.repeats == 5 and config.warmup == 1
     assert config.jobs() == [("robot_dift", "fp32"), ("dinov2", "fp32")]
+    # the ONNX Runtime rows run once, in fp32, whatever torch precisions are asked for
+    if L.onnx_available():
+        config = L.LatencyConfig(
+            dtypes=("bf16",), models=("robot_dift_tiny_latents", "robot_dift_onnx", "head_onnx")
+        )
+        assert config.jobs() == [("robot_dift", "bf16"), ("onnx", "fp32")]
+        assert set(L.ONNX_MODELS) <= set(L.LatencyConfig().models)  # in the default rows when installed
+    else:
+        assert not set(L.ONNX_MODELS) & set(L.LatencyConfig().models)
+        with pytest.raises(ValueError, match="need onnxruntime"):
+            L.LatencyConfig(models=("robot_dift_onnx",))
 
 
 def _run_worker_inline(config, family, dtype):
@@ -77,21 +93,49 @@ def test_worker_measures_the_requested_rows_inline():
         views=(1, 2),
         repeats=1,
         warmup=0,
-        models=("robot_dift", "robot_dift_full_unet", "policy_chunk_session", "head_ddim"),
+        models=(
+            "robot_dift",
+            "robot_dift_full_unet",
+            "robot_dift_tiny_latents",
+            "policy_chunk_session",
+            "head_ddim",
+        ),
         device="cpu",
     )
     result = _run_worker_inline(config, "robot_dift", "bf16")
     assert "error" not in result, result.get("error")
     rows = {(r["model"], r["views"]) for r in result["records"]}
     assert rows == {
-        (m, v) for m in ("robot_dift", "robot_dift_full_unet", "policy_chunk_session") for v in (1, 2)
+        (m, v)
+        for m in ("robot_dift", "robot_dift_full_unet", "robot_dift_tiny_latents", "policy_chunk_session")
+        for v in (1, 2)
     } | {("head_ddim", None)}
+    assert any("tiny latent encoder: AutoencoderTiny" in n for n in result["job"]["notes"])
     for r in result["records"]:
         assert len(r["samples_ms"]) == 1 and 0 < r["min_ms"] <= r["median_ms"] <= r["max_ms"]
         assert r["peak_mem_mb"] >= 0 and r["weights_mb"] > 0 and r["cpu_median_ms"] > 0
     two = {r["model"]: r for r in result["records"] if r["views"] == 2}
     assert two["robot_dift"]["images_per_call"] == 2 and two["robot_dift"]["image_size"] == 64
     assert result["job"]["memory_method"].startswith("VmHWM")
+
+
+@pytest.mark.slow
+def test_onnx_worker_rows_inline():
+    pytest.importorskip("onnxruntime")
+    config = L.LatencyConfig(
+        preset="tiny", dtypes=("fp32",), views=(2,), repeats=1, warmup=0, models=L.ONNX_MODELS, device="cpu"
+    )
+    result = _run_worker_inline(config, "onnx", "fp32")
+    assert "error" not in result, result.get("error")
+    rows = {(r["model"], r["views"]) for r in result["records"]}
+    assert rows == {
+        ("robot_dift_onnx", 2),
+        ("policy_chunk_onnx", 2),
+        ("head_onnx", None),
+        ("head_onnx_loop", None),
+    }
+    L.add_ratios(result["records"])
+    assert all(r["ratio_to_dinov2"] is None for r in result["records"])  # no DINOv2 row in this job
 
 
 def test_vit_worker_rows_and_error_reporting():

@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("robot_dift.train.cli", "two-stage training: stage1 / stage2"),
     "quickstart": ("robot_dift.quickstart", "the whole method at CPU scale, end to end"),
     "diagnose": ("robot_dift.diagnose.cli", "correspondence diagnostics with simulator ground truth"),
+    "export-onnx": ("robot_dift.export.cli", "a saved policy's deployed path as ONNX graphs (ONNX Runtime)"),
     "distill-latent-encoder": (
         "robot_dift.latent.cli",
         "distil a fast TAESD-style latent encoder from the VAE",

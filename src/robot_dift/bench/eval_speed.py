@@ -35,7 +35,9 @@ def _load() -> float | None:
     return round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None
 
 
-def measure(factory, tasks, episodes: int, workers: int, batch: int, render: str, max_steps: int, seed: int) -> dict:
+def measure(
+    factory, tasks, episodes: int, workers: int, batch: int, render: str, max_steps: int, seed: int
+) -> dict:
     from robot_dift.eval.rollout import evaluate, read_records
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -105,7 +107,10 @@ def run_bench(args: argparse.Namespace) -> dict:
         for label, batch, render in plan:
             r = measure(factory, tasks, args.episodes, args.workers, batch, render, args.max_steps, args.seed)
             rows[label] = r
-            print(f"{name:<16}{label:<10} {r['episodes_per_minute']:8.1f} episodes/min  success {r['success_rate']}", flush=True)
+            print(
+                f"{name:<16}{label:<10} {r['episodes_per_minute']:8.1f} episodes/min  success {r['success_rate']}",
+                flush=True,
+            )
         base = rows["baseline"]
         for r in rows.values():
             r["speedup_vs_baseline"] = round(r["episodes_per_minute"] / base["episodes_per_minute"], 2)
@@ -155,7 +160,9 @@ def register_cli(subparsers) -> None:
     )
     p.add_argument("--policy", help="a saved policy folder (e.g. the quickstart's stage2/policy)")
     p.add_argument("--no-expert", action="store_true", help="skip the scripted-expert rows")
-    p.add_argument("--expert-size", type=int, default=64, help="render size of the expert's rows (default 64)")
+    p.add_argument(
+        "--expert-size", type=int, default=64, help="render size of the expert's rows (default 64)"
+    )
     p.add_argument("--tasks", default=DEFAULT_TASKS, help=f"comma-separated tasks (default {DEFAULT_TASKS})")
     p.add_argument("--episodes", type=int, default=16, help="held-out layouts per task per row (default 16)")
     p.add_argument("--workers", type=int, default=2, help="worker processes per row (default 2)")

@@ -78,7 +78,31 @@ MODELS: dict[str, tuple[str, str]] = {
     "head_ddim": ("robot_dift", "action head: DDIM over a 16-step chunk"),
     "policy_chunk": ("robot_dift", "full policy per chunk, To frames (stateless)"),
     "policy_chunk_session": ("robot_dift", "full policy per chunk, 1 new frame (history reuse)"),
+    "robot_dift_onnx": ("onnx", "robot_dift_tiny_latents in ONNX Runtime (fp32, text cached)"),
+    "head_onnx": ("onnx", "head_ddim in ONNX Runtime, DDIM unrolled into the graph"),
+    "head_onnx_loop": ("onnx", "head_ddim in ONNX Runtime, DDIM loop in Python around the denoiser"),
+    "policy_chunk_onnx": ("onnx", "policy_chunk in ONNX Runtime (OnnxPolicy.predict_trajectory)"),
 }
+ONNX_MODELS = tuple(m for m, (family, _) in MODELS.items() if family == "onnx")
+NOT_BACKBONE = (
+    "head_ddim",
+    "policy_chunk",
+    "policy_chunk_session",
+    "head_onnx",
+    "head_onnx_loop",
+    "policy_chunk_onnx",
+)
+
+
+def onnx_available() -> bool:
+    try:
+        import onnxruntime  # noqa: F401
+        import onnxscript  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 FAMILIES = tuple(dict.fromkeys(family for family, _ in MODELS.values()))
 DEFAULT_REPEATS = {"tiny": 30, "paper": 5}
 DEFAULT_WARMUP = {"tiny": 3, "paper": 1}
@@ -92,7 +116,7 @@ class LatencyConfig:
     views: tuple[int, ...] = (1, 2)
     repeats: int | None = None  # None: 30 (tiny) / 5 (paper)
     warmup: int | None = None  # None: 3 (tiny) / 1 (paper)
-    models: tuple[str, ...] = tuple(MODELS)
+    models: tuple[str, ...] | None = None  # None: every row (the ONNX rows when onnxruntime is installed)
     device: str = "auto"  # auto: cuda when available, else cpu
     threads: int | None = None  # torch intra-op threads in each worker; None: torch's default
     weights: WeightsMode = "auto"
@@ -103,6 +127,8 @@ class LatencyConfig:
     seed: int = 0
 
     def __post_init__(self):
+        if self.models is None:
+            self.models = tuple(m for m in MODELS if m not in ONNX_MODELS or onnx_available())
         self.dtypes, self.views, self.models = tuple(self.dtypes), tuple(self.views), tuple(self.models)
         if self.preset not in DEFAULT_REPEATS:
             raise ValueError(f"{self.preset=}; allowed: {', '.join(DEFAULT_REPEATS)}")
@@ -126,11 +152,17 @@ class LatencyConfig:
             raise ValueError(f"{self.device=}; allowed: auto, cpu, cuda")
         if self.cuda_graphs and not self.compile:
             raise ValueError("cuda_graphs=True needs compile=True (CUDA graphs come from torch.compile)")
+        onnx_rows = [m for m in self.models if m in ONNX_MODELS]
+        if onnx_rows and (self.device == "cuda" or not onnx_available()):
+            raise ValueError(
+                f"rows {onnx_rows} need onnxruntime and onnxscript on the CPU (pip install 'robot-dift[onnx]')"
+            )
 
     def jobs(self) -> list[tuple[str, str]]:
-        """(family, dtype) pairs to run, each in its own process."""
+        """(family, dtype) pairs to run, each in its own process; ONNX Runtime rows run once, in fp32."""
         wanted = {MODELS[m][0] for m in self.models}
-        return [(f, d) for d in self.dtypes for f in FAMILIES if f in wanted]
+        jobs = [(f, d) for d in self.dtypes for f in FAMILIES if f in wanted and f != "onnx"]
+        return jobs + ([("onnx", "fp32")] if "onnx" in wanted else [])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -566,6 +598,72 @@ def _measures_vit(family: str):
     return build
 
 
+def _measures_onnx(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+    """The deployed path in ONNX Runtime (CPU, fp32): exported in this worker (build time) from the
+    same random-weight policies as the torch rows, then run through `OnnxPolicy`."""
+    import atexit
+    import shutil
+    import tempfile
+
+    import torch
+
+    from robot_dift.constants import OBS_IMAGES, TASK
+    from robot_dift.export.onnx import export_policy_onnx
+    from robot_dift.policy.onnx_runtime import OnnxPolicy
+
+    encoders, readout_text = _robot_dift_parts(config, torch.float32, device, notes, tiny_latents=True)
+    policies = _policies(config, encoders["tiny"], readout_text, "fp32", device)
+    tmp = Path(tempfile.mkdtemp(prefix="robot_dift_onnx_bench_"))
+    atexit.register(shutil.rmtree, tmp, True)  # the worker's own files (GBs at paper width)
+    measures, exported = [], {}
+    for v, policy in policies.items():
+        t0 = time.perf_counter()
+        manifest = export_policy_onnx(policy, tmp / f"views{v}", verify=False)
+        exported[v] = {g: info["exporter"] for g, info in manifest["graphs"].items()}
+        notes.append(
+            f"ONNX export for {v} view(s): {time.perf_counter() - t0:.0f} s ({exported[v]['backbone']})"
+        )
+        runs = {
+            s: OnnxPolicy.from_policy(policy, tmp / f"views{v}", threads=config.threads, sampler=s)
+            for s in ("unrolled", "loop")
+        }
+        onnx = runs["unrolled"]
+        size, to = policy.image_size, policy.n_obs_steps
+        frames = _frames(1, v, size, device)
+        onnx.encode_frames(frames, [TASK_TEXT])  # text embeddings cached before timing
+        every = (encoders["tiny"], readout_text, policy.fpn, policy.readout)
+        measures.append(
+            _Measure(
+                "robot_dift_onnx", v, lambda o=onnx, f=frames: o.encode_frames(f, [TASK_TEXT]), every, v, size
+            )
+        )
+        obs = {OBS_IMAGES: _frames(to, v, size, device)[None].cpu(), TASK: [TASK_TEXT]}
+        gen = torch.Generator()
+        measures.append(
+            _Measure(
+                "policy_chunk_onnx",
+                v,
+                lambda o=onnx, x=obs, g=gen: o.predict_trajectory(x, g.manual_seed(0)),
+                (*every, policy.head),
+                to * v,
+                size,
+            )
+        )
+    policy = next(iter(policies.values()))
+    cond = torch.randn(1, policy.n_obs_steps * policy.readout.out_dim)
+    gen = torch.Generator()
+    for name, sampler in (("head_onnx", "unrolled"), ("head_onnx_loop", "loop")):
+        o = runs[sampler]
+        measures.append(
+            _Measure(name, None, lambda o=o, g=gen: o.sample(cond, g.manual_seed(0)), (policy.head,))
+        )
+    notes.append(
+        f"ONNX Runtime CPUExecutionProvider, fp32, intra-op threads {config.threads or 'default'}, "
+        "latent encoder tiny"
+    )
+    return measures
+
+
 _BUILDERS = {
     "robot_dift": _measures_robot_dift,
     "naive": _measures_naive,
@@ -573,6 +671,7 @@ _BUILDERS = {
     "dinov2": _measures_vit("dinov2"),
     "siglip": _measures_vit("siglip"),
     "clip": _measures_vit("clip"),
+    "onnx": _measures_onnx,
 }
 
 
@@ -756,7 +855,7 @@ def add_ratios(records: list[dict]) -> None:
         key = (r["views"], r["dtype"])
         dino = index.get(("dinov2_b14", *key))
         naive = index.get(("robot_dift_naive", *key))
-        backbone_row = r["model"] not in ("head_ddim", "policy_chunk", "policy_chunk_session")
+        backbone_row = r["model"] not in NOT_BACKBONE
         for suffix, stat in (("", "median_ms"), ("_cpu", "cpu_median_ms")):
             r["ratio_to_dinov2" + suffix] = round(r[stat] / dino[stat], 3) if dino and backbone_row else None
             robot = r["model"].startswith("robot_dift")
@@ -934,8 +1033,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--models",
         type=_csv(str, tuple(MODELS)),
-        default=tuple(MODELS),
-        help="subset of rows, comma-separated (default all): " + ", ".join(MODELS),
+        default=None,
+        help="subset of rows, comma-separated (default all; the ONNX Runtime rows when onnxruntime is "
+        "installed): " + ", ".join(MODELS),
     )
     p.add_argument(
         "--device", choices=("auto", "cpu", "cuda"), default="auto", help="default: cuda when available"

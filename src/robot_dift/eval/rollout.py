@@ -198,7 +198,9 @@ def run_jobs(jobs: Sequence[tuple[str, int]], config: EvalConfig) -> list[tuple[
     from robot_dift.eval.video import write_mp4
 
     policy = _WORKER["policy"]
-    settings = EpisodeSettings(config.seed, config.max_steps_for, config.n_action_steps, config.render == "all")
+    settings = EpisodeSettings(
+        config.seed, config.max_steps_for, config.n_action_steps, config.render == "all"
+    )
     out = []
     for record, frames in run_episodes(
         policy,

@@ -1,0 +1,1 @@
+"""Deployment exports of a saved policy (ONNX: `robot-dift export-onnx`)."""
