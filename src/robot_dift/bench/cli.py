@@ -2,6 +2,7 @@
 
     robot-dift bench latency --preset tiny --out runs/bench/latency.json
     robot-dift bench eval --policy runs/quickstart/stage2/policy --out runs/bench/eval_speed.json
+    robot-dift bench report --out runs/report --success robot-dift=runs/eval --latency robot-dift=l.json:policy_chunk
     robot-dift bench sim --out runs/bench/sim_speed.json            (robot_dift.bench.sim_speed)
     robot-dift bench load --out runs/bench/server_load.json         (robot_dift.bench.server_load)
     robot-dift bench train --data demos.hdf5 --out runs/bench/train_speed.json  (robot_dift.bench.train_speed)
@@ -37,7 +38,7 @@ def _forward(module_name: str):
 
 
 def register_cli(subparsers: argparse._SubParsersAction) -> None:
-    from robot_dift.bench import eval_speed, latency
+    from robot_dift.bench import eval_speed, latency, report
 
     p = subparsers.add_parser(
         "bench",
@@ -45,9 +46,10 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    sub = p.add_subparsers(dest="benchmark", required=True, metavar="{latency,eval,sim,load,train}")
+    sub = p.add_subparsers(dest="benchmark", required=True, metavar="{latency,eval,report,sim,load,train}")
     latency.register_cli(sub)
     eval_speed.register_cli(sub)
+    report.register_cli(sub)
     for name, (module_name, summary) in FORWARDED.items():
         q = sub.add_parser(
             name,
