@@ -153,7 +153,9 @@ def test_distill_trains_resumes_and_its_export_reloads(frames_file, tmp_path, ti
     from robot_dift.train.runner import RunConfig
 
     def cfg(steps, out, budget=None):
-        run = RunConfig(out=str(out), steps=steps, save_every=2, log_every=1, tracker="none", time_budget_s=budget)
+        run = RunConfig(
+            out=str(out), steps=steps, save_every=2, log_every=1, tracker="none", time_budget_s=budget
+        )
         return LatentDistillConfig(
             sd_source=str(tiny_folder), run=run, data=(frames_file,), width=16, batch_size=4, val_fraction=0.34,
             timing_repeats=1,
@@ -192,3 +194,34 @@ def test_distill_cli_dispatch(capsys):
     assert exc.value.code == 0 and "--random-frames" in capsys.readouterr().out
     assert cli.main(["distill-latent-encoder", "--out", "x"]) == 2  # no frames
     assert "no frames" in capsys.readouterr().err
+
+
+def test_stage1_with_tiny_latents_and_stage2_on_its_export(frames_file, tmp_path, taesd_folder):
+    from robot_dift.train.stages import train
+
+    run = {
+        "run.steps": 2,
+        "optim.batch_size": 2,
+        "run.save_every": 2,
+        "run.log_every": 1,
+        "run.tracker": "none",
+    }
+    fields = {"latent_encoder": "tiny", "latent_encoder_source": str(taesd_folder)}
+    cfg = resolve_train(
+        "stage1", "tiny", data=(frames_file,), out=str(tmp_path / "s1"), encoder_fields=fields,
+        overrides={**run, "distill.maps": ("us3", "us6", "us8")},
+    )  # fmt: skip
+    summary = train(cfg, progress=False)
+    assert summary["feature_cache"] == "inputs" and summary["steps"] == 2
+    export = tmp_path / "s1" / "backbone_ema"
+    assert (export / LATENT_ENCODER_DIR / "config.json").is_file()
+    cfg2 = resolve_train(
+        "stage2",
+        "tiny",
+        data=(frames_file,),
+        out=str(tmp_path / "s2"),
+        encoder_source=str(export),
+        overrides=run,
+    )
+    assert cfg2.policy.encoder.latent_encoder == "tiny"
+    assert train(cfg2, progress=False)["feature_cache"] == "maps"

@@ -67,6 +67,7 @@ MODELS: dict[str, tuple[str, str]] = {
     "robot_dift_maps": ("robot_dift", "VAE + Student to us8 (maps only)"),
     "robot_dift_full_unet": ("robot_dift", "robot_dift, whole U-Net"),
     "robot_dift_tiny_latents": ("robot_dift", "robot_dift with the fast latent encoder (TAESD design)"),
+    "policy_chunk_tiny_latents": ("robot_dift", "policy_chunk with the fast latent encoder"),
     "robot_dift_no_text_cache": ("robot_dift", "robot_dift, text encoders every call"),
     "robot_dift_autocast": ("naive", "robot_dift, fp32 weights + autocast per call"),
     "robot_dift_naive": ("naive", "whole U-Net + autocast per call + no text cache"),
@@ -385,7 +386,7 @@ def _measures_robot_dift(config, dtype_name, dtype, device, notes) -> list[_Meas
     from robot_dift.constants import OBS_IMAGES, TASK
     from robot_dift.policy.inference import InferenceSession
 
-    tiny_latents = "robot_dift_tiny_latents" in config.models
+    tiny_latents = bool({"robot_dift_tiny_latents", "policy_chunk_tiny_latents"} & set(config.models))
     encoders, readout_text = _robot_dift_parts(config, dtype, device, notes, tiny_latents=tiny_latents)
     backbone = encoders["vae"]
     policies = _policies(config, backbone, readout_text, dtype_name, device)
@@ -400,6 +401,10 @@ def _measures_robot_dift(config, dtype_name, dtype, device, notes) -> list[_Meas
             frames = _frames(1, v, size, device)
             fn = lambda p=policy, f=frames: p.encode_frames(f, [TASK_TEXT])
             measures.append(_Measure("robot_dift_tiny_latents", v, fn, every, v, size))
+            obs = {OBS_IMAGES: _frames(to, v, size, device)[None].cpu(), TASK: [TASK_TEXT]}
+            gen = torch.Generator(device=device)
+            fn = lambda p=policy, o=obs, g=gen: p.predict_trajectory(o, g.manual_seed(0))
+            measures.append(_Measure("policy_chunk_tiny_latents", v, fn, (*every, policy.head), to * v, size))
     for v, policy in policies.items():
         frames = _frames(1, v, size, device)  # (1, V, 3, S, S) uint8
         images = _unit_images(v, size, device)  # (V, 3, S, S) in [0, 1]
