@@ -39,7 +39,10 @@ def test_tiny_output_convention_is_diffusers_encode_times_scaling_factor():
     x01 = torch.rand(2, 3, 32, 32)
     z = TinyLatentEncoder(ae)(x01, "0_1")
     # diffusers: AutoencoderTiny.encode takes [-1, 1] (EncoderTiny maps it to TAESD's [0, 1] inside)
-    assert torch.equal(z, ae.encode(x01 * 2 - 1).latents * ae.config.scaling_factor)
+    # (allclose: TinyLatentEncoder runs its convolutions channels-last, another kernel choice)
+    torch.testing.assert_close(
+        z, ae.encode(x01 * 2 - 1).latents * ae.config.scaling_factor, atol=1e-6, rtol=1e-5
+    )
     assert z.shape == (2, 4, 8, 8)
     scaled = AutoencoderTiny(**{**tiny_autoencoder_config(4, 4, 16), "scaling_factor": 0.5})
     scaled.load_state_dict(ae.state_dict())
@@ -61,7 +64,9 @@ def test_robot_dift_with_tiny_latents_loads_exports_and_reloads(tmp_path, taesd_
     assert isinstance(encoder.latents, TinyLatentEncoder)
     images = torch.rand(2, 3, 64, 64)
     z0 = encoder.encode_inputs(images)
-    assert torch.equal(z0, load_tiny_autoencoder(taesd_folder).encode(images * 2 - 1).latents)
+    torch.testing.assert_close(
+        z0, load_tiny_autoencoder(taesd_folder).encode(images * 2 - 1).latents, atol=1e-6, rtol=1e-5
+    )
     assert z0.shape == encoder.vae_latents(images).shape  # the U-Net's latent shape
     maps = encoder(images, ["press the button"] * 2)
     encoder.save_pretrained(tmp_path / "export")
@@ -174,9 +179,12 @@ def test_distill_trains_resumes_and_its_export_reloads(frames_file, tmp_path, ti
     job = DistillJob(cfg(4, tmp_path / "b"), progress=False)
     job.runner.resume()
     images = job.frames.images[:3]
-    expected = job.predict(np.arange(3))
+    torch.testing.assert_close(
+        job.predict(np.arange(3)), TinyLatentEncoder(job.model)(images, "uint8"), atol=1e-6, rtol=1e-5
+    )
+    expected = TinyLatentEncoder(job.accelerator.unwrap_model(job.model))(images, "uint8")
     reloaded = TinyLatentEncoder(load_tiny_autoencoder(tmp_path / "b"))(images, "uint8")
-    assert torch.equal(reloaded, expected)
+    assert torch.equal(reloaded, expected)  # the export reloads to identical latents
     record = json.loads((tmp_path / "b" / LATENT_ENCODER_DIR / "latent_encoder.json").read_text())
     assert record["kind"] == "distilled" and record["steps"] == 4
     # and Robot-DIFT takes the run folder as its latent_encoder_source

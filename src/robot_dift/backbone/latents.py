@@ -178,4 +178,7 @@ class TinyLatentEncoder(nn.Module):
         f = self.downsample_factor
         if x.shape[-1] % f or x.shape[-2] % f:
             raise ValueError(f"image size {tuple(x.shape[-2:])} must be divisible by the encoder factor {f}")
-        return tiny_latents(self.vae, x)  # (N, c, H/f, W/f)
+        # channels-last activations: oneDNN's bf16 convolutions at 256 px ran 4.5x faster with them here
+        # (2 frames, 1 thread: 499 -> 111 ms; fp32 596 -> 535 ms); z0 is handed on in the default layout
+        x = x.contiguous(memory_format=torch.channels_last)
+        return tiny_latents(self.vae, x).contiguous()  # (N, c, H/f, W/f)

@@ -620,26 +620,29 @@ def _measures_onnx(config, dtype_name, dtype, device, notes) -> list[_Measure]:
     policies = _policies(config, encoders["tiny"], readout_text, "fp32", device)
     tmp = Path(tempfile.mkdtemp(prefix="robot_dift_onnx_bench_"))
     atexit.register(shutil.rmtree, tmp, True)  # the worker's own files (GBs at paper width)
-    measures, exported = [], {}
+    runs = {}
     for v, policy in policies.items():
         t0 = time.perf_counter()
         manifest = export_policy_onnx(policy, tmp / f"views{v}", verify=False)
-        exported[v] = {g: info["exporter"] for g, info in manifest["graphs"].items()}
+        size_mb = sum(f.stat().st_size for f in (tmp / f"views{v}").iterdir()) / 2**20
         notes.append(
-            f"ONNX export for {v} view(s): {time.perf_counter() - t0:.0f} s ({exported[v]['backbone']})"
+            f"ONNX export for {v} view(s): {time.perf_counter() - t0:.0f} s "
+            f"({manifest['graphs']['backbone']['exporter']}, {size_mb:.0f} MB of files)"
         )
-        runs = {
-            s: OnnxPolicy.from_policy(policy, tmp / f"views{v}", threads=config.threads, sampler=s)
-            for s in ("unrolled", "loop")
-        }
-        onnx = runs["unrolled"]
-        size, to = policy.image_size, policy.n_obs_steps
+        runs[v] = OnnxPolicy.from_policy(policy, tmp / f"views{v}", threads=config.threads)
+    size, to, cond_dim = policy.image_size, policy.n_obs_steps, policy.n_obs_steps * policy.readout.out_dim
+    del policy, policies, encoders  # keep only what ONNX Runtime needs: the peak is its own
+    import gc
+
+    gc.collect()
+    measures = []
+    for v, onnx in runs.items():
+        texts = (onnx.text, onnx.readout_text)  # the torch text encoders (captions cached)
         frames = _frames(1, v, size, device)
         onnx.encode_frames(frames, [TASK_TEXT])  # text embeddings cached before timing
-        every = (encoders["tiny"], readout_text, policy.fpn, policy.readout)
         measures.append(
             _Measure(
-                "robot_dift_onnx", v, lambda o=onnx, f=frames: o.encode_frames(f, [TASK_TEXT]), every, v, size
+                "robot_dift_onnx", v, lambda o=onnx, f=frames: o.encode_frames(f, [TASK_TEXT]), texts, v, size
             )
         )
         obs = {OBS_IMAGES: _frames(to, v, size, device)[None].cpu(), TASK: [TASK_TEXT]}
@@ -649,22 +652,21 @@ def _measures_onnx(config, dtype_name, dtype, device, notes) -> list[_Measure]:
                 "policy_chunk_onnx",
                 v,
                 lambda o=onnx, x=obs, g=gen: o.predict_trajectory(x, g.manual_seed(0)),
-                (*every, policy.head),
+                texts,
                 to * v,
                 size,
             )
         )
-    policy = next(iter(policies.values()))
-    cond = torch.randn(1, policy.n_obs_steps * policy.readout.out_dim)
+    cond = torch.randn(1, cond_dim)
     gen = torch.Generator()
+    onnx = next(iter(runs.values()))
     for name, sampler in (("head_onnx", "unrolled"), ("head_onnx_loop", "loop")):
-        o = runs[sampler]
-        measures.append(
-            _Measure(name, None, lambda o=o, g=gen: o.sample(cond, g.manual_seed(0)), (policy.head,))
-        )
+        fn = lambda s=sampler, g=gen: onnx.sample(cond, g.manual_seed(0), sampler=s)
+        measures.append(_Measure(name, None, fn))
     notes.append(
         f"ONNX Runtime CPUExecutionProvider, fp32, intra-op threads {config.threads or 'default'}, "
-        "latent encoder tiny"
+        "latent encoder tiny; weights MB of these rows: the torch text encoders only (the graphs' "
+        "weights are in the files)"
     )
     return measures
 

@@ -71,13 +71,16 @@ class OnnxPolicy:
             )
         self.sampler = sampler
         graphs = manifest["graphs"]
-        needed = ("latents", "backbone", "sampler" if sampler == "unrolled" else "denoiser")
-        missing = [g for g in needed if g not in graphs]
+        head = "sampler" if sampler == "unrolled" else "denoiser"
+        missing = [g for g in ("latents", "backbone", head) if g not in graphs]
         if missing:
             raise FileNotFoundError(
                 f"{self.path}: the export lacks {missing} (needed for sampler={sampler!r})"
             )
-        self.sessions = {g: ort_session(self.path / graphs[g]["file"], threads) for g in needed}
+        names = [
+            g for g in ("latents", "backbone", "sampler", "denoiser") if g in graphs
+        ]  # both heads: small
+        self.sessions = {g: ort_session(self.path / graphs[g]["file"], threads) for g in names}
         self.scheduler_config = manifest["scheduler"]
         self.num_inference_steps = int(manifest["num_inference_steps"])
 
@@ -187,8 +190,17 @@ class OnnxPolicy:
         return torch.cat(cond, dim=-1)
 
     @torch.inference_mode()
-    def sample(self, cond: torch.Tensor, generator: Generators = None) -> torch.Tensor:
-        """DDIM from x_K ~ N(0, I) (drawn as DiffusionActionHead.sample draws it) -> (B, H, Da) in [-1, 1]."""
+    def sample(
+        self, cond: torch.Tensor, generator: Generators = None, sampler: Sampler | None = None
+    ) -> torch.Tensor:
+        """DDIM from x_K ~ N(0, I) (drawn as DiffusionActionHead.sample draws it) -> (B, H, Da) in [-1, 1];
+        `sampler` overrides the policy's ("loop" / "unrolled")."""
+        sampler = sampler or self.sampler
+        if (
+            sampler not in ("loop", "unrolled")
+            or ("sampler" if sampler == "unrolled" else "denoiser") not in self.sessions
+        ):
+            raise ValueError(f"sampler={sampler!r} is not available; this export has {sorted(self.sessions)}")
         b = cond.shape[0]
         if isinstance(generator, Sequence):
             generator = list(generator)
@@ -197,7 +209,7 @@ class OnnxPolicy:
         x = randn_tensor(
             (b, self.horizon, self.action_dim), generator=generator, device=cond.device, dtype=cond.dtype
         )
-        if self.sampler == "unrolled":
+        if sampler == "unrolled":
             return self._run("sampler", x, cond)
         scheduler = DDIMScheduler.from_config(self.scheduler_config)
         scheduler.set_timesteps(self.num_inference_steps)
