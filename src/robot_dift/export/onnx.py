@@ -216,6 +216,7 @@ def export_policy_onnx(
                 dynamic,
                 opset,
                 exporter,
+                optimize,
             )
         files[name] = {
             "file": f"{name}.onnx",
