@@ -12,6 +12,8 @@ import importlib
 import os
 import sys
 
+from robot_dift.errors import USER_ERRORS, one_line
+
 # command -> (module exposing register_cli, one-line summary)
 COMMANDS: dict[str, tuple[str, str]] = {
     "encoders": ("robot_dift.encoders.cli", "the encoder registry: names, maps, readouts, sources"),
@@ -20,9 +22,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("robot_dift.eval.cli", "closed-loop evaluation of a policy on a task suite"),
     "serve": ("robot_dift.serve.server", "websocket policy server (openpi wire convention)"),
     "bench": ("robot_dift.bench.cli", "benchmarks (latency, simulator speed, server load)"),
-    "pretrain-teacher": ("robot_dift.train.teacher_pretrain", "train the tiny LDM teacher (tiny preset)"),
+    "pretrain-teacher": ("robot_dift.teacher.cli", "train the tiny LDM teacher (tiny preset)"),
+    "pretrain-encoder": (
+        "robot_dift.teacher.cli",
+        "pretrain a stand-in ViT encoder (DINO) on simulator frames",
+    ),
     "train": ("robot_dift.train.cli", "two-stage training: stage1 / stage2"),
     "quickstart": ("robot_dift.quickstart", "the whole method at CPU scale, end to end"),
+    "grid": (
+        "robot_dift.grid.cli",
+        "the paper's controlled comparisons: a resumable grid of arms x tasks x seeds",
+    ),
     "diagnose": ("robot_dift.diagnose.cli", "correspondence diagnostics with simulator ground truth"),
     "export-onnx": ("robot_dift.export.cli", "a saved policy's deployed path as ONNX graphs (ONNX Runtime)"),
     "distill-latent-encoder": (
@@ -32,9 +42,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a bad option reported on one line (its usage is one `--help` away)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
 def _top_parser() -> argparse.ArgumentParser:
     epilog = "commands:\n" + "\n".join(f"  {name:<18}{summary}" for name, (_, summary) in COMMANDS.items())
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="robot-dift",
         description="Robot-DIFT command line. `robot-dift COMMAND --help` explains each command.",
         epilog=epilog,
@@ -45,6 +62,9 @@ def _top_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # the libraries' own load/save progress bars ("Loading weights", "Writing model shards") are
+    # noise in a command's output; the project's bars (training, evaluation) are its own tqdm
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in COMMANDS:
         parser = _top_parser()
@@ -61,18 +81,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"robot-dift: command {argv[0]!r} is not available in this build ({err})", file=sys.stderr)
             return 2
         raise
-    parser = argparse.ArgumentParser(prog="robot-dift")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="robot-dift")
+    sub = parser.add_subparsers(dest="command", required=True)  # sub-parsers are _Parser too
     module.register_cli(sub)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as err:
+    except USER_ERRORS as err:
         if os.environ.get("ROBOT_DIFT_DEBUG"):
             raise
-        msg = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(
-            f"robot-dift {argv[0]}: error: {msg}\n(set ROBOT_DIFT_DEBUG=1 for the traceback)", file=sys.stderr
+            f"robot-dift {argv[0]}: error: {one_line(err)} (ROBOT_DIFT_DEBUG=1 shows the traceback)",
+            file=sys.stderr,
         )
         return 2
 
