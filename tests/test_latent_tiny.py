@@ -178,7 +178,7 @@ def test_distill_trains_resumes_and_its_export_reloads(frames_file, tmp_path, ti
 
     job = DistillJob(cfg(4, tmp_path / "b"), progress=False)
     job.runner.resume()
-    images = job.frames.images[:3]
+    images = job.frames.frames[:3]
     torch.testing.assert_close(
         job.predict(np.arange(3)), TinyLatentEncoder(job.model)(images, "uint8"), atol=1e-6, rtol=1e-5
     )

@@ -27,13 +27,15 @@ continues exactly, `--time-budget` stops gracefully and still exports. Outputs i
                               the cosine between the U-Net's us3/us6/us8 maps (the Student at
                               initialisation, t = 261, empty prompt) from either latent, and the
                               CPU time of each encoder on 2 frames
-    frames.safetensors, targets.safetensors, checkpoints/, metrics.jsonl, train_config.json
+    frames.npz (the shared `teacher.frames.FrameSet`), targets.safetensors, checkpoints/, metrics.jsonl,
+    train_config.json
 
 Paper symbol -> code: x -> `images`, z0 -> `targets` (VAE) / `pred` (tiny), s -> `scaling_factor`.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import statistics
 import time
@@ -57,9 +59,10 @@ from robot_dift.backbone.latents import (
 from robot_dift.config import Config, set_frozen
 from robot_dift.constants import DEFAULT_FPN_MAPS
 from robot_dift.io_utils import write_json_atomic
-from robot_dift.latent.frames import FrameSet, collect_frames
+from robot_dift.teacher.frames import FrameSet, load_or_build_frame_set
 from robot_dift.train.runner import CONFIG_FILE, RunConfig, StepRunner
 
+FRAMES_FILE = "frames.npz"  # the FrameSet, written once (robot_dift.teacher.frames)
 TARGETS_FILE = "targets.safetensors"
 REPORT_FILE = "distill_report.json"
 STUDENT_TIMESTEP = 261  # the Student's initial timestep (FACTS.md section 2): the maps compared at init
@@ -74,7 +77,7 @@ class LatentDistillConfig(Config):
     data: tuple[str, ...] = ()
     random_frames: int = 0  # frames of random MetaWorld layouts (all cameras counted)
     random_tasks: tuple[str, ...] | None = None  # None: the tiny teacher's random-layout tasks
-    cameras: tuple[str, ...] = ("corner", "gripperPOV")  # cameras of the random-layout frames
+    cameras: tuple[str, ...] | None = None  # random-layout cameras; None: the datasets' (MetaWorld) ones
     image_size: int | None = None  # None: the VAE's sample size capped at 256 (the paper's frames)
     frame_stride: int = 1
     val_fraction: float = 0.1
@@ -90,7 +93,8 @@ class LatentDistillConfig(Config):
 
     def __post_init__(self):
         set_frozen(self, "data", tuple(self.data))
-        set_frozen(self, "cameras", tuple(self.cameras))
+        if self.cameras is not None:
+            set_frozen(self, "cameras", tuple(self.cameras))
         set_frozen(self, "compare_maps", tuple(self.compare_maps))
         if self.random_tasks is not None:
             set_frozen(self, "random_tasks", tuple(self.random_tasks))
@@ -160,14 +164,15 @@ def latent_errors(pred: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
 def map_cosines(
     unet, text_emb: torch.Tensor, z_a: torch.Tensor, z_b: torch.Tensor, maps: tuple[str, ...], batch: int = 16
 ) -> dict[str, float]:
-    """Mean per-token cosine (along channels) between the U-Net's maps at t = 261 from two latents."""
+    """Mean per-token cosine (along channels) between the U-Net's maps at t = 261 from two latents
+    (N, c, h, w), conditioned on text_emb (N, L, D)."""
     from robot_dift.backbone.unet_maps import UNetFeatureExtractor
 
     extractor = UNetFeatureExtractor(unet.eval(), early_stop=True)
     sums = dict.fromkeys(maps, 0.0)
     for i in range(0, len(z_a), batch):
         a, b = z_a[i : i + batch], z_b[i : i + batch]
-        ctx = text_emb.expand(len(a), -1, -1)
+        ctx = text_emb[i : i + batch]  # (n, L, D): each frame's caption
         t = torch.full((len(a),), float(STUDENT_TIMESTEP))
         fa, fb = extractor(a, t, ctx, maps), extractor(b, t, ctx, maps)
         for k in maps:
@@ -246,7 +251,6 @@ class DistillJob:
             optimizer, 1.0, cfg.lr_end_factor, total_iters=cfg.run.steps
         )
         self.model, optimizer = acc.prepare(model, optimizer)
-        self.train_idx = self.frames.train_indices
         self.runner = StepRunner(
             cfg.run,
             acc,
@@ -257,40 +261,49 @@ class DistillJob:
             grad_clip=cfg.grad_clip,
             name="distill-latent-encoder",
             config=cfg,
-            extra_state={"frames": self.frames.fingerprint, "targets": self.target_key},
+            extra_state={"frames": self.frames_fingerprint, "targets": self.target_key},
             progress=progress,
             t_job=self.t_start,
         )
 
     def _frames(self) -> FrameSet:
+        """Every camera of every episode (+ random layouts), held out by episode / layout; written once
+        to frames.npz, so a resumed run reads exactly the same frames (its checkpoints check)."""
+        from robot_dift.sim.random_layouts import DEFAULT_RANDOM_LAYOUT_TASKS
+
         cfg = self.config
-        frames = FrameSet.load(self.out)
-        if frames is not None and frames.images.shape[-1] == self.image_size:
-            return frames  # a resumed run reads the same frames (the checkpoints check the fingerprint)
-        frames = collect_frames(
-            cfg.data,
-            self.image_size,
-            cfg.random_frames,
-            cfg.random_tasks,
-            cfg.cameras,
-            cfg.val_fraction,
-            cfg.run.seed,
-            cfg.frame_stride,
-            self.progress,
+        selection = _FrameSelection(
+            image_size=self.image_size,
+            val_fraction=cfg.val_fraction,
+            frame_stride=cfg.frame_stride,
+            random_layout_frames=cfg.random_frames,
+            random_layout_tasks=cfg.random_tasks or DEFAULT_RANDOM_LAYOUT_TASKS,
+            random_layout_cameras=cfg.cameras,
+            seed=cfg.run.seed,
         )
-        frames.save(self.out)
+        frames = load_or_build_frame_set(self.out / FRAMES_FILE, cfg.data, selection, self.progress)
+        if frames.frames.shape[-1] != self.image_size:
+            raise ValueError(
+                f"{self.out / FRAMES_FILE} holds {frames.frames.shape[-1]} px frames, not {self.image_size}"
+            )
+        self.train_idx = torch.nonzero(~frames.is_val).flatten().numpy()
+        self.val_idx = torch.nonzero(frames.is_val).flatten().numpy()
+        h = hashlib.blake2b(digest_size=16)
+        h.update(frames.frames.contiguous().numpy().tobytes())
+        h.update(frames.is_val.numpy().tobytes())
+        self.frames_fingerprint = h.hexdigest()
         return frames
 
     def _targets(self, vae_fingerprint: str) -> torch.Tensor:
         from safetensors.torch import load_file, save_file
 
-        self.target_key = f"{vae_fingerprint}:{self.frames.fingerprint}"
+        self.target_key = f"{vae_fingerprint}:{self.frames_fingerprint}"
         file = self.out / TARGETS_FILE
         if file.is_file():
             data = load_file(str(file))
             if bytes(data["key"].numpy()).decode() == self.target_key:
                 return data["z0"]
-        z0 = vae_targets(self.vae_latents, self.frames.images)
+        z0 = vae_targets(self.vae_latents, self.frames.frames)
         tmp = self.out / f".{TARGETS_FILE}.tmp{os.getpid()}"
         key = torch.frombuffer(bytearray(self.target_key.encode()), dtype=torch.uint8)
         save_file({"z0": z0.contiguous(), "key": key}, str(tmp))
@@ -303,7 +316,7 @@ class DistillJob:
         pos = global_batch_indices(step, len(self.train_idx), self.config.batch_size, self.config.run.seed)
         idx = torch.from_numpy(self.train_idx[pos])
         device = self.accelerator.device
-        x = to_signed(self.frames.images[idx]).to(device)  # (B, 3, S, S) in [-1, 1]
+        x = to_signed(self.frames.frames[idx]).to(device)  # (B, 3, S, S) in [-1, 1]
         target = self.targets[idx].to(device)  # (B, c, S/f, S/f)
         pred = tiny_latents(self.accelerator.unwrap_model(self.model), x)
         loss = F.mse_loss(pred.float(), target)
@@ -315,7 +328,7 @@ class DistillJob:
         device = self.accelerator.device
         out = [
             tiny_latents(
-                model, to_signed(self.frames.images[torch.from_numpy(indices[i : i + batch])]).to(device)
+                model, to_signed(self.frames.frames[torch.from_numpy(indices[i : i + batch])]).to(device)
             )
             .float()
             .cpu()
@@ -325,7 +338,7 @@ class DistillJob:
 
     def report(self, result: dict[str, Any]) -> dict[str, Any]:
         cfg = self.config
-        val, train = self.frames.val_indices, self.frames.train_indices
+        val, train = self.val_idx, self.train_idx
         rng = np.random.default_rng(cfg.run.seed)
         train_sample = np.sort(rng.choice(train, size=min(len(train), len(val), 512), replace=False))
         pred_val = self.predict(val)
@@ -344,7 +357,7 @@ class DistillJob:
             "stopped_early": result["stopped_early"],
         }
         report["map_cosine"] = self._map_cosines(pred_val, val)
-        sample = self.frames.images[torch.from_numpy(val[:2])].cpu()
+        sample = self.frames.frames[torch.from_numpy(val[:2])].cpu()
         model = self.accelerator.unwrap_model(self.model).cpu()
         report["encoder_cpu_ms_2_frames"] = encoder_cpu_ms(
             {"vae": self.vae.cpu().encoder, "tiny": model.encoder}, sample, cfg.timing_repeats
@@ -367,11 +380,14 @@ class DistillJob:
         from robot_dift.backbone.text import CachedTextEncoder
 
         components = load_sd_components(path)
-        text = CachedTextEncoder(components.tokenizer, components.text_encoder)([""])  # (1, L, D)
         n = min(limit, len(val))
+        ids = self.frames.caption_ids[torch.from_numpy(val[:n])].tolist()
+        text = CachedTextEncoder(components.tokenizer, components.text_encoder)(
+            [self.frames.captions[i] for i in ids]
+        )
         z_vae = self.targets[torch.from_numpy(val[:n])]
         cos = map_cosines(components.unet, text, pred_val[:n], z_vae, self.config.compare_maps)
-        return {"frames": n, "timestep": STUDENT_TIMESTEP, "prompt": "", **cos}
+        return {"frames": n, "timestep": STUDENT_TIMESTEP, "prompt": "each frame's caption", **cos}
 
     def export(self, report: dict[str, Any]) -> Path:
         from robot_dift.io_utils import atomic_dir
@@ -402,3 +418,16 @@ class DistillJob:
 def distill_latent_encoder(config: LatentDistillConfig, resume: bool = False, progress: bool = True) -> dict:
     """Run (or resume) the distillation; returns the report (also <out>/distill_report.json)."""
     return DistillJob(config, progress).run(resume)
+
+
+@dataclass(frozen=True)
+class _FrameSelection:
+    """What decides the frames (`robot_dift.teacher.frames.FrameSelection`)."""
+
+    image_size: int
+    val_fraction: float
+    frame_stride: int
+    random_layout_frames: int
+    random_layout_tasks: tuple[str, ...]
+    random_layout_cameras: tuple[str, ...] | None
+    seed: int
