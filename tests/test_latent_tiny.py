@@ -233,3 +233,20 @@ def test_stage1_with_tiny_latents_and_stage2_on_its_export(frames_file, tmp_path
     )
     assert cfg2.policy.encoder.latent_encoder == "tiny"
     assert train(cfg2, progress=False)["feature_cache"] == "maps"
+
+
+def test_a_grid_arm_can_ask_for_tiny_latents():
+    from robot_dift.grid.spec import parse_spec
+
+    opts = {"latent_encoder": "tiny", "latent_encoder_source": "runs/taesd", "teacher_latents": "vae"}
+    arm = {"name": "rd-tiny", "encoder": "robot-dift", "stage1": "anneal", "encoder_options": opts}
+    spec = {
+        "name": "t",
+        "preset": "tiny",
+        "seeds": [0],
+        "tasks": {"target": ["button-press-topdown-v3"], "pretrain": ["drawer-close-v3"]},
+        "arms": [arm],
+    }
+    assert parse_spec(spec).arms[0].encoder_options["latent_encoder"] == "tiny"
+    with pytest.raises(ValueError, match="latent_encoderr"):
+        parse_spec({**spec, "arms": [{**arm, "encoder_options": {"latent_encoderr": 1}}]})
