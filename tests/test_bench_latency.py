@@ -196,7 +196,10 @@ def test_bench_cli_dispatch(capsys):
 
     with pytest.raises(SystemExit) as exc:
         cli.main(["bench", "load", "--help"])
-    assert exc.value.code == 0 and "robot_dift.bench.server_load" in capsys.readouterr().out
+    assert exc.value.code == 0 and "robot-dift bench load" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["bench", "report", "--help"])
+    assert exc.value.code == 0 and "--latency" in capsys.readouterr().out
     with pytest.raises(SystemExit) as exc:
         cli.main(["bench", "latency", "--out", "x.json", "--models", "dinov3"])
     assert exc.value.code == 2 and "choose from robot_dift" in capsys.readouterr().err
