@@ -35,6 +35,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "the paper's controlled comparisons: a resumable grid of arms x tasks x seeds",
     ),
     "diagnose": ("robot_dift.diagnose.cli", "correspondence diagnostics with simulator ground truth"),
+    "export-onnx": ("robot_dift.export.cli", "a saved policy's deployed path as ONNX graphs (ONNX Runtime)"),
+    "distill-latent-encoder": (
+        "robot_dift.latent.cli",
+        "distil a fast TAESD-style latent encoder from the VAE",
+    ),
 }
 
 

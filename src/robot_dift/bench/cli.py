@@ -1,7 +1,8 @@
-"""`robot-dift bench <benchmark>`: latency, evaluation, simulator speed, server load, training throughput.
+"""`robot-dift bench <benchmark>`: latency, evaluation, report, simulator speed, server load, training throughput.
 
     robot-dift bench latency --preset tiny --out runs/bench/latency.json
     robot-dift bench eval --policy runs/quickstart/stage2/policy --out runs/bench/eval_speed.json
+    robot-dift bench report --out runs/report --success robot-dift=runs/eval --latency robot-dift=l.json:policy_chunk
     robot-dift bench sim --out runs/bench/sim_speed.json
     robot-dift bench load --out runs/bench/server_load.json
     robot-dift bench train --data demos.hdf5 --out runs/bench/train_speed.json
@@ -13,15 +14,15 @@ from __future__ import annotations
 
 import argparse
 
-from robot_dift.bench import eval_speed, latency, server_load, sim_speed, train_speed
+from robot_dift.bench import eval_speed, latency, report, server_load, sim_speed, train_speed
 
-BENCHMARKS = (latency, eval_speed, sim_speed, server_load, train_speed)
+BENCHMARKS = (latency, eval_speed, report, sim_speed, server_load, train_speed)
 
 
 def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "bench",
-        help="benchmarks (latency, evaluation, simulator speed, server load, training throughput)",
+        help="benchmarks (latency, evaluation, report, simulator speed, server load, training throughput)",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
