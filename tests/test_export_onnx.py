@@ -125,3 +125,30 @@ def test_export_cli_and_errors(exported, tmp_path, capsys):
         from robot_dift.policy.onnx_runtime import load_onnx_policy
 
         load_onnx_policy(tmp_path)
+
+
+def test_serve_runs_the_onnx_export(exported):
+    """`robot-dift serve --runtime onnx`: the server drives the ONNX Runtime policy like the torch one."""
+    import numpy as np
+
+    from robot_dift.serve.client import PolicyClient
+    from robot_dift.serve.server import ServerConfig, load_served_policy, serve_in_background
+
+    root, _ = exported
+    onnx_dir = root / "policy_onnx"
+    policy = load_served_policy(str(onnx_dir), runtime="onnx")
+    with (
+        serve_in_background(policy, config=ServerConfig(seed=0)) as srv,
+        PolicyClient(port=srv.port) as client,
+    ):
+        meta = client.get_server_metadata()
+        s = meta["image_size"]
+        reply = client.infer(
+            {"images": {c: np.zeros((s, s, 3), np.uint8) for c in meta["camera_names"]}, "prompt": "p"}
+        )
+    assert (
+        reply["actions"].shape == (meta["actions_length"], meta["action_dim"])
+        and np.isfinite(reply["actions"]).all()
+    )
+    with pytest.raises(ValueError, match="fp32 on the CPU"):
+        load_served_policy(str(onnx_dir), dtype="bf16", runtime="onnx")

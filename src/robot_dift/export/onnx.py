@@ -32,6 +32,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from robot_dift.errors import UserFacingError
 from robot_dift.export.graphs import BackboneGraph, DenoiserGraph, LatentGraph, SamplerGraph
 from robot_dift.io_utils import write_json_atomic
 
@@ -39,6 +40,10 @@ MANIFEST = "onnx_policy.json"
 GRAPHS = ("latents", "backbone", "denoiser", "sampler")
 DEFAULT_OPSET = 18
 EXPORT_FORMAT = 1
+
+
+class OnnxUnavailableError(UserFacingError, ImportError):
+    """onnx / onnxruntime / onnxscript are not installed; the message names the extra to install."""
 
 
 def require_onnx(what: str = "ONNX export") -> None:
@@ -50,7 +55,7 @@ def require_onnx(what: str = "ONNX export") -> None:
         except ImportError:
             missing.append(module)
     if missing:
-        raise ImportError(
+        raise OnnxUnavailableError(
             f"{what} needs {', '.join(missing)}: pip install 'robot-dift[onnx]' (or pip install onnx "
             "onnxruntime onnxscript)"
         )

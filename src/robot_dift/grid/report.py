@@ -32,13 +32,19 @@ from robot_dift.sim.suites import CONTACT_SENSITIVE_CATEGORIES, task_category
 # bench latency rows of each encoder (robot-dift bench latency), for the latency column
 LATENCY_ROWS = {
     "robot-dift": "robot_dift",
-    "dift": "dift_n1",
     "dift-clean": "robot_dift_maps",
     "dinov2": "dinov2_b14",
     "robot-dino": "dinov2_b14",
     "clip": "clip_b16",
     "siglip": "siglip_b16",
 }
+
+
+def latency_row(encoder: str, options: dict) -> str | None:
+    """The `bench latency` row that times this encoder's backbone (raw DIFT by its ensemble size)."""
+    if encoder == "dift":
+        return f"dift_n{options.get('ensemble_size', 1)}"
+    return LATENCY_ROWS.get(encoder)
 
 
 def _cell_folders(plan: GridPlan) -> dict[tuple[str, str, int], Path]:
@@ -117,7 +123,7 @@ def collect(plan: GridPlan, latency: dict | None = None, resamples: int = 10_000
             else None,
         }
         if latency is not None:
-            row = LATENCY_ROWS.get(arm.encoder)
+            row = latency_row(arm.encoder, arm.encoder_options)
             arms[arm.name]["latency_ms"] = latency.get(row) if row else None
     ref = spec.reference
     for arm in spec.arms:
@@ -254,7 +260,11 @@ def write_report(plan: GridPlan, latency_file: str | None = None) -> dict:
     latency = None
     if latency_file:
         data = json.loads(Path(latency_file).read_text())
-        latency = {r["model"]: r.get("median_ms") for r in data.get("rows", []) if r.get("views") == 2}
+        # `robot-dift bench latency` records: the 2-view rows, at the best (smallest) time over dtypes
+        latency: dict[str, float] = {}
+        for r in data.get("records", []):
+            if r.get("views") == 2 and r.get("median_ms") is not None:
+                latency[r["model"]] = min(latency.get(r["model"], float("inf")), r["median_ms"])
     result = collect(plan, latency)
     write_json_atomic(plan.root / "results.json", result)
     write_text_atomic(plan.root / "results.md", markdown(result))

@@ -439,14 +439,25 @@ def serve_in_background(
 
 
 # -- command line ---------------------------------------------------------------------------------
-def load_served_policy(path: str, dtype: str = "fp32", device: str | None = None) -> Any:
-    """The deployed path: load a saved policy folder and `prepare_for_inference` it once (cast to
-    `dtype` once, SDPA attention, eval, no gradients); the server then plans with
-    `plan_trajectories`, which embeds each frame of a connection's history once."""
+def load_served_policy(
+    path: str, dtype: str = "fp32", device: str | None = None, runtime: str = "torch", threads: int | None = None
+) -> Any:
+    """The deployed path. runtime "torch": load a saved policy folder and `prepare_for_inference` it
+    once (cast to `dtype` once, SDPA attention, eval, no gradients); "onnx": an `export-onnx` folder
+    run by ONNX Runtime (fp32, CPU). The server then plans with `plan_trajectories`, which embeds each
+    frame of a connection's history once."""
+    if runtime == "onnx":
+        if dtype not in (None, "fp32") or device not in (None, "cpu"):
+            raise ValueError("--runtime onnx runs fp32 on the CPU (ONNX Runtime); drop --dtype / --device")
+        from robot_dift.policy.onnx_runtime import load_onnx_policy
+
+        return load_onnx_policy(path, threads=threads)
+    if runtime != "torch":
+        raise ValueError(f"runtime={runtime!r}; allowed: 'torch', 'onnx'")
     from robot_dift.policy import load_policy  # lazy: the policy stack pulls torch/diffusers
     from robot_dift.policy.inference import prepare_for_inference
 
-    return prepare_for_inference(load_policy(path), dtype=dtype, device=device)
+    return prepare_for_inference(load_policy(path), dtype=dtype or "fp32", device=device)
 
 
 def _run_cli(args: argparse.Namespace) -> int:
@@ -478,7 +489,7 @@ def _run_cli(args: argparse.Namespace) -> int:
         given = [name for name, value in dummy_options.items() if value is not None]
         if given:
             raise SystemExit(f"robot-dift serve: {', '.join(given)} only apply with --dummy-policy")
-        policy = load_served_policy(args.policy, args.dtype or "fp32", args.device)
+        policy = load_served_policy(args.policy, args.dtype, args.device, args.runtime)
     try:
         config = ServerConfig(
             max_message_bytes=int(args.max_message_mb * 2**20),
@@ -556,6 +567,13 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--device", default=None, help="--policy device, e.g. cuda or cpu (default: where it loads, the CPU)"
+    )
+    p.add_argument(
+        "--runtime",
+        choices=("torch", "onnx"),
+        default="torch",
+        help="torch (default; bf16 is the fastest path on a modern CPU) or onnx: --policy is then an "
+        "`robot-dift export-onnx` folder run by ONNX Runtime (fp32; 1.3-1.5x torch fp32 here, see docs/deployment.md)",
     )
     p.add_argument(
         "--host",
