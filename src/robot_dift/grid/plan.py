@@ -25,16 +25,23 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from robot_dift.encoders import get_spec
 from robot_dift.grid.spec import Arm, GridSpec
+from robot_dift.train.config import DataConfig
 
+_NOISE_DRAWS = {f.name: f.default for f in fields(DataConfig)}["noise_draws"]  # cached per frame (stochastic encoders)
+
+# Time estimates (`--dry-run`), per lane (one core), measured in the CPU pilot
+# (docs/measured/grid/pilot.md) at 64 px, two cameras, machine load about 4 on 2 cores:
 _EST_DEMO_S = 1.6  # per demo episode (64 px, two cameras), measured by the quickstart
-_EST_EPISODE_S = 2.0  # per evaluation episode at batch 8, one core (bench eval)
-_EST_CACHE_S = 200.0  # building a frozen encoder's feature cache
+_EST_EPISODE_S = 3.0  # per evaluation episode at batch 8 (frozen encoder; x ensemble for DIFT)
+_EST_FRAMES_PER_EPISODE = 120  # MetaWorld expert demonstrations, frames per episode
+_EST_PASSES_PER_S = 50.0  # frozen encoder forward passes per second while building a cache
+_EST_STEP_S = {"frozen": 0.7, "train": 3.8}  # Stage II step (batch 32): cached maps | encoder trained
 
 
 @dataclass
@@ -237,6 +244,18 @@ class GridPlan:
         name = f"{head}-{_hash({k: v for k, v in params.items()} | {'seed': None})}/{seed_part}"
         return self._add(Job(name, "train", params, deps=(*deps, *src_deps), estimate_s=est))
 
+    def _passes(self, arm: Arm, draws: int) -> int:
+        """Encoder forward passes per image: cached noise draws x ensemble size (DIFT)."""
+        ensemble = int(arm.encoder_options.get("ensemble_size", 1))
+        return draws * ensemble if arm.encoder == "dift" or ensemble > 1 else 1
+
+    def _cache_estimate(self, arm: Arm) -> float:
+        spec = self.spec
+        images = (
+            len(spec.target_tasks) * spec.data.target_episodes * _EST_FRAMES_PER_EPISODE * len(spec.data.cameras)
+        )
+        return images * self._passes(arm, draws=_NOISE_DRAWS) / _EST_PASSES_PER_S
+
     def _arm_jobs(self, arm: Arm, seed: int) -> None:
         spec = self.spec
         target = self.demos_job("target")
@@ -273,7 +292,9 @@ class GridPlan:
                 "overrides": overrides,
                 "export": "policy",
             }
-            est = (spec.budgets.stage2_budget_s or spec.budgets.stage2_steps * 0.3) + _EST_CACHE_S
+            est = spec.budgets.stage2_budget_s or spec.budgets.stage2_steps * _EST_STEP_S[get_spec(arm.encoder).stage2]
+            if get_spec(arm.encoder).stage2 == "frozen" and (arm.stage1 != "none" or seed == spec.seeds[0]):
+                est += self._cache_estimate(arm)  # a source-frozen encoder's cache is shared by its seeds
             name = f"train/{arm.name}-{_hash(params | {'overrides': {**overrides, 'run.seed': None}})}/seed{seed}"
             train = self._add(Job(name, "train", params, deps=(*deps, *src_deps), estimate_s=est))
         for task in spec.target_tasks:
@@ -291,7 +312,7 @@ class GridPlan:
                         "policy_name": arm.name,
                     },
                     deps=(train.name,),
-                    estimate_s=spec.eval.episodes * _EST_EPISODE_S,
+                    estimate_s=spec.eval.episodes * _EST_EPISODE_S * self._passes(arm, draws=1),
                     cells=((arm.name, task, seed),),
                 )
             )
