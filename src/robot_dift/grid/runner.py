@@ -41,6 +41,20 @@ class GridRunner:
         self.plan, self.lanes, self.on_cell, self.poll_s = plan, lanes, on_cell, poll_s
         self.root = plan.root
         self.failed: dict[str, str] = {}
+        self.timings_file = self.root / "timings.json"  # per finished job: wall time and machine load
+
+    def _record_timing(self, job: Job, started: float, load_start: tuple[float, float, float]) -> None:
+        timings = load_json(self.timings_file) if self.timings_file.is_file() else {}
+        timings[job.name] = {
+            "kind": job.kind,
+            "wall_s": round(time.perf_counter() - started, 1),
+            "finished_at": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "load_1min_at_start": round(load_start[0], 2),
+            "load_1min_at_end": round(os.getloadavg()[0], 2),
+            "lanes": self.lanes,
+            "cpu_count": os.cpu_count(),
+        }
+        write_json_atomic(self.timings_file, timings)
 
     def _launch(self, job: Job) -> subprocess.Popen:
         spec_file = self.root / "jobs" / f"{job.name.replace('/', '__')}.json"
@@ -83,11 +97,11 @@ class GridRunner:
         done = {name for name, job in jobs.items() if job.done(self.root)}
         todo = [name for name in jobs if name not in done]
         _log(f"{len(done)} of {len(jobs)} jobs already done, {len(todo)} to run in {self.lanes} lane(s)")
-        running: dict[str, tuple[subprocess.Popen, float]] = {}
+        running: dict[str, tuple[subprocess.Popen, float, tuple[float, float, float]]] = {}
         blocked: set[str] = set()
         t0 = time.perf_counter()
         while todo or running:
-            for name, (proc, started) in list(running.items()):
+            for name, (proc, started, load_start) in list(running.items()):
                 rc = proc.poll()
                 if rc is None:
                     continue
@@ -97,6 +111,7 @@ class GridRunner:
                 job = jobs[name]
                 if rc == 0 and job.done(self.root):
                     done.add(name)
+                    self._record_timing(job, started, load_start)
                     _log(f"done {name} in {time.perf_counter() - started:.0f} s ({len(done)}/{len(jobs)})")
                     if job.cells and self.on_cell is not None:
                         self.on_cell()
@@ -113,7 +128,7 @@ class GridRunner:
                 job = jobs[name]
                 if all(dep in done for dep in job.deps) and busy + min(job.lanes, self.lanes) <= self.lanes:
                     todo.remove(name)
-                    running[name] = (self._launch(job), time.perf_counter())
+                    running[name] = (self._launch(job), time.perf_counter(), os.getloadavg())
                     busy += min(job.lanes, self.lanes)
                     _log(f"start {name}")
             if todo and not running and not any(all(d in done for d in jobs[n].deps) for n in todo):
