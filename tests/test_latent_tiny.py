@@ -250,3 +250,38 @@ def test_a_grid_arm_can_ask_for_tiny_latents():
     assert parse_spec(spec).arms[0].encoder_options["latent_encoder"] == "tiny"
     with pytest.raises(ValueError, match="latent_encoderr"):
         parse_spec({**spec, "arms": [{**arm, "encoder_options": {"latent_encoderr": 1}}]})
+
+
+def test_the_grid_distils_a_latent_encoder_for_an_arm_without_one(frames_file, tmp_path, tiny_folder):
+    from robot_dift.grid.jobs import run_latent
+    from robot_dift.grid.plan import GridPlan
+    from robot_dift.grid.spec import parse_spec
+
+    arm = {"name": "rd-tiny", "encoder": "robot-dift", "stage1": "anneal", "encoder_options": {"latent_encoder": "tiny"}}
+    raw = {
+        "name": "t",
+        "preset": "tiny",
+        "seeds": [0],
+        "tasks": {"target": ["button-press-topdown-v3"], "pretrain": ["drawer-close-v3"]},
+        "data": {"image_size": 32, "pretrain_dataset": frames_file, "target_dataset": frames_file},
+        "standins": {"sd_source": str(tiny_folder), "latent_budget_s": 0.0, "random_frames": 0},
+        "arms": [arm],
+    }
+    plan = GridPlan(parse_spec(raw), tmp_path / "root")
+    (latent,) = [j for j in plan.jobs.values() if j.kind == "latent"]
+    (stage1,) = [j for j in plan.jobs.values() if j.name.startswith("stage1/")]
+    assert latent.name in stage1.deps and latent.params["sd_source"] == str(tiny_folder)
+    source = stage1.params["encoder_fields"]["latent_encoder_source"]
+    assert source == str(latent.out(plan.root) / LATENT_ENCODER_DIR)
+    assert not latent.done(plan.root)
+    run_latent(latent.params, latent.out(plan.root))  # a zero budget: one step, then the export
+    assert latent.done(plan.root)
+    encoder = build_encoder(resolve_encoder("tiny", latent_encoder="tiny", latent_encoder_source=source))
+    assert encoder.encode_inputs(torch.rand(1, 3, 32, 32)).shape[1] == 4
+    # an arm naming its own folder, or a spec-wide latent_source, needs no distillation
+    own = {**arm, "encoder_options": {"latent_encoder": "tiny", "latent_encoder_source": source}}
+    for changed in ({"arms": [own]}, {"standins": {**raw["standins"], "latent_source": source}}):
+        plan = GridPlan(parse_spec({**raw, **changed}), tmp_path / "other")
+        assert not [j for j in plan.jobs.values() if j.kind == "latent"]
+        (stage1,) = [j for j in plan.jobs.values() if j.name.startswith("stage1/")]
+        assert stage1.params["encoder_fields"]["latent_encoder_source"] == source

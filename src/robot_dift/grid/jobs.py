@@ -73,6 +73,30 @@ def run_dino(params: dict[str, Any], out: Path) -> None:
     subprocess.run(cmd, check=True)
 
 
+def run_latent(params: dict[str, Any], out: Path) -> None:
+    from robot_dift.latent.distill import LatentDistillConfig, distill_latent_encoder
+    from robot_dift.train.runner import RunConfig, checkpoint_dirs
+
+    run = RunConfig(
+        out=str(out),
+        steps=100_000,  # the time budget decides
+        seed=params["seed"],
+        save_every=200,
+        time_budget_s=params["time_budget_s"],
+        tracker="none",
+        num_threads=1,
+    )
+    config = LatentDistillConfig(
+        sd_source=params["sd_source"],
+        run=run,
+        data=tuple(params["datasets"]),
+        random_frames=params["random_frames"],
+        image_size=params["image_size"],
+    )
+    report = distill_latent_encoder(config, resume=bool(checkpoint_dirs(out)), progress=False)
+    print(json.dumps({k: report[k] for k in ("held_out", "map_cosine", "steps")}), flush=True)
+
+
 def run_train(params: dict[str, Any], out: Path) -> None:
     from robot_dift.presets import resolve_train
     from robot_dift.train.runner import checkpoint_dirs
@@ -115,7 +139,14 @@ def run_eval(params: dict[str, Any], out: Path) -> None:
     print(f"{params['policy_name']} {params['task']}: {task['successes']}/{task['episodes']}", flush=True)
 
 
-RUNNERS = {"demos": run_demos, "teacher": run_teacher, "dino": run_dino, "train": run_train, "eval": run_eval}
+RUNNERS = {
+    "demos": run_demos,
+    "teacher": run_teacher,
+    "dino": run_dino,
+    "latent": run_latent,
+    "train": run_train,
+    "eval": run_eval,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -37,7 +37,7 @@ _NOISE_DRAWS = {f.name: f.default for f in fields(DataConfig)}["noise_draws"]  #
 
 # Time estimates (`--dry-run`), per lane (one core), measured in the CPU pilot
 # (docs/measured/grid/pilot.md) at 64 px, two cameras, machine load about 4 on 2 cores:
-_EST_DEMO_S = 1.6  # per demo episode (64 px, two cameras), measured by the quickstart
+_EST_DEMO_S = 2.7  # per demo episode (64 px, two cameras, 2 workers): the pilot's 200 in 533 s
 _EST_EPISODE_S = 3.0  # per evaluation episode at batch 8 (frozen encoder; x ensemble for DIFT)
 _EST_FRAMES_PER_EPISODE = 120  # MetaWorld expert demonstrations, frames per episode
 _EST_PASSES_PER_S = 50.0  # frozen encoder forward passes per second while building a cache
@@ -47,7 +47,7 @@ _EST_STEP_S = {"frozen": 0.7, "train": 3.8}  # Stage II step (batch 32): cached 
 @dataclass
 class Job:
     name: str  # unique, also its folder under the root
-    kind: str  # demos | teacher | dino | train | eval
+    kind: str  # demos | teacher | dino | latent | train | eval
     params: dict[str, Any]
     deps: tuple[str, ...] = ()
     lanes: int = 1  # cores it occupies
@@ -65,6 +65,8 @@ class Job:
             return (out / "robot_dift_source.json").is_file()
         if self.kind == "dino":
             return (out / "encoder.json").is_file()
+        if self.kind == "latent":
+            return (out / "distill_report.json").is_file()  # written after the encoder's export
         if self.kind == "train":
             return (out / ("backbone_ema" if self.params["export"] == "backbone" else "policy")).is_dir()
         if self.kind == "eval":
@@ -108,10 +110,17 @@ class GridPlan:
         return self.jobs[job.name]
 
     # -- the graph --------------------------------------------------------------------------------
+    @staticmethod
+    def _needs_latent(arm: Arm) -> bool:
+        """An arm on the fast latent encoder without a folder of its own: the grid distils one."""
+        opts = arm.encoder_options
+        return opts.get("latent_encoder") == "tiny" and opts.get("latent_encoder_source") is None
+
     def _build(self) -> None:
         spec = self.spec
         d = spec.data
-        needs_sd = any(get_spec(a.encoder).needs_sd_source for a in spec.arms)
+        needs_latent = any(self._needs_latent(a) for a in spec.arms)
+        needs_sd = needs_latent or any(get_spec(a.encoder).needs_sd_source for a in spec.arms)
         needs_dino = any(a.encoder in ("dinov2", "robot-dino") for a in spec.arms)
         needs_pretrain = (
             needs_sd and spec.standins.sd_source is None or needs_dino and spec.standins.dino_source is None
@@ -142,7 +151,7 @@ class GridPlan:
             self._demo_names[split] = name
             self.demos[split] = self.path(name) / "demos.hdf5"
             params = {**params, "out": str(self.demos[split]), "workers": 2}
-            self._add(Job(name, "demos", params, lanes=2, estimate_s=len(tasks) * n * _EST_DEMO_S / 2))
+            self._add(Job(name, "demos", params, lanes=2, estimate_s=len(tasks) * n * _EST_DEMO_S))
         self._standins: dict[str, str] = {}
         for kind, needed, budget in (
             ("teacher", needs_sd and spec.standins.sd_source is None, spec.standins.teacher_budget_s),
@@ -162,6 +171,20 @@ class GridPlan:
             name = f"standins/{kind}-{_hash(params)}"
             self._standins[kind] = name
             self._add(Job(name, kind, params, deps=self.demos_job("pretrain"), estimate_s=budget))
+        if needs_latent and spec.standins.latent_source is None:
+            sd, sd_deps = self.sd_source()
+            params = {
+                "sd_source": sd,
+                "datasets": [str(self.demos["pretrain"])],
+                "image_size": d.image_size,
+                "random_frames": spec.standins.random_frames,
+                "time_budget_s": spec.standins.latent_budget_s,
+                "seed": 0,
+            }
+            name = f"standins/latent-{_hash(params)}"
+            self._standins["latent"] = name
+            deps = (*self.demos_job("pretrain"), *sd_deps)
+            self._add(Job(name, "latent", params, deps=deps, estimate_s=spec.standins.latent_budget_s))
         for seed in spec.seeds:  # seed-major: a complete seed lands before the next starts
             for arm in spec.arms:
                 self._arm_jobs(arm, seed)
@@ -178,10 +201,19 @@ class GridPlan:
         name = self._standins["dino"]
         return str(self.path(name)), (name,)
 
+    def latent_source(self) -> tuple[str, tuple[str, ...]]:
+        if self.spec.standins.latent_source is not None:
+            return self.spec.standins.latent_source, ()
+        name = self._standins["latent"]
+        return str(self.path(name) / "latent_encoder"), (name,)
+
     def _encoder_source(self, arm: Arm) -> tuple[str | None, tuple[str, ...]]:
         spec = get_spec(arm.encoder)
         if spec.needs_sd_source:
-            return self.sd_source()
+            source, deps = self.sd_source()
+            if self._needs_latent(arm):
+                deps = (*deps, *self.latent_source()[1])
+            return source, deps
         if arm.encoder in ("dinov2", "robot-dino"):
             return self.dino_source()
         return None, ()  # random init (from scratch) or the preset's hub weights
@@ -210,6 +242,8 @@ class GridPlan:
 
     def _encoder_fields(self, arm: Arm) -> dict[str, Any]:
         fields = dict(arm.encoder_options)
+        if self._needs_latent(arm):
+            fields["latent_encoder_source"] = self.latent_source()[0]
         if get_spec(arm.encoder).input_follows_frames:
             fields.setdefault("input_size", self.spec.data.image_size)
         return fields

@@ -8,7 +8,8 @@
     target = ["button-press-topdown-v3", "coffee-button-v3", ...]   # or suite = "mw-24-contact"
     pretrain = ["drawer-close-v3", ...]                             # Stage I's data (the DROID stand-in)
     [data]      image_size, cameras, use_state, pretrain_episodes, target_episodes
-    [standins]  teacher_budget_s, dino_budget_s, random_frames  (CPU scale: the project's own teachers)
+    [standins]  teacher_budget_s, dino_budget_s, latent_budget_s, random_frames  (CPU scale: the project's own
+                teachers), sd_source, dino_source, latent_source (paper scale: weights the user has)
     [budgets]   stage1_steps, stage1_batch, stage1_budget_s, stage2_steps, stage2_batch, stage2_budget_s,
                 finetune_budget_s, policy_lr, noise_samples, ddim_steps
     [eval]      episodes, max_steps, seed, batch_episodes
@@ -149,6 +150,8 @@ class Standins:
     random_frames: int = 600
     sd_source: str | None = None  # paper scale: SD2.1 (no teacher is trained)
     dino_source: str | None = None  # paper scale: DINOv2 weights (no stand-in is trained)
+    latent_budget_s: float = 600.0  # the fast latent encoder distilled from the teacher's VAE (arms with
+    latent_source: str | None = None  # latent_encoder = "tiny" and no latent_encoder_source); or a TAESD folder
 
 
 @dataclass(frozen=True)
