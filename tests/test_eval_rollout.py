@@ -230,3 +230,17 @@ def test_a_worker_that_cannot_load_the_policy_reports_why(tmp_path):
         evaluate(
             factory, [TASK_NAME], episodes=2, out_dir=tmp_path / "e", workers=2, max_steps=8, progress=False
         )
+
+
+def test_chunks_keep_every_worker_busy_and_hold_whole_batches():
+    # 2 tasks x 16 episodes, 2 workers, batch 8: one chunk per task would leave a worker idle while
+    # the other runs the slow task alone; two chunks per worker split both tasks between them
+    assert rollout.chunk_size(32, workers=2, batch=8) == 8
+    assert rollout.chunk_size(100, workers=2, batch=8) == 24  # whole batches, at least 2 chunks per worker
+    assert rollout.chunk_size(1000, workers=2, batch=8) == 32  # at most 4 batches: records stream back
+    assert rollout.chunk_size(6, workers=2, batch=8) == 2  # fewer jobs than a batch: spread them
+    assert rollout.chunk_size(1, workers=4, batch=8) == 1
+    for n, w, b in ((32, 2, 8), (100, 2, 8), (7, 3, 4), (1000, 1, 16)):
+        c = rollout.chunk_size(n, w, b)
+        assert 1 <= c <= 4 * b and (c % b == 0 or c < b)
+        assert -(-n // c) >= min(n, w)  # every worker gets work

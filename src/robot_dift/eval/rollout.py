@@ -18,7 +18,8 @@ Outputs in `--out DIR`:
     eval_config.json the settings a resume must match
 
 Parallelism: `workers` processes (spawn), each loading the policy once through the picklable
-`policy_factory`, each taking chunks of 4 x batch_episodes jobs. On several GPUs launch under
+`policy_factory`, each taking chunks of whole batches (`chunk_size`: at most 4 batches, and at
+least two chunks per worker). On several GPUs launch under
 accelerate (or torchrun; on CPU-only machines torchrun forms a gloo group), e.g.
 
     accelerate launch --num_processes 8 -m robot_dift.cli eval --policy runs/policy --suite mw-24 --out runs/eval
@@ -32,6 +33,7 @@ records into `episodes.jsonl` and writes the results.
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -162,6 +164,18 @@ def policy_info(policy) -> dict:
         "image_size": int(policy.image_size),
         "use_state": bool(policy.use_state),
     }
+
+
+def chunk_size(n_jobs: int, workers: int, batch: int) -> int:
+    """Jobs handed to a worker at a time: whole batches (at most 4), yet at least two chunks per worker.
+
+    Jobs are task-major, and one task can take far longer than another (every episode failing runs
+    to `max_steps`): chunks of a whole task would leave a worker idle while another runs that task
+    alone. Episode results do not depend on the chunking (each episode seeds its own noise)."""
+    per_worker = max(1, math.ceil(n_jobs / (2 * max(1, workers))))
+    if per_worker < batch:
+        return per_worker
+    return batch * min(4, per_worker // batch)
 
 
 def _worker_init(policy_factory: PolicyFactory, device: str | None, threads: int, dtype: str) -> None:
@@ -335,7 +349,7 @@ def evaluate(
             bar.update(1)
         bar.set_postfix(success=f"{successes}/{bar.n}")
 
-    chunk = 4 * config.batch_episodes  # jobs per task handed to a worker (records stream back per chunk)
+    chunk = chunk_size(len(pending), config.workers, config.batch_episodes)  # records stream back per chunk
     try:
         if pending and config.workers == 1:
             _WORKER.clear()
