@@ -21,6 +21,8 @@ import torch
 from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
 from transformers import AutoTokenizer, CLIPTextConfig, CLIPTextModel, PreTrainedTokenizerBase
 
+from robot_dift.io_utils import atomic_dir
+
 SD_SUBFOLDERS = ("unet", "vae", "text_encoder", "tokenizer", "scheduler")
 _WEIGHT_FILES = (
     "diffusion_pytorch_model.safetensors",
@@ -342,11 +344,6 @@ def tiny_random_folder(seed: int = 0) -> Path:
     path = cache_dir() / f"tiny-random-seed{seed}"
     if not (path / "robot_dift_source.json").is_file():
         shutil.rmtree(path, ignore_errors=True)  # an incomplete folder from an interrupted write
-        tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-        write_tiny_folder(tmp, seed)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.replace(tmp, path)
-        except OSError:  # another process won the race; its folder is identical
-            shutil.rmtree(tmp, ignore_errors=True)
+        with atomic_dir(path, replace=False) as tmp:  # another process may win the race: identical
+            write_tiny_folder(tmp, seed)
     return path

@@ -56,6 +56,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from robot_dift.io_utils import write_json_atomic
+
 CAMERAS = ("corner", "gripperPOV")
 TASK_TEXT = "insert the peg into the hole"
 TINY_VIT_SIZE = 64  # tiny ViT stand-ins: 8 px patches -> 8 x 8 grid, as the tiny U-Net's us6/us8
@@ -944,13 +946,6 @@ def format_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _write_json_atomic(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-
-
 def run_benchmark(config: LatencyConfig, out: Path | None = None, resume: bool = True) -> dict:
     """Run every (family, dtype) job (each in a fresh process); returns the report."""
     import torch
@@ -984,7 +979,7 @@ def run_benchmark(config: LatencyConfig, out: Path | None = None, resume: bool =
             continue
         done[key] = _run_job(config, family, dtype)
         if partial:
-            _write_json_atomic(partial, {"config": fingerprint, "done": done})
+            write_json_atomic(partial, {"config": fingerprint, "done": done}, fsync=False)
     records = [r for family, dtype in jobs for r in done[f"{family}/{dtype}"]["records"]]
     order = {m: i for i, m in enumerate(MODELS)}
     records.sort(key=lambda r: (r["dtype"] != "fp32", r["views"] or 0, order[r["model"]]))
@@ -1092,7 +1087,7 @@ def run(args: argparse.Namespace) -> int:
         cuda_graphs=args.cuda_graphs,
     )
     report = run_benchmark(config, args.out, resume=not args.no_resume)
-    _write_json_atomic(args.out, report)
+    write_json_atomic(args.out, report, fsync=False)
     partial = args.out.with_name(args.out.name + ".partial.json")
     partial.unlink(missing_ok=True)
     print(format_table(report))

@@ -49,6 +49,8 @@ from typing import Any
 
 import numpy as np
 
+from robot_dift.io_utils import write_json_atomic
+
 HOST = "127.0.0.1"  # loopback only
 TINY_CAMERAS = ("corner", "gripperPOV")
 
@@ -604,13 +606,6 @@ def format_table(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _write_json_atomic(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-
-
 def _int_list(text: str) -> tuple[int, ...]:
     try:
         values = tuple(int(x) for x in text.split(","))
@@ -701,7 +696,7 @@ def run(args: argparse.Namespace) -> int:
     )
     report = run_benchmark(config, show_progress=not args.no_progress)
     report["command"] = getattr(args, "command_line", None)
-    _write_json_atomic(args.out, report)
+    write_json_atomic(args.out, report, fsync=False)
     print(format_table(report))
     print(f"wrote {args.out}")
     return 0

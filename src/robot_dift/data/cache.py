@@ -32,11 +32,11 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors import safe_open
-from safetensors.torch import save_file
 from torch import nn
 from tqdm.auto import tqdm
 
 from robot_dift.data.base import DatasetFormatError, EpisodeReader, as_frame_indices, hash_json
+from robot_dift.io_utils import save_safetensors_atomic, write_text_atomic
 
 CACHE_FORMAT = 1
 TENSOR_KEY = "features"  # safetensors key when the encoder returns a single tensor
@@ -81,14 +81,8 @@ def model_fingerprint(module: nn.Module, extra: Mapping | None = None) -> str:
 
 
 def _save_atomic(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp), metadata=metadata)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    cpu = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
+    save_safetensors_atomic(cpu, path, metadata, fsync=False)  # one file per entry: no fsync each
 
 
 def _load(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -142,10 +136,8 @@ class _Manifested:
         path = self.directory / "manifest.json"
         if path.exists():
             return
-        self.directory.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".manifest.json.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(self.key_fields, indent=2, sort_keys=True, default=str))
-        os.replace(tmp, path)
+        text = json.dumps(self.key_fields, indent=2, sort_keys=True, default=str)
+        write_text_atomic(path, text, fsync=False)
 
 
 class FrameFeatureCache(_Manifested):

@@ -48,6 +48,7 @@ from robot_dift.data.base import (
     file_fingerprint,
     hash_json,
 )
+from robot_dift.io_utils import atomic_file
 
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
 _IMAGE_SUFFIXES = ("_image", "_rgb")
@@ -516,11 +517,8 @@ def write_robomimic_hdf5(
     """
     import h5py
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     count, cameras, total = 0, None, 0
-    try:
+    with atomic_file(path, fsync=False) as tmp:
         with h5py.File(tmp, "w") as f:
             data = f.create_group("data")
             for ep in episodes:
@@ -564,8 +562,4 @@ def write_robomimic_hdf5(
                         f"filter key {name!r}: episode indices {bad} out of range 0..{count - 1}"
                     )
                 f.create_dataset(f"mask/{name}", data=np.array([f"demo_{j}".encode() for j in indices]))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return count

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from collections.abc import Iterable, Sequence
 from fractions import Fraction
 from pathlib import Path
@@ -29,6 +28,7 @@ from robot_dift.data.lerobot_format import (
     EPISODES_PATH,
     IMAGE_KEY_PREFIX,
 )
+from robot_dift.io_utils import atomic_dir
 
 
 def _pick_codec(codec: str) -> str:
@@ -128,228 +128,220 @@ def write_lerobot_v3(
     if root.exists() and not overwrite:
         raise FileExistsError(f"{root} exists; pass overwrite=True to replace it")
     codec = _pick_codec(codec)
-    tmp = root.with_name(f".{root.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    with atomic_dir(root) as tmp:  # assembled next to `root`, renamed into place when complete
+        cameras: list[str] | None = None
+        shapes: dict[str, tuple[int, int]] = {}
+        action_dim = state_dim = None
+        tasks: dict[str, int] = {}
+        episode_rows: list[dict] = []
+        all_actions, all_states = [], []
+        image_sums: dict[str, np.ndarray] = {}
+        image_sq: dict[str, np.ndarray] = {}
+        image_min: dict[str, np.ndarray] = {}
+        image_max: dict[str, np.ndarray] = {}
+        file_number, file_episodes = 0, 0
+        file_rows: dict[str, list] = {}
+        videos: dict[str, _VideoFile] = {}
+        global_index = 0
 
-    cameras: list[str] | None = None
-    shapes: dict[str, tuple[int, int]] = {}
-    action_dim = state_dim = None
-    tasks: dict[str, int] = {}
-    episode_rows: list[dict] = []
-    all_actions, all_states = [], []
-    image_sums: dict[str, np.ndarray] = {}
-    image_sq: dict[str, np.ndarray] = {}
-    image_min: dict[str, np.ndarray] = {}
-    image_max: dict[str, np.ndarray] = {}
-    file_number, file_episodes = 0, 0
-    file_rows: dict[str, list] = {}
-    videos: dict[str, _VideoFile] = {}
-    global_index = 0
+        def location(n: int) -> tuple[int, int]:
+            return n // chunks_size, n % chunks_size
 
-    def location(n: int) -> tuple[int, int]:
-        return n // chunks_size, n % chunks_size
-
-    def flush_file() -> None:
-        nonlocal file_rows, videos
-        if not file_rows.get("index"):
-            return
-        chunk, fidx = location(file_number)
-        columns = {
-            "index": pa.array(file_rows["index"], pa.int64()),
-            "episode_index": pa.array(file_rows["episode_index"], pa.int64()),
-            "frame_index": pa.array(file_rows["frame_index"], pa.int64()),
-            "timestamp": pa.array(file_rows["timestamp"], pa.float32()),
-            "task_index": pa.array(file_rows["task_index"], pa.int64()),
-        }
-        acts = np.concatenate(file_rows["action"]).astype(np.float32)  # (N, Da)
-        columns["action"] = pa.FixedSizeListArray.from_arrays(pa.array(acts.reshape(-1)), action_dim)
-        if state_dim is not None:
-            st = np.concatenate(file_rows["state"]).astype(np.float32)  # (N, Ds)
-            columns["observation.state"] = pa.FixedSizeListArray.from_arrays(
-                pa.array(st.reshape(-1)), state_dim
-            )
-        path = tmp / DEFAULT_DATA_PATH.format(chunk_index=chunk, file_index=fidx)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.table(columns), path)
-        for video in videos.values():
-            video.close()
-        file_rows = {}
-        videos = {}
-
-    try:
-        for ep in episodes:
-            if cameras is None:
-                cameras = list(ep.images)
-                action_dim = ep.actions.shape[1]
-                state_dim = ep.state.shape[1] if ep.state is not None else None
-                for cam in cameras:
-                    h, w = ep.images[cam].shape[1:3]
-                    if pix_fmt == "yuv420p" and (h % 2 or w % 2):
-                        raise ValueError(f"camera {cam!r}: {h}x{w} frames; yuv420p video needs even sides")
-                    shapes[cam] = (h, w)
-            n = len(episode_rows)
-            if list(ep.images) != cameras:
-                raise ValueError(f"episode {n}: cameras {list(ep.images)}, expected {cameras}")
-            if ep.actions.shape[1] != action_dim:
-                raise ValueError(f"episode {n}: action dim {ep.actions.shape[1]}, expected {action_dim}")
-            if (ep.state is None) != (state_dim is None) or (
-                ep.state is not None and ep.state.shape[1] != state_dim
-            ):
-                raise ValueError(
-                    f"episode {n}: state {None if ep.state is None else ep.state.shape}, expected dim {state_dim}"
-                )
-            for cam in cameras:
-                if ep.images[cam].shape[1:3] != shapes[cam]:
-                    raise ValueError(
-                        f"episode {n}: camera {cam!r} frames {ep.images[cam].shape[1:3]}, expected {shapes[cam]}"
-                    )
-            if episodes_per_file is not None and file_episodes == episodes_per_file:
-                flush_file()
-                file_number += 1
-                file_episodes = 0
-            T = ep.length
-            task_index = tasks.setdefault(ep.instruction, len(tasks))
+        def flush_file() -> None:
+            nonlocal file_rows, videos
+            if not file_rows.get("index"):
+                return
             chunk, fidx = location(file_number)
-            row = {
-                "episode_index": n,
-                "tasks": [ep.instruction],
-                "length": T,
-                "data/chunk_index": chunk,
-                "data/file_index": fidx,
-                "dataset_from_index": global_index,
-                "dataset_to_index": global_index + T,
+            columns = {
+                "index": pa.array(file_rows["index"], pa.int64()),
+                "episode_index": pa.array(file_rows["episode_index"], pa.int64()),
+                "frame_index": pa.array(file_rows["frame_index"], pa.int64()),
+                "timestamp": pa.array(file_rows["timestamp"], pa.float32()),
+                "task_index": pa.array(file_rows["task_index"], pa.int64()),
             }
+            acts = np.concatenate(file_rows["action"]).astype(np.float32)  # (N, Da)
+            columns["action"] = pa.FixedSizeListArray.from_arrays(pa.array(acts.reshape(-1)), action_dim)
+            if state_dim is not None:
+                st = np.concatenate(file_rows["state"]).astype(np.float32)  # (N, Ds)
+                columns["observation.state"] = pa.FixedSizeListArray.from_arrays(
+                    pa.array(st.reshape(-1)), state_dim
+                )
+            path = tmp / DEFAULT_DATA_PATH.format(chunk_index=chunk, file_index=fidx)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            pq.write_table(pa.table(columns), path)
+            for video in videos.values():
+                video.close()
+            file_rows = {}
+            videos = {}
+
+        try:
+            for ep in episodes:
+                if cameras is None:
+                    cameras = list(ep.images)
+                    action_dim = ep.actions.shape[1]
+                    state_dim = ep.state.shape[1] if ep.state is not None else None
+                    for cam in cameras:
+                        h, w = ep.images[cam].shape[1:3]
+                        if pix_fmt == "yuv420p" and (h % 2 or w % 2):
+                            raise ValueError(
+                                f"camera {cam!r}: {h}x{w} frames; yuv420p video needs even sides"
+                            )
+                        shapes[cam] = (h, w)
+                n = len(episode_rows)
+                if list(ep.images) != cameras:
+                    raise ValueError(f"episode {n}: cameras {list(ep.images)}, expected {cameras}")
+                if ep.actions.shape[1] != action_dim:
+                    raise ValueError(f"episode {n}: action dim {ep.actions.shape[1]}, expected {action_dim}")
+                if (ep.state is None) != (state_dim is None) or (
+                    ep.state is not None and ep.state.shape[1] != state_dim
+                ):
+                    raise ValueError(
+                        f"episode {n}: state {None if ep.state is None else ep.state.shape}, expected dim {state_dim}"
+                    )
+                for cam in cameras:
+                    if ep.images[cam].shape[1:3] != shapes[cam]:
+                        raise ValueError(
+                            f"episode {n}: camera {cam!r} frames {ep.images[cam].shape[1:3]}, expected {shapes[cam]}"
+                        )
+                if episodes_per_file is not None and file_episodes == episodes_per_file:
+                    flush_file()
+                    file_number += 1
+                    file_episodes = 0
+                T = ep.length
+                task_index = tasks.setdefault(ep.instruction, len(tasks))
+                chunk, fidx = location(file_number)
+                row = {
+                    "episode_index": n,
+                    "tasks": [ep.instruction],
+                    "length": T,
+                    "data/chunk_index": chunk,
+                    "data/file_index": fidx,
+                    "dataset_from_index": global_index,
+                    "dataset_to_index": global_index + T,
+                }
+                for cam in cameras:
+                    key = IMAGE_KEY_PREFIX + cam
+                    if cam not in videos:
+                        path = tmp / DEFAULT_VIDEO_PATH.format(
+                            video_key=key, chunk_index=chunk, file_index=fidx
+                        )
+                        videos[cam] = _VideoFile(path, fps, *shapes[cam], codec, crf, gop, pix_fmt)
+                    start = videos[cam].frames / fps
+                    videos[cam].append(ep.images[cam])
+                    row[f"videos/{key}/chunk_index"] = chunk
+                    row[f"videos/{key}/file_index"] = fidx
+                    row[f"videos/{key}/from_timestamp"] = start
+                    row[f"videos/{key}/to_timestamp"] = start + T / fps
+                    px = ep.images[cam].reshape(-1, 3).astype(np.float64) / 255.0  # (T*h*w, 3)
+                    image_sums[cam] = image_sums.get(cam, 0) + px.sum(0)
+                    image_sq[cam] = image_sq.get(cam, 0) + (px**2).sum(0)
+                    image_min[cam] = np.minimum(image_min.get(cam, np.ones(3)), px.min(0))
+                    image_max[cam] = np.maximum(image_max.get(cam, np.zeros(3)), px.max(0))
+                row["meta/episodes/chunk_index"] = 0
+                row["meta/episodes/file_index"] = 0
+                for stat, value in _feature_stats(ep.actions).items():
+                    row[f"stats/action/{stat}"] = value
+                if ep.state is not None:
+                    for stat, value in _feature_stats(ep.state).items():
+                        row[f"stats/observation.state/{stat}"] = value
+                episode_rows.append(row)
+                file_rows.setdefault("index", []).extend(range(global_index, global_index + T))
+                file_rows.setdefault("episode_index", []).extend([n] * T)
+                file_rows.setdefault("frame_index", []).extend(range(T))
+                file_rows.setdefault("timestamp", []).extend((np.arange(T) / fps).tolist())
+                file_rows.setdefault("task_index", []).extend([task_index] * T)
+                file_rows.setdefault("action", []).append(ep.actions)
+                if ep.state is not None:
+                    file_rows.setdefault("state", []).append(ep.state)
+                    all_states.append(ep.state)
+                all_actions.append(ep.actions)
+                global_index += T
+                file_episodes += 1
+            if not episode_rows:
+                raise ValueError("write_lerobot_v3: no episodes given")
+            flush_file()
+
+            ep_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+            ep_path.parent.mkdir(parents=True, exist_ok=True)
+            pq.write_table(pa.Table.from_pylist(episode_rows), ep_path)
+            _write_tasks(tmp / "meta" / "tasks.parquet", tasks)
+
+            total = global_index
+            features: dict[str, dict] = {}
             for cam in cameras:
-                key = IMAGE_KEY_PREFIX + cam
-                if cam not in videos:
-                    path = tmp / DEFAULT_VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=fidx)
-                    videos[cam] = _VideoFile(path, fps, *shapes[cam], codec, crf, gop, pix_fmt)
-                start = videos[cam].frames / fps
-                videos[cam].append(ep.images[cam])
-                row[f"videos/{key}/chunk_index"] = chunk
-                row[f"videos/{key}/file_index"] = fidx
-                row[f"videos/{key}/from_timestamp"] = start
-                row[f"videos/{key}/to_timestamp"] = start + T / fps
-                px = ep.images[cam].reshape(-1, 3).astype(np.float64) / 255.0  # (T*h*w, 3)
-                image_sums[cam] = image_sums.get(cam, 0) + px.sum(0)
-                image_sq[cam] = image_sq.get(cam, 0) + (px**2).sum(0)
-                image_min[cam] = np.minimum(image_min.get(cam, np.ones(3)), px.min(0))
-                image_max[cam] = np.maximum(image_max.get(cam, np.zeros(3)), px.max(0))
-            row["meta/episodes/chunk_index"] = 0
-            row["meta/episodes/file_index"] = 0
-            for stat, value in _feature_stats(ep.actions).items():
-                row[f"stats/action/{stat}"] = value
-            if ep.state is not None:
-                for stat, value in _feature_stats(ep.state).items():
-                    row[f"stats/observation.state/{stat}"] = value
-            episode_rows.append(row)
-            file_rows.setdefault("index", []).extend(range(global_index, global_index + T))
-            file_rows.setdefault("episode_index", []).extend([n] * T)
-            file_rows.setdefault("frame_index", []).extend(range(T))
-            file_rows.setdefault("timestamp", []).extend((np.arange(T) / fps).tolist())
-            file_rows.setdefault("task_index", []).extend([task_index] * T)
-            file_rows.setdefault("action", []).append(ep.actions)
-            if ep.state is not None:
-                file_rows.setdefault("state", []).append(ep.state)
-                all_states.append(ep.state)
-            all_actions.append(ep.actions)
-            global_index += T
-            file_episodes += 1
-        if not episode_rows:
-            raise ValueError("write_lerobot_v3: no episodes given")
-        flush_file()
-
-        ep_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
-        ep_path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.Table.from_pylist(episode_rows), ep_path)
-        _write_tasks(tmp / "meta" / "tasks.parquet", tasks)
-
-        total = global_index
-        features: dict[str, dict] = {}
-        for cam in cameras:
-            h, w = shapes[cam]
-            features[IMAGE_KEY_PREFIX + cam] = {
-                "dtype": "video",
-                "shape": [h, w, 3],
-                "names": ["height", "width", "channels"],
-                "info": {
-                    "video.height": h,
-                    "video.width": w,
-                    "video.codec": av.codec.Codec(codec, "w").canonical_name,  # h264, av1, mpeg4
-                    "video.pix_fmt": pix_fmt,
-                    "video.is_depth_map": False,
-                    "video.fps": fps,
-                    "video.channels": 3,
-                    "has_audio": False,
-                },
-            }
-        features["action"] = {
-            "dtype": "float32",
-            "shape": [action_dim],
-            "names": list(action_names) if action_names else None,
-        }
-        if state_dim is not None:
-            features["observation.state"] = {
+                h, w = shapes[cam]
+                features[IMAGE_KEY_PREFIX + cam] = {
+                    "dtype": "video",
+                    "shape": [h, w, 3],
+                    "names": ["height", "width", "channels"],
+                    "info": {
+                        "video.height": h,
+                        "video.width": w,
+                        "video.codec": av.codec.Codec(codec, "w").canonical_name,  # h264, av1, mpeg4
+                        "video.pix_fmt": pix_fmt,
+                        "video.is_depth_map": False,
+                        "video.fps": fps,
+                        "video.channels": 3,
+                        "has_audio": False,
+                    },
+                }
+            features["action"] = {
                 "dtype": "float32",
-                "shape": [state_dim],
-                "names": list(state_names) if state_names else None,
+                "shape": [action_dim],
+                "names": list(action_names) if action_names else None,
             }
-        for name, dtype in (
-            ("timestamp", "float32"),
-            ("frame_index", "int64"),
-            ("episode_index", "int64"),
-            ("index", "int64"),
-            ("task_index", "int64"),
-        ):
-            features[name] = {"dtype": dtype, "shape": [1], "names": None}
-        info = {
-            "codebase_version": CODEBASE_VERSION,
-            "robot_type": robot_type,
-            "total_episodes": len(episode_rows),
-            "total_frames": total,
-            "total_tasks": len(tasks),
-            "chunks_size": chunks_size,
-            "data_files_size_in_mb": 100,
-            "video_files_size_in_mb": 500,
-            "fps": fps,
-            "splits": {"train": f"0:{len(episode_rows)}"},
-            "data_path": DEFAULT_DATA_PATH,
-            "video_path": DEFAULT_VIDEO_PATH,
-            "features": features,
-        }
-        stats = {"action": _feature_stats(np.concatenate(all_actions))}
-        if all_states:
-            stats["observation.state"] = _feature_stats(np.concatenate(all_states))
-        for cam in cameras:
-            n_px = total * shapes[cam][0] * shapes[cam][1]
-            mean = image_sums[cam] / n_px
-            std = np.sqrt(np.maximum(image_sq[cam] / n_px - mean**2, 0.0))
-            stats[IMAGE_KEY_PREFIX + cam] = {
-                "min": image_min[cam].reshape(3, 1, 1).tolist(),
-                "max": image_max[cam].reshape(3, 1, 1).tolist(),
-                "mean": mean.reshape(3, 1, 1).tolist(),
-                "std": std.reshape(3, 1, 1).tolist(),
-                "count": [total],
+            if state_dim is not None:
+                features["observation.state"] = {
+                    "dtype": "float32",
+                    "shape": [state_dim],
+                    "names": list(state_names) if state_names else None,
+                }
+            for name, dtype in (
+                ("timestamp", "float32"),
+                ("frame_index", "int64"),
+                ("episode_index", "int64"),
+                ("index", "int64"),
+                ("task_index", "int64"),
+            ):
+                features[name] = {"dtype": dtype, "shape": [1], "names": None}
+            info = {
+                "codebase_version": CODEBASE_VERSION,
+                "robot_type": robot_type,
+                "total_episodes": len(episode_rows),
+                "total_frames": total,
+                "total_tasks": len(tasks),
+                "chunks_size": chunks_size,
+                "data_files_size_in_mb": 100,
+                "video_files_size_in_mb": 500,
+                "fps": fps,
+                "splits": {"train": f"0:{len(episode_rows)}"},
+                "data_path": DEFAULT_DATA_PATH,
+                "video_path": DEFAULT_VIDEO_PATH,
+                "features": features,
             }
-        (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4))
-        (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
-    except BaseException:
-        for video in videos.values():
-            try:
-                video.container.close()
-            except Exception:
-                pass
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if root.exists():
-        trash = root.with_name(f".{root.name}.old-{os.getpid()}")
-        os.replace(root, trash)
-        os.replace(tmp, root)
-        shutil.rmtree(trash)
-    else:
-        os.replace(tmp, root)
+            stats = {"action": _feature_stats(np.concatenate(all_actions))}
+            if all_states:
+                stats["observation.state"] = _feature_stats(np.concatenate(all_states))
+            for cam in cameras:
+                n_px = total * shapes[cam][0] * shapes[cam][1]
+                mean = image_sums[cam] / n_px
+                std = np.sqrt(np.maximum(image_sq[cam] / n_px - mean**2, 0.0))
+                stats[IMAGE_KEY_PREFIX + cam] = {
+                    "min": image_min[cam].reshape(3, 1, 1).tolist(),
+                    "max": image_max[cam].reshape(3, 1, 1).tolist(),
+                    "mean": mean.reshape(3, 1, 1).tolist(),
+                    "std": std.reshape(3, 1, 1).tolist(),
+                    "count": [total],
+                }
+            (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+            (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
+        except BaseException:
+            for video in videos.values():
+                try:
+                    video.container.close()
+                except Exception:
+                    pass
+            raise
     return info
 
 

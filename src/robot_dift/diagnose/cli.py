@@ -23,6 +23,7 @@ import argparse
 from pathlib import Path
 
 from robot_dift.diagnose import KINDS
+from robot_dift.io_utils import write_json_atomic, write_text_atomic
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -205,16 +206,13 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
 def correlate_main(args: argparse.Namespace) -> int:
     from robot_dift.diagnose.config import json_ready
     from robot_dift.diagnose.correlate import correlate_grid, correlation_markdown, parse_mapping
-    from robot_dift.io_utils import write_json_atomic
 
     report = correlate_grid(args.grid, args.diagnostics, parse_mapping(args.map), args.tasks)
     out = args.out or args.diagnostics / "correlation.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out, json_ready(report))
     text = correlation_markdown(report)
-    tmp = out.with_name(f".{out.stem}.md.tmp")
-    tmp.write_text(text)
-    tmp.replace(out.with_suffix(".md"))
+    write_text_atomic(out.with_suffix(".md"), text, fsync=False)
     print(text)
     print(f"wrote {out} and {out.with_suffix('.md')}")
     return 0
@@ -253,7 +251,6 @@ def run_kinds(kinds, sources, config, out: Path) -> dict[str, dict]:
     """Run kinds, writing OUT/KIND.json (atomically) and OUT/KIND.png; returns the in-memory results."""
     from robot_dift.diagnose import kind_functions
     from robot_dift.diagnose.config import json_ready, log
-    from robot_dift.io_utils import write_json_atomic
 
     out.mkdir(parents=True, exist_ok=True)
     results = {}
@@ -360,10 +357,7 @@ def main(args: argparse.Namespace) -> int:
     results = run_kinds(kinds, sources, config, args.out)
     clear_cache()
     if args.kind == "all":
-        text = summary_markdown(results)
-        tmp = args.out / ".summary.md.tmp"
-        tmp.write_text(text)
-        tmp.replace(args.out / "summary.md")
+        write_text_atomic(args.out / "summary.md", summary_markdown(results), fsync=False)
         print(f"wrote {args.out / 'summary.md'}")
     for kind in kinds:
         print(f"wrote {args.out / f'{kind}.json'} and {args.out / f'{kind}.png'}")

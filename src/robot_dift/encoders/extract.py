@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from safetensors.torch import save as safetensors_bytes
 
+from robot_dift.io_utils import write_bytes_atomic
+
 
 def load_images(paths: list[str], size: int) -> torch.Tensor:
     """PNG/JPEG files -> (N, 3, size, size) uint8 (RGB, bilinear resize with antialiasing)."""
@@ -56,18 +58,7 @@ def save_safetensors_canonical(
     header = json.loads(blob[8 : 8 + n])
     text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
     text += b" " * (-len(text) % 8)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(len(text).to_bytes(8, "little") + text + blob[8 + n :])
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    write_bytes_atomic(path, len(text).to_bytes(8, "little") + text + blob[8 + n :])
 
 
 def parse_maps(text: str) -> tuple[str, ...]:

@@ -12,7 +12,7 @@ import os
 import sys
 from pathlib import Path
 
-from robot_dift.io_utils import write_json_atomic
+from robot_dift.io_utils import write_bytes_atomic, write_json_atomic
 
 RECORDS = "episodes.jsonl"
 CONFIG = "eval_config.json"
@@ -24,10 +24,7 @@ def _repair_jsonl(path: Path) -> None:
         return
     data = path.read_bytes()
     if not data.endswith(b"\n"):
-        keep = data[: data.rfind(b"\n") + 1]
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(keep)
-        os.replace(tmp, path)
+        write_bytes_atomic(path, data[: data.rfind(b"\n") + 1], fsync=False)
         print(f"eval: dropped a half-written record at the end of {path}", file=sys.stderr)
 
 

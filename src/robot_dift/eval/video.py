@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from robot_dift.io_utils import atomic_file
+
 
 def tile_views(images: dict[str, np.ndarray], cameras: Sequence[str]) -> np.ndarray:
     """(h, V * w, 3) uint8: the views of one step side by side, in `cameras` order."""
@@ -24,8 +26,7 @@ def write_mp4(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 
     path.parent.mkdir(parents=True, exist_ok=True)
     h, w = frames[0].shape[:2]
     ph, pw = h + h % 2, w + w % 2  # yuv420p needs even sides
-    tmp = path.with_name(path.name + ".tmp.mp4")
-    with av.open(str(tmp), "w") as container:
+    with atomic_file(path, keep_suffix=True, fsync=False) as tmp, av.open(str(tmp), "w") as container:
         stream = container.add_stream("libx264", rate=fps, options={"crf": str(crf)})
         stream.width, stream.height, stream.pix_fmt = pw, ph, "yuv420p"
         for frame in frames:
@@ -41,5 +42,4 @@ def write_mp4(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
-    os.replace(tmp, path)
     return path

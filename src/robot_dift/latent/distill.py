@@ -36,7 +36,6 @@ Paper symbol -> code: x -> `images`, z0 -> `targets` (VAE) / `pred` (tiny), s ->
 from __future__ import annotations
 
 import hashlib
-import os
 import statistics
 import time
 from dataclasses import dataclass
@@ -58,7 +57,7 @@ from robot_dift.backbone.latents import (
 )
 from robot_dift.config import Config, set_frozen
 from robot_dift.constants import DEFAULT_FPN_MAPS
-from robot_dift.io_utils import write_json_atomic
+from robot_dift.io_utils import atomic_dir, save_safetensors_atomic, write_json_atomic
 from robot_dift.teacher.frames import FrameSet, load_or_build_frame_set
 from robot_dift.train.runner import CONFIG_FILE, RunConfig, StepRunner
 
@@ -295,7 +294,7 @@ class DistillJob:
         return frames
 
     def _targets(self, vae_fingerprint: str) -> torch.Tensor:
-        from safetensors.torch import load_file, save_file
+        from safetensors.torch import load_file
 
         self.target_key = f"{vae_fingerprint}:{self.frames_fingerprint}"
         file = self.out / TARGETS_FILE
@@ -304,10 +303,8 @@ class DistillJob:
             if bytes(data["key"].numpy()).decode() == self.target_key:
                 return data["z0"]
         z0 = vae_targets(self.vae_latents, self.frames.frames)
-        tmp = self.out / f".{TARGETS_FILE}.tmp{os.getpid()}"
         key = torch.frombuffer(bytearray(self.target_key.encode()), dtype=torch.uint8)
-        save_file({"z0": z0.contiguous(), "key": key}, str(tmp))
-        os.replace(tmp, file)
+        save_safetensors_atomic({"z0": z0.contiguous(), "key": key}, file, fsync=False)
         return z0
 
     def step_fn(self, step: int, micro: int) -> tuple[torch.Tensor, dict[str, Any]]:
@@ -390,8 +387,6 @@ class DistillJob:
         return {"frames": n, "timestep": STUDENT_TIMESTEP, "prompt": "each frame's caption", **cos}
 
     def export(self, report: dict[str, Any]) -> Path:
-        from robot_dift.io_utils import atomic_dir
-
         model = self.accelerator.unwrap_model(self.model)
         path = self.out / LATENT_ENCODER_DIR
         with atomic_dir(path) as tmp:

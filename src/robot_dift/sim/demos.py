@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import shutil
 import sys
 import time
@@ -52,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
+from robot_dift.io_utils import atomic_file, write_json_atomic
 from robot_dift.sim import _workers
 from robot_dift.sim.suites import DEFAULT_SUITE, backend_of, resolve_tasks
 
@@ -164,8 +164,7 @@ def _write_shard(path: Path, task: str, attempt: int, episode: dict, compression
     import h5py
 
     comp = None if compression == "none" else compression
-    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-    with h5py.File(tmp, "w") as f:
+    with atomic_file(path, fsync=False) as tmp, h5py.File(tmp, "w") as f:
         g = f.create_group("demo")
         g.attrs.update(
             num_samples=int(len(episode["actions"])),
@@ -191,7 +190,6 @@ def _write_shard(path: Path, task: str, attempt: int, episode: dict, compression
             for cam, frame in episode["final_images"].items():
                 final.create_dataset(f"{cam}_image", data=frame)
             final.create_dataset("robot0_proprio", data=episode["final_proprio"])
-    os.replace(tmp, path)
 
 
 def shard_path(shard_dir: Path, task: str, attempt: int) -> Path:
@@ -261,10 +259,7 @@ def _check_or_write_manifest(config: DemoConfig) -> None:
                 f"original settings to resume, or delete {shard_dir} to start over."
             )
         return
-    shard_dir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(MANIFEST + ".tmp")
-    tmp.write_text(json.dumps(want, indent=1))
-    os.replace(tmp, path)
+    write_json_atomic(path, want, indent=1, fsync=False)
 
 
 def scan_shards(config: DemoConfig) -> tuple[dict[str, dict[int, tuple[bool, int]]], int]:
@@ -279,7 +274,7 @@ def scan_shards(config: DemoConfig) -> tuple[dict[str, dict[int, tuple[bool, int
         if not folder.is_dir():
             continue
         for path in sorted(folder.iterdir()):
-            if ".tmp" in path.name:  # a write interrupted before its os.replace
+            if ".tmp" in path.name:  # a write interrupted before its rename
                 path.unlink()
                 removed += 1
                 continue
@@ -392,9 +387,8 @@ def _merge(config: DemoConfig, done: dict, seconds: float, new_attempts: dict) -
     import h5py
 
     out = Path(config.out)
-    tmp = out.with_name(out.name + ".tmp")
     per_task, names_by_task, total, index = {}, {}, 0, 0
-    with h5py.File(tmp, "w") as f:
+    with atomic_file(out, fsync=False) as tmp, h5py.File(tmp, "w") as f:
         data = f.create_group("data")
         for task in config.tasks:
             kept = sorted(a for a, (ok, _) in done[task].items() if ok)[: config.episodes]
@@ -449,7 +443,6 @@ def _merge(config: DemoConfig, done: dict, seconds: float, new_attempts: dict) -
             },
         }
         data.attrs["generation"] = json.dumps(summary)
-    os.replace(tmp, out)
     return summary
 
 

@@ -42,7 +42,7 @@ from typing import Any, Literal
 import torch
 
 from robot_dift.config import Config
-from robot_dift.io_utils import write_json_atomic
+from robot_dift.io_utils import publish_dir, write_json_atomic, write_text_atomic
 
 StepFn = Callable[[int, int], tuple[torch.Tensor, Mapping[str, Any]]]
 CHECKPOINTS = "checkpoints"
@@ -109,9 +109,7 @@ def truncate_metrics(path: Path, step: int) -> int:
         else:
             dropped += 1
     if dropped:
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        tmp.write_text("".join(x + "\n" for x in keep))
-        os.replace(tmp, path)
+        write_text_atomic(path, "".join(x + "\n" for x in keep), fsync=False)
     return dropped
 
 
@@ -202,7 +200,7 @@ class StepRunner:
         """Every process writes its part into a temporary folder that the main process renames."""
         acc = self.accelerator
         path = self.out / CHECKPOINTS / f"step_{self.step:08d}"
-        tmp = path.with_name(f".{path.name}.tmp")
+        tmp = path.with_name(f".{path.name}.tmp")  # no pid: every process writes into the same folder
         if acc.is_main_process:
             shutil.rmtree(tmp, ignore_errors=True)
             tmp.mkdir(parents=True)
@@ -213,8 +211,7 @@ class StepRunner:
             write_json_atomic(tmp / STATE_FILE, self._state())
             if self.config is not None:
                 write_json_atomic(tmp / CONFIG_FILE, self.config.to_dict())
-            shutil.rmtree(path, ignore_errors=True)
-            os.replace(tmp, path)
+            publish_dir(tmp, path)
             for old in checkpoint_dirs(self.out)[: -self.run_config.keep_checkpoints]:
                 shutil.rmtree(old, ignore_errors=True)
         acc.wait_for_everyone()
