@@ -52,7 +52,6 @@ def test_ratios_and_savings_by_hand():
     assert summary["all three (naive -> fast path)", "bf16"]["speedup"] == pytest.approx(2.0)
     assert summary["history reuse (1 of To frames embedded)", "bf16"]["speedup"] == pytest.approx(1.5)
     assert summary["bf16 instead of fp32", "bf16"]["speedup"] == pytest.approx(3.0)
-    assert L._percentile([1.0, 2.0, 3.0, 4.0, 5.0], 0.9) == pytest.approx(4.6)
 
 
 def test_config_validation_and_jobs():

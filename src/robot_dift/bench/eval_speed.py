@@ -20,43 +20,28 @@ from __future__ import annotations
 
 import argparse
 import functools
-import os
-import platform
-import tempfile
-import time
 from pathlib import Path
 
+from robot_dift.bench.harness import describe_machine, load_1min, timed_evaluate
 from robot_dift.io_utils import write_json_atomic, write_text_atomic
 
 DEFAULT_TASKS = "button-press-topdown-v3,peg-insert-side-v3"
 
 
-def _load() -> float | None:
-    return round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None
-
-
 def measure(
     factory, tasks, episodes: int, workers: int, batch: int, render: str, max_steps: int, seed: int
 ) -> dict:
-    from robot_dift.eval.rollout import evaluate, read_records
-
-    with tempfile.TemporaryDirectory() as tmp:
-        load_before = _load()
-        start = time.perf_counter()
-        result = evaluate(
-            factory,
-            tasks,
-            episodes=episodes,
-            seed=seed,
-            out_dir=tmp,
-            workers=workers,
-            batch_episodes=batch,
-            render=render,
-            max_steps=max_steps,
-            progress=False,
-        )
-        seconds = time.perf_counter() - start
-        records = read_records(Path(tmp))
+    load_before = load_1min(2)
+    result, records, seconds = timed_evaluate(
+        factory,
+        tasks,
+        episodes=episodes,
+        seed=seed,
+        workers=workers,
+        batch_episodes=batch,
+        render=render,
+        max_steps=max_steps,
+    )
     keyed = {(r["task"], r["episode"]): (r["success"], r["steps"], r["policy_calls"]) for r in records}
     return {
         "batch_episodes": batch,
@@ -68,7 +53,7 @@ def measure(
         "env_steps": sum(r["steps"] for r in records),
         "policy_calls": sum(r["policy_calls"] for r in records),
         "loadavg_before": load_before,
-        "loadavg_after": _load(),
+        "loadavg_after": load_1min(2),
         "_records": keyed,
     }
 
@@ -95,7 +80,10 @@ def run_bench(args: argparse.Namespace) -> dict:
     if not policies:
         raise ValueError("nothing to measure: give --policy DIR and/or leave the scripted expert on")
     out = {
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "loadavg_at_start": _load()},
+        "machine": {
+            **describe_machine(cpus="cpu_count", platform="platform"),
+            "loadavg_at_start": load_1min(2),
+        },
         "tasks": list(tasks),
         "episodes_per_task": args.episodes,
         "workers": args.workers,

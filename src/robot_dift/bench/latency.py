@@ -43,10 +43,8 @@ import argparse
 import dataclasses
 import itertools
 import json
-import math
 import multiprocessing as mp
 import os
-import platform
 import statistics
 import sys
 import time
@@ -56,6 +54,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from robot_dift.bench.harness import Timer, cpu_model, describe_machine, load_1min, load_average, sample_stats
 from robot_dift.io_utils import write_json_atomic
 
 CAMERAS = ("corner", "gripperPOV")
@@ -684,13 +683,6 @@ _BUILDERS = {
 }
 
 
-def _percentile(values: Sequence[float], q: float) -> float:
-    xs = sorted(values)
-    k = (len(xs) - 1) * q
-    lo, hi = math.floor(k), math.ceil(k)
-    return xs[lo] + (xs[hi] - xs[lo]) * (k - lo)
-
-
 def _time_interleaved(measures: list[_Measure], warmup: int, repeats: int, sync, memory: _Memory, desc: str):
     """Time every measure round-robin (one call of each per round), so the rows of a job share the
     machine's load; per call: setup, reset the memory mark, timed call, teardown."""
@@ -708,29 +700,27 @@ def _time_interleaved(measures: list[_Measure], warmup: int, repeats: int, sync,
                 try:
                     memory.reset()
                     sync()
-                    start, start_cpu = time.perf_counter(), time.process_time()
-                    m.fn()
-                    sync()
-                    elapsed, elapsed_cpu = time.perf_counter() - start, time.process_time() - start_cpu
+                    with Timer() as t:
+                        m.fn()
+                        sync()
                     peak[id(m)] = max(peak[id(m)], memory.peak_mb())
                 finally:
                     if m.teardown:
                         m.teardown()
                 if i >= warmup:
-                    wall[id(m)].append(elapsed * 1000.0)
-                    cpu[id(m)].append(elapsed_cpu * 1000.0)
-                    loads[id(m)].append(os.getloadavg()[0])
+                    wall[id(m)].append(t.seconds * 1000.0)
+                    cpu[id(m)].append(t.cpu_seconds * 1000.0)
+                    loads[id(m)].append(load_1min())
                 bar.update()
     stats = []
     for m in measures:
         samples = wall[id(m)]
         stats.append(
             {
-                "median_ms": statistics.median(samples),
-                "p90_ms": _percentile(samples, 0.9),
-                "mean_ms": statistics.fmean(samples),
-                "min_ms": min(samples),
-                "max_ms": max(samples),
+                **{
+                    f"{k}_ms": v
+                    for k, v in sample_stats(samples, "median", "p90", "mean", "min", "max").items()
+                },
                 "cpu_median_ms": statistics.median(cpu[id(m)]),  # process CPU time: less load-sensitive
                 "samples_ms": [round(x, 3) for x in samples],
                 "peak_mem_mb": round(peak[id(m)], 1),
@@ -832,29 +822,15 @@ def _environment(config: LatencyConfig) -> dict:
     import torch
 
     env = {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "platform": platform.platform(),
-        "cpu_count": os.cpu_count(),
+        **describe_machine("python", "torch", "platform", "cpu_count"),
         "device": config.device,
-        "loadavg_at_start": [round(x, 2) for x in os.getloadavg()],
+        "loadavg_at_start": load_average(2),
     }
     if config.device == "cuda":
         env["gpu"] = torch.cuda.get_device_name(0)
     else:
-        env["cpu"] = platform.processor() or _cpu_model()
+        env["cpu"] = cpu_model()
     return env
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown"
 
 
 def add_ratios(records: list[dict]) -> None:
@@ -964,8 +940,8 @@ def run_benchmark(config: LatencyConfig, out: Path | None = None, resume: bool =
             done = saved["done"]
             print(f"resuming: {len(done)} job(s) already measured in {partial}", file=sys.stderr)
     environment = _environment(config)
-    load = os.getloadavg()[0]
-    if config.device == "cpu" and load > 0.5 * (os.cpu_count() or 1):
+    load = load_1min()
+    if config.device == "cpu" and load is not None and load > 0.5 * (os.cpu_count() or 1):
         print(
             f"note: 1-min load average {load:.1f} on {os.cpu_count()} CPUs: timings will be noisy. Use --threads 1: "
             "multi-threaded torch on a busy CPU collapses (measured here: DINOv2-B 2 views 2609 ms with 2 "
@@ -984,7 +960,7 @@ def run_benchmark(config: LatencyConfig, out: Path | None = None, resume: bool =
     order = {m: i for i, m in enumerate(MODELS)}
     records.sort(key=lambda r: (r["dtype"] != "fp32", r["views"] or 0, order[r["model"]]))
     add_ratios(records)
-    environment["loadavg_at_end"] = [round(x, 2) for x in os.getloadavg()]
+    environment["loadavg_at_end"] = load_average(2)
     report = {
         "config": fingerprint,
         "environment": environment,

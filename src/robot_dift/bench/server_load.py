@@ -36,7 +36,6 @@ import contextlib
 import json
 import multiprocessing as mp
 import os
-import platform
 import signal
 import statistics
 import sys
@@ -49,6 +48,16 @@ from typing import Any
 
 import numpy as np
 
+from robot_dift.bench.harness import (
+    Timer,
+    bench_main,
+    command_line,
+    describe_machine,
+    load_1min,
+    load_average,
+    percentile,
+    sample_stats,
+)
 from robot_dift.io_utils import write_json_atomic
 
 HOST = "127.0.0.1"  # loopback only
@@ -197,17 +206,13 @@ def observation_for(metadata: dict[str, Any], rng: np.random.Generator) -> dict[
     return obs
 
 
-def _percentile(values: list[float], q: float) -> float:
-    return float(np.percentile(np.asarray(values), q))
-
-
 def measure_level(
     config: ServerLoadConfig, port: int, n_clients: int, n_requests: int, progress: Any = None
 ) -> dict[str, Any]:
     """N concurrent clients, each `n_requests` timed requests; the raw round trips and timings."""
     from robot_dift.serve.client import PolicyClient
 
-    load_before = os.getloadavg()[0]
+    load_before = load_1min()
     clients = [PolicyClient(HOST, port, timeout_s=600) for _ in range(n_clients)]
     latencies: list[list[float]] = [[] for _ in range(n_clients)]
     timings: list[list[dict]] = [[] for _ in range(n_clients)]
@@ -226,9 +231,9 @@ def measure_level(
                 client.infer(frames[k % 4])
             start.wait()
             for k in range(n_requests):
-                t0 = time.perf_counter()
-                reply = client.infer(frames[k % 4])
-                latencies[i].append((time.perf_counter() - t0) * 1000)
+                with Timer() as t:
+                    reply = client.infer(frames[k % 4])
+                latencies[i].append(t.seconds * 1000)
                 timings[i].append(reply["server_timing"])
                 if progress is not None:
                     with lock:
@@ -244,10 +249,9 @@ def measure_level(
         start.wait()
     except threading.BrokenBarrierError:
         pass
-    t_start = time.perf_counter()
-    for t in threads:
-        t.join()
-    wall_s = time.perf_counter() - t_start
+    with Timer() as wall:
+        for t in threads:
+            t.join()
     for c in clients:
         c.close()
     if errors:
@@ -255,8 +259,8 @@ def measure_level(
     return {
         "latency_ms": [x for xs in latencies for x in xs],
         "timing": [x for xs in timings for x in xs],
-        "wall_s": wall_s,
-        "loadavg_1min": [load_before, os.getloadavg()[0]],
+        "wall_s": wall.seconds,
+        "loadavg_1min": [load_before, load_1min()],
     }
 
 
@@ -272,17 +276,11 @@ def summarise_level(config: ServerLoadConfig, n_clients: int, parts: list[dict[s
         "requests": len(lat),
         "wall_s": wall_s,
         "throughput_rps": len(lat) / wall_s,
-        "latency_ms": {
-            "p50": _percentile(lat, 50),
-            "p90": _percentile(lat, 90),
-            "p99": _percentile(lat, 99),
-            "mean": statistics.fmean(lat),
-            "max": max(lat),
-        },
-        "server_infer_ms_p50": _percentile(infer, 50),
-        "server_queue_ms_p50": _percentile(queue, 50),
+        "latency_ms": sample_stats(lat, "p50", "p90", "p99", "mean", "max"),
+        "server_infer_ms_p50": percentile(infer, 50),
+        "server_queue_ms_p50": percentile(queue, 50),
         "batch_size_mean": statistics.fmean(t["batch_size"] for t in tim),
-        "overhead_ms_p50": _percentile(
+        "overhead_ms_p50": percentile(
             [lt - it - qt for lt, it, qt in zip(lat, infer, queue, strict=True)], 50
         ),
         "loadavg_1min": [parts[0]["loadavg_1min"][0], parts[-1]["loadavg_1min"][1]],
@@ -355,9 +353,9 @@ def run_hostile(
             with PolicyClient(HOST, server.port, timeout_s=60) as client:
                 obs = observation_for(metadata, np.random.default_rng(0))
                 while not stop.is_set():
-                    t0 = time.perf_counter()
-                    client.infer(obs)
-                    probe_log.append((t0, time.perf_counter()))
+                    with Timer() as t:
+                        client.infer(obs)
+                    probe_log.append((t.start, t.end))
                     time.sleep(probe_gap_s)
         except BaseException as err:
             errors.append(err)
@@ -373,14 +371,13 @@ def run_hostile(
         for name, data in bombs.items():
             worst, replies, reply_bytes, overlaps = 0.0, [], 0, 0
             for _ in range(repeats):
-                t0 = time.perf_counter()
-                ws.send(data)
-                reply = ws.recv(timeout=120)
-                t1 = time.perf_counter()
+                with Timer() as t:
+                    ws.send(data)
+                    reply = ws.recv(timeout=120)
                 time.sleep(0.05)  # let the probe finish the round trip that overlapped the bomb
-                replies.append((t1 - t0) * 1000)
+                replies.append(t.seconds * 1000)
                 reply_bytes = max(reply_bytes, len(reply))
-                overlapping = [e - s for s, e in list(probe_log) if e >= t0 and s <= t1]
+                overlapping = [e - s for s, e in list(probe_log) if e >= t.start and s <= t.end]
                 worst = max([worst, *overlapping])
                 overlaps += len(overlapping)
             error = json.loads(reply)["error"] if isinstance(reply, str) else str(wire.unpackb(reply))[:80]
@@ -405,7 +402,7 @@ def run_hostile(
     return {
         "max_message_bytes": max_bytes,
         "repeats": repeats,
-        "probe_round_trip_ms_p50_before": _percentile(baseline, 50) * 1000 if baseline else None,
+        "probe_round_trip_ms_p50_before": percentile(baseline, 50) * 1000 if baseline else None,
         "probe_round_trip_ms_max_during_bombs": max(r["probe_round_trip_ms_max"] or 0.0 for r in results),
         "server_rss_mib_before": memory_before["rss_mib"],
         "server_peak_rss_mib_after": memory_after["peak_rss_mib"],
@@ -451,7 +448,7 @@ def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[
 
     from robot_dift.serve.client import PolicyClient
 
-    load_before = os.getloadavg()
+    load_before = load_average()
     with tempfile.TemporaryDirectory(prefix="robot-dift-load-") as tmp:
         if config.is_dummy:
             policy_dir = None
@@ -522,17 +519,14 @@ def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[
         },
         "request_bytes": len(wire.packb(observation_for(metadata, np.random.default_rng(0)))),
         "machine": {
-            "platform": platform.platform(),
-            "python": sys.version.split()[0],
-            "cpu_count": os.cpu_count(),
-            "torch": torch.__version__,
+            **describe_machine("platform", "python", "cpu_count", "torch"),
             "server_torch_threads": config.torch_threads or torch.get_num_threads(),
             "websockets": websockets.__version__,
             "msgpack": ".".join(map(str, msgpack.version)),
             "transport": f"loopback {HOST}, server in its own process, clients as threads of one process",
             # other work on the machine inflates latency: os.getloadavg() around the run (and per level)
-            "loadavg_before": list(load_before),
-            "loadavg_after": list(os.getloadavg()),
+            "loadavg_before": load_before,
+            "loadavg_after": load_average(),
         },
         "runs": runs,
         "comparison": _comparison(runs),
@@ -695,7 +689,7 @@ def run(args: argparse.Namespace) -> int:
         rounds=args.rounds,
     )
     report = run_benchmark(config, show_progress=not args.no_progress)
-    report["command"] = getattr(args, "command_line", None)
+    report["command"] = command_line(args)
     write_json_atomic(args.out, report, fsync=False)
     print(format_table(report))
     print(f"wrote {args.out}")
@@ -714,9 +708,7 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from robot_dift.cli import main as cli_main
-
-    return cli_main(["bench", "load", *(sys.argv[1:] if argv is None else argv)])
+    return bench_main("load", argv)
 
 
 if __name__ == "__main__":

@@ -17,12 +17,8 @@ Measures, for MetaWorld with two camera views (corner + gripperPOV):
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
-import sys
 import tempfile
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -30,6 +26,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
+from robot_dift.bench.harness import Timer, bench_main, describe_machine, load_1min, timed_evaluate  # noqa: E402
 from robot_dift.sim import _workers  # noqa: E402
 
 BENCH_TASK = "peg-insert-side-v3"
@@ -49,14 +46,13 @@ def _step_loop(task: str, size: int, steps: int, render: bool, barrier=None, see
         env.step(rng.uniform(-1, 1, 4).astype(np.float32))
     if barrier is not None:
         barrier.wait()
-    start, cpu = time.perf_counter(), time.process_time()
-    for _ in range(steps):
-        _, _, _, truncated, _ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
-        if truncated:
-            env.reset()
-    end, cpu = time.perf_counter(), time.process_time() - cpu
+    with Timer() as t:
+        for _ in range(steps):
+            _, _, _, truncated, _ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+            if truncated:
+                env.reset()
     env.close()
-    return {"start": start, "end": end, "steps": steps, "cpu": cpu}
+    return {"start": t.start, "end": t.end, "steps": steps, "cpu": t.cpu_seconds}
 
 
 _BARRIER = None
@@ -110,9 +106,9 @@ def measure_demo_speed(tasks: Sequence[str], episodes: int, size: int, workers: 
             image_size=size,
             workers=workers,
         )
-        start = time.perf_counter()
-        summary = generate_demos(config, progress=False)
-        seconds = time.perf_counter() - start
+        with Timer() as t:
+            summary = generate_demos(config, progress=False)
+        seconds = t.seconds
         size_mb = Path(config.out).stat().st_size / 2**20
     attempts = sum(s["attempts"] for s in summary["tasks"].values())
     return {
@@ -136,22 +132,14 @@ def measure_eval_speed(
 ) -> dict:
     """Closed-loop evaluation episodes per minute for the policy `policy_factory` builds (end to
     end, including policy loading and env creation), and the success rate reached."""
-    from robot_dift.eval.rollout import evaluate
-
-    with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
-        result = evaluate(
-            policy_factory,
-            tasks,
-            episodes=episodes,
-            out_dir=tmp,
-            workers=workers,
-            max_steps=max_steps,
-            image_size=image_size,
-            progress=False,
-        )
-        seconds = time.perf_counter() - start
-        records = [json.loads(line) for line in (Path(tmp) / "episodes.jsonl").read_text().splitlines()]
+    result, records, seconds = timed_evaluate(
+        policy_factory,
+        tasks,
+        episodes=episodes,
+        workers=workers,
+        max_steps=max_steps,
+        image_size=image_size,
+    )
     steps = sum(r["steps"] for r in records)
     calls = sum(r["policy_calls"] for r in records)
     return {
@@ -173,8 +161,7 @@ def run(args: argparse.Namespace) -> dict:
     worker_counts = [int(w) for w in args.workers.split(",")]
     out: dict = {
         "machine": {
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
+            **describe_machine(cpus="cpu_count", platform="platform"),
             "mujoco_gl": os.environ.get("MUJOCO_GL"),
         },
         "task": BENCH_TASK,
@@ -183,8 +170,7 @@ def run(args: argparse.Namespace) -> dict:
         "demos": [],
         "eval": [],
     }
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    out["machine"]["loadavg_1min_at_start"] = load
+    out["machine"]["loadavg_1min_at_start"] = load_1min()
     out["physics_only"] = measure_env_steps(sizes[0], 1, args.steps, render=False)
     for size in sizes:
         for workers in worker_counts:
@@ -212,7 +198,7 @@ def run(args: argparse.Namespace) -> dict:
                 f"eval ({args.eval_policy}): {workers} worker(s): {r['episodes_per_minute']:.1f} episodes/min",
                 flush=True,
             )
-    out["machine"]["loadavg_1min_at_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    out["machine"]["loadavg_1min_at_end"] = load_1min()
     return out
 
 
@@ -294,9 +280,7 @@ def register_cli(subparsers) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from robot_dift.cli import main as cli_main
-
-    return cli_main(["bench", "sim", *(argv if argv is not None else sys.argv[1:])])
+    return bench_main("sim", argv)
 
 
 if __name__ == "__main__":

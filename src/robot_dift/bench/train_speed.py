@@ -25,13 +25,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from robot_dift.bench.harness import bench_main, command_line, describe_machine, sample_stats
 
 
 def _measure(cfg, steps: int, warmup: int) -> dict:
@@ -45,7 +45,8 @@ def _measure(cfg, steps: int, warmup: int) -> dict:
     loop = np.array([0.0] + [r["loop_s"] for r in rows])
     times = np.diff(loop)[warmup:]  # one step each (log_every = 1)
     params = [p for p in job.accelerator.unwrap_model(job.module).parameters() if p.requires_grad]
-    med = float(np.median(times))
+    stats = sample_stats(times, "median", "p90")
+    med = float(stats["median"])
     return {
         "stage": cfg.stage,
         "encoder": cfg.policy.encoder.name,
@@ -54,7 +55,7 @@ def _measure(cfg, steps: int, warmup: int) -> dict:
         "noise_samples_per_obs": cfg.policy.head.noise_samples_per_obs,
         "steps_timed": len(times),
         "median_step_s": med,
-        "p90_step_s": float(np.percentile(times, 90)),
+        "p90_step_s": float(stats["p90"]),
         "samples_per_s": cfg.optim.batch_size / med,
         "data_prep_s": summary["data_prep_s"],
         "trainable_params": sum(p.numel() for p in params),
@@ -138,8 +139,8 @@ def run_bench(args: argparse.Namespace) -> dict:
     return {
         "rows": rows,
         "ratios": ratios,
-        "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": args.threads},
-        "command": getattr(args, "command_line", None),
+        "machine": {**describe_machine("platform", "torch"), "threads": args.threads},
+        "command": command_line(args),
         "args": {k: v for k, v in vars(args).items() if k not in ("func", "command_line")},
     }
 
@@ -209,9 +210,7 @@ def register_cli(subparsers) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from robot_dift.cli import main as cli_main
-
-    return cli_main(["bench", "train", *(argv if argv is not None else sys.argv[1:])])
+    return bench_main("train", argv)
 
 
 if __name__ == "__main__":
