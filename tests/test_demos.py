@@ -9,7 +9,8 @@ import pytest
 
 from robot_dift.cli import main
 from robot_dift.sim.base import EnvConfig
-from robot_dift.sim.demos import EPISODE_FIELDS, DemoConfig, generate_demos, register_cli, shard_path
+from robot_dift.sim.cli import register_cli
+from robot_dift.sim.demos import EPISODE_FIELDS, DemoConfig, generate_demos, shard_path
 from robot_dift.sim.instructions import METAWORLD_INSTRUCTIONS
 from robot_dift.sim.layouts import SPLIT_SPAN
 from robot_dift.sim.metaworld_env import MetaWorldEnv

@@ -19,9 +19,9 @@ from robot_dift.errors import USER_ERRORS, one_line
 COMMANDS: dict[str, tuple[str, str]] = {
     "encoders": ("robot_dift.encoders.cli", "the encoder registry: names, maps, readouts, sources"),
     "extract": ("robot_dift.encoders.extract", "named feature maps of images (any encoder) -> safetensors"),
-    "demos": ("robot_dift.sim.demos", "scripted-expert MetaWorld demonstrations -> robomimic HDF5"),
+    "demos": ("robot_dift.sim.cli", "scripted-expert MetaWorld demonstrations -> robomimic HDF5"),
     "eval": ("robot_dift.eval.cli", "closed-loop evaluation of a policy on a task suite"),
-    "serve": ("robot_dift.serve.server", "websocket policy server (openpi wire convention)"),
+    "serve": ("robot_dift.serve.cli", "websocket policy server (openpi wire convention)"),
     "bench": ("robot_dift.bench.cli", "benchmarks (latency, simulator speed, server load)"),
     "pretrain-teacher": ("robot_dift.teacher.cli", "train the tiny LDM teacher (tiny preset)"),
     "pretrain-encoder": (

@@ -10,7 +10,7 @@
                       mw-50, robocasa-24, libero-10; task-name validation
     layouts.py        seeded layouts, training and evaluation seeds disjoint by construction
     render.py         the fast MuJoCo camera renderer and the camera model (project_points)
-    demos.py          `robot-dift demos`: scripted-expert demonstrations -> robomimic HDF5
+    demos.py          scripted-expert demonstrations -> robomimic HDF5 (`robot-dift demos`: cli.py)
 
 Nothing heavy is imported here: importing a submodule pulls in only what it needs.
 """
