@@ -23,7 +23,11 @@ import functools
 from pathlib import Path
 
 from robot_dift.bench.harness import describe_machine, load_1min, timed_evaluate
+from robot_dift.eval.expert_policy import ScriptedExpertPolicy
+from robot_dift.hub import resolve_source
 from robot_dift.io_utils import write_json_atomic, write_text_atomic
+from robot_dift.policy import load_policy
+from robot_dift.sim.suites import resolve_tasks
 
 DEFAULT_TASKS = "button-press-topdown-v3,peg-insert-side-v3"
 
@@ -59,18 +63,12 @@ def measure(
 
 
 def run_bench(args: argparse.Namespace) -> dict:
-    from robot_dift.eval.expert_policy import ScriptedExpertPolicy
-    from robot_dift.policy import load_policy
-    from robot_dift.sim.suites import resolve_tasks
-
     tasks = resolve_tasks(tasks=args.tasks)
     batches = [int(b) for b in args.batches.split(",")]
     if any(b < 1 for b in batches):
         raise ValueError(f"--batches {args.batches!r}: every batch size must be >= 1")
     policies = {}
     if args.policy:
-        from robot_dift.hub import resolve_source
-
         policy_path = str(resolve_source(args.policy, "--policy").resolve())
         policies["policy"] = functools.partial(load_policy, policy_path)
     if not args.no_expert:

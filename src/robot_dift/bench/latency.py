@@ -40,13 +40,18 @@ dtype) jobs are kept in OUT.partial.json and skipped when the same command is ru
 from __future__ import annotations
 
 import argparse
+import atexit
+import contextlib
 import dataclasses
+import gc
 import itertools
 import json
 import multiprocessing as mp
 import os
+import shutil
 import statistics
 import sys
+import tempfile
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -54,8 +59,19 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from tqdm import tqdm
+
 from robot_dift.bench.harness import Timer, cpu_model, describe_machine, load_1min, load_average, sample_stats
+from robot_dift.constants import OBS_IMAGES, TASK
+from robot_dift.hub import resolve_source
 from robot_dift.io_utils import write_json_atomic
+from robot_dift.policy.inference import (
+    InferenceSession,
+    cast_module,
+    prepare_for_inference,
+    resolve_dtype,
+    use_sdpa_attention,
+)
 
 CAMERAS = ("corner", "gripperPOV")
 TASK_TEXT = "insert the peg into the hole"
@@ -197,13 +213,13 @@ class _Memory:
     def _rss_kb(self) -> int:
         if self.proc:
             return _status_kb("VmRSS")
-        import resource
+        import resource  # lazy: Unix-only stdlib module, reached only where /proc is absent
 
         scale = 1 if sys.platform.startswith("linux") else 1 / 1024  # macOS reports bytes
         return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * scale)
 
     def reset(self) -> None:
-        import torch
+        import torch  # lazy: heavy dependency (torch)
 
         if self.cuda:
             torch.cuda.reset_peak_memory_stats()
@@ -212,7 +228,7 @@ class _Memory:
                 f.write("5")  # resets VmHWM to the current RSS
 
     def peak_mb(self) -> float:
-        import torch
+        import torch  # lazy: heavy dependency (torch)
 
         if self.cuda:
             return torch.cuda.max_memory_allocated() / 2**20
@@ -236,6 +252,7 @@ def _local_weights(source: str | None, mode: WeightsMode, what: str) -> str | No
         return None
     if os.path.isdir(os.path.expanduser(source)):
         return os.path.expanduser(source)
+    # lazy: heavy dependency (huggingface_hub)
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import LocalEntryNotFoundError
 
@@ -265,12 +282,12 @@ class _Measure:
 def _latent_encoder(config: LatencyConfig, vae, dtype, notes: list[str]):
     """The fast latent encoder (TAESD design): `--latent-encoder-source` when given, else random weights
     at TAESD's architecture for the VAE's latent shape (cost does not depend on the weights)."""
+    # lazy: keeps 'bench --help' free of transformers/diffusers
     from robot_dift.backbone.latents import TinyLatentEncoder, load_tiny_autoencoder, tiny_autoencoder_for
     from robot_dift.backbone.sd import default_dtype
 
     if config.latent_encoder_source:
         notes.append(f"tiny latent encoder from {config.latent_encoder_source}")
-        from robot_dift.hub import resolve_source
 
         path = resolve_source(config.latent_encoder_source, "tiny latent encoder")
         return TinyLatentEncoder(load_tiny_autoencoder(path, dtype))
@@ -283,9 +300,10 @@ def _robot_dift_parts(config: LatencyConfig, dtype, device, weights_note: list[s
     """Robot-DIFT encoders (Student = the U-Net itself, no copy; the VAE and, with `tiny_latents`, the
     fast latent encoder in front of the same U-Net) and the readout text tower for the preset.
     Returns ({"vae": encoder[, "tiny": encoder]}, readout text)."""
-    import torch
-    from transformers import CLIPTextConfig, CLIPTextModel
+    import torch  # lazy: heavy dependency (torch)
+    from transformers import CLIPTextConfig, CLIPTextModel  # lazy: heavy dependency (transformers)
 
+    # lazy: keeps 'bench --help' free of transformers/diffusers
     from robot_dift.backbone.sd import (
         build_random_sd_components,
         byte_tokenizer,
@@ -338,9 +356,9 @@ def _robot_dift_parts(config: LatencyConfig, dtype, device, weights_note: list[s
 
 
 def _policies(config, encoder, readout_text, dtype_name, device) -> dict:
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
-    from robot_dift.policy.inference import prepare_for_inference
+    # lazy: keeps 'bench --help' free of transformers/diffusers
     from robot_dift.policy.policy import RobotDiftPolicy
     from robot_dift.presets import resolve_policy
 
@@ -369,23 +387,20 @@ def _warm_text(policy, views: int) -> None:
 
 
 def _frames(n_frames: int, views: int, size: int, device):
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
     g = torch.Generator().manual_seed(n_frames * 10 + views)
     return torch.randint(0, 256, (n_frames, views, 3, size, size), generator=g, dtype=torch.uint8).to(device)
 
 
 def _unit_images(n: int, size: int, device):
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
     return torch.rand(n, 3, size, size, generator=torch.Generator().manual_seed(n)).to(device)
 
 
 def _measures_robot_dift(config, dtype_name, dtype, device, notes) -> list[_Measure]:
-    import torch
-
-    from robot_dift.constants import OBS_IMAGES, TASK
-    from robot_dift.policy.inference import InferenceSession
+    import torch  # lazy: heavy dependency (torch)
 
     tiny_latents = bool({"robot_dift_tiny_latents", "policy_chunk_tiny_latents"} & set(config.models))
     encoders, readout_text = _robot_dift_parts(config, dtype, device, notes, tiny_latents=tiny_latents)
@@ -488,9 +503,7 @@ def _measures_robot_dift(config, dtype_name, dtype, device, notes) -> list[_Meas
 
 
 def _measures_naive(config, dtype_name, dtype, device, notes) -> list[_Measure]:
-    import contextlib
-
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
     encoders, readout_text = _robot_dift_parts(config, torch.float32, device, notes)
     fp32_backbone = encoders["vae"]
@@ -531,11 +544,11 @@ def _measures_naive(config, dtype_name, dtype, device, notes) -> list[_Measure]:
 
 
 def _measures_dift(config, dtype_name, dtype, device, notes) -> list[_Measure]:
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
+    # lazy: keeps 'bench --help' free of transformers/diffusers
     from robot_dift.backbone.sd import build_random_sd_components, load_sd_components
     from robot_dift.encoders.dift import DiftConfig, DiftEncoder
-    from robot_dift.policy.inference import cast_module, use_sdpa_attention
     from robot_dift.presets import get_preset, sd_source
 
     preset = get_preset(config.preset)
@@ -576,11 +589,11 @@ def _measures_dift(config, dtype_name, dtype, device, notes) -> list[_Measure]:
 
 def _measures_vit(family: str):
     def build(config, dtype_name, dtype, device, notes) -> list[_Measure]:
-        import torch
+        import torch  # lazy: heavy dependency (torch)
 
+        # lazy: keeps 'bench --help' free of transformers/diffusers
         from robot_dift.encoders import build_encoder, get_spec
         from robot_dift.encoders.vit import FAMILIES
-        from robot_dift.policy.inference import cast_module, use_sdpa_attention
 
         name = {"dinov2": "dinov2_b14", "siglip": "siglip_b16", "clip": "clip_b16"}[family]
         spec = get_spec(family)
@@ -607,13 +620,10 @@ def _measures_vit(family: str):
 def _measures_onnx(config, dtype_name, dtype, device, notes) -> list[_Measure]:
     """The deployed path in ONNX Runtime (CPU, fp32): exported in this worker (build time) from the
     same random-weight policies as the torch rows, then run through `OnnxPolicy`."""
-    import atexit
-    import shutil
-    import tempfile
 
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
-    from robot_dift.constants import OBS_IMAGES, TASK
+    # lazy: keeps 'bench --help' free of transformers/diffusers
     from robot_dift.export.onnx import export_policy_onnx
     from robot_dift.policy.onnx_runtime import OnnxPolicy
 
@@ -633,7 +643,6 @@ def _measures_onnx(config, dtype_name, dtype, device, notes) -> list[_Measure]:
         runs[v] = OnnxPolicy.from_policy(policy, tmp / f"views{v}", threads=config.threads)
     size, to, cond_dim = policy.image_size, policy.n_obs_steps, policy.n_obs_steps * policy.readout.out_dim
     del policy, policies, encoders  # keep only what ONNX Runtime needs: the peak is its own
-    import gc
 
     gc.collect()
     measures = []
@@ -686,7 +695,6 @@ _BUILDERS = {
 def _time_interleaved(measures: list[_Measure], warmup: int, repeats: int, sync, memory: _Memory, desc: str):
     """Time every measure round-robin (one call of each per round), so the rows of a job share the
     machine's load; per call: setup, reset the memory mark, timed call, teardown."""
-    from tqdm import tqdm
 
     wall = {id(m): [] for m in measures}
     cpu = {id(m): [] for m in measures}
@@ -734,11 +742,10 @@ def _worker(config_dict: dict, family: str, dtype_name: str, conn) -> None:
     """One (family, dtype) job in a fresh process: build, measure, send the records back."""
     try:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
-        import torch
+        import torch  # lazy: heavy dependency (torch)
 
         import robot_dift.encoders  # noqa: F401  (imports counted in the memory base)
         import robot_dift.policy.policy  # noqa: F401
-        from robot_dift.policy.inference import resolve_dtype
 
         config = LatencyConfig(**config_dict)
         if config.threads:
@@ -819,7 +826,7 @@ def _run_job(config: LatencyConfig, family: str, dtype: str) -> dict:
 
 
 def _environment(config: LatencyConfig) -> dict:
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
     env = {
         **describe_machine("python", "torch", "platform", "cpu_count"),
@@ -924,8 +931,7 @@ def format_table(report: dict) -> str:
 
 def run_benchmark(config: LatencyConfig, out: Path | None = None, resume: bool = True) -> dict:
     """Run every (family, dtype) job (each in a fresh process); returns the report."""
-    import torch
-    from tqdm import tqdm
+    import torch  # lazy: heavy dependency (torch)
 
     if config.device == "auto":
         config.device = "cuda" if torch.cuda.is_available() else "cpu"

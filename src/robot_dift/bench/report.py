@@ -168,10 +168,10 @@ def markdown(policies: dict[str, dict[str, Any]]) -> str:
 
 
 def plot(policies: dict[str, dict[str, Any]], path: Path) -> None:
-    import matplotlib
+    import matplotlib  # lazy: heavy dependency (matplotlib), plotting only
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: heavy dependency (matplotlib), plotting only
 
     panels = [("success", "success", (0, 1)), ("chunk_ms", "per-chunk latency (ms)", None)]
     panels += [("peak_mem_mb", "peak memory (MB)", None), ("episodes_per_min", "episodes / min", None)]

@@ -32,6 +32,7 @@ probe's worst round trip overlapping each bomb and the server process's peak mem
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
 import json
 import multiprocessing as mp
@@ -47,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from robot_dift.bench.harness import (
     Timer,
@@ -59,6 +61,7 @@ from robot_dift.bench.harness import (
     sample_stats,
 )
 from robot_dift.io_utils import write_json_atomic
+from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig
 
 HOST = "127.0.0.1"  # loopback only
 TINY_CAMERAS = ("corner", "gripperPOV")
@@ -109,8 +112,6 @@ class ServerLoadConfig:
 
 
 def _dummy_policy(config: ServerLoadConfig):
-    from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig
-
     return DummyPolicy(
         DummyPolicyConfig(
             camera_names=config.cameras,
@@ -125,8 +126,9 @@ def _dummy_policy(config: ServerLoadConfig):
 
 def build_tiny_policy(folder: Path) -> Path:
     """A tiny random-weight RobotDiftPolicy saved to `folder` (what `--policy tiny` serves)."""
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
+    # lazy: keeps 'bench --help' free of transformers/diffusers
     from robot_dift.policy.policy import RobotDiftPolicy
     from robot_dift.presets import resolve_encoder, resolve_policy
 
@@ -138,10 +140,10 @@ def build_tiny_policy(folder: Path) -> Path:
 
 def _server_process(config: ServerLoadConfig, policy_dir: str | None, server_kwargs: dict, port_pipe) -> None:
     """Child process: serve the policy on a free loopback port until SIGTERM."""
-    import asyncio
 
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
+    # lazy: keeps 'bench --help' free of websockets/msgpack
     from robot_dift.serve.server import PolicyServer, ServerConfig, load_served_policy
 
     if config.torch_threads is not None:
@@ -210,7 +212,7 @@ def measure_level(
     config: ServerLoadConfig, port: int, n_clients: int, n_requests: int, progress: Any = None
 ) -> dict[str, Any]:
     """N concurrent clients, each `n_requests` timed requests; the raw round trips and timings."""
-    from robot_dift.serve.client import PolicyClient
+    from robot_dift.serve.client import PolicyClient  # lazy: keeps 'bench --help' free of websockets/msgpack
 
     load_before = load_1min()
     clients = [PolicyClient(HOST, port, timeout_s=600) for _ in range(n_clients)]
@@ -294,7 +296,7 @@ def summarise_level(config: ServerLoadConfig, n_clients: int, parts: list[dict[s
 def hostile_messages(max_bytes: int, camera: str = "corner") -> dict[str, bytes]:
     """Container bombs and other expensive-to-decode messages of about `max_bytes` bytes, each under
     the byte limit: what msgpack would spend seconds and gigabytes on without structural limits."""
-    from robot_dift.serve import wire
+    from robot_dift.serve import wire  # lazy: keeps 'bench --help' free of msgpack
 
     n = max_bytes - 64
 
@@ -338,10 +340,10 @@ def run_hostile(
 ) -> dict[str, Any]:
     """A probe client re-plans continuously while another client sends every hostile message
     `repeats` times; returns the probe's round trips around each bomb and the server's memory growth."""
-    from websockets.sync.client import connect
+    from websockets.sync.client import connect  # lazy: keeps 'bench --help' free of websockets
 
-    from robot_dift.serve import wire
-    from robot_dift.serve.client import PolicyClient
+    from robot_dift.serve import wire  # lazy: keeps 'bench --help' free of msgpack
+    from robot_dift.serve.client import PolicyClient  # lazy: keeps 'bench --help' free of websockets/msgpack
 
     bombs = hostile_messages(max_bytes, metadata["camera_names"][0])
     probe_log: list[tuple[float, float]] = []  # (start, end) perf_counter of every probe round trip
@@ -444,9 +446,7 @@ def _comparison(runs: dict[str, dict]) -> list[dict[str, Any]]:
 
 
 def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[str, Any]:
-    from tqdm import tqdm
-
-    from robot_dift.serve.client import PolicyClient
+    from robot_dift.serve.client import PolicyClient  # lazy: keeps 'bench --help' free of websockets/msgpack
 
     load_before = load_average()
     with tempfile.TemporaryDirectory(prefix="robot-dift-load-") as tmp:
@@ -497,11 +497,11 @@ def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[
             with ServerProcess(probe_config, None, **_modes(config)["batched"]) as srv:
                 with PolicyClient(HOST, srv.port) as c:
                     hostile = run_hostile(srv, c.get_server_metadata(), 16 * 2**20)
-    import msgpack
-    import torch
-    import websockets
+    import msgpack  # lazy: keeps 'bench --help' free of msgpack
+    import torch  # lazy: heavy dependency (torch)
+    import websockets  # lazy: keeps 'bench --help' free of websockets
 
-    from robot_dift.serve import wire
+    from robot_dift.serve import wire  # lazy: keeps 'bench --help' free of msgpack
 
     p50_vs_single = {
         mode: {

@@ -24,10 +24,18 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import functools
+
 import numpy as np  # noqa: E402
 
 from robot_dift.bench.harness import Timer, bench_main, describe_machine, load_1min, timed_evaluate  # noqa: E402
+from robot_dift.eval.expert_policy import ScriptedExpertPolicy
+from robot_dift.io_utils import write_json_atomic
+from robot_dift.policy import load_policy
 from robot_dift.sim import _workers  # noqa: E402
+from robot_dift.sim.base import EnvConfig
+from robot_dift.sim.demos import DemoConfig, generate_demos
+from robot_dift.sim.registry import make_env
 
 BENCH_TASK = "peg-insert-side-v3"
 CAMERAS = ("corner", "gripperPOV")
@@ -36,8 +44,6 @@ CAMERAS = ("corner", "gripperPOV")
 # ---------------------------------------------------------------------------- env steps/s
 def _step_loop(task: str, size: int, steps: int, render: bool, barrier=None, seed: int = 0) -> dict:
     """Step one env `steps` times with random actions (after 20 warm-up steps); returns timings."""
-    from robot_dift.sim.base import EnvConfig
-    from robot_dift.sim.registry import make_env
 
     env = make_env(EnvConfig(task, cameras=CAMERAS, image_size=size, render_images=render, max_steps=500))
     rng = np.random.default_rng(seed)
@@ -96,7 +102,6 @@ def measure_env_steps(
 # ---------------------------------------------------------------------------- demos / eval
 def measure_demo_speed(tasks: Sequence[str], episodes: int, size: int, workers: int) -> dict:
     """Scripted-expert demonstrations: attempts simulated and written per minute (end to end)."""
-    from robot_dift.sim.demos import DemoConfig, generate_demos
 
     with tempfile.TemporaryDirectory() as tmp:
         config = DemoConfig(
@@ -155,8 +160,6 @@ def measure_eval_speed(
 
 # ---------------------------------------------------------------------------- script
 def run(args: argparse.Namespace) -> dict:
-    import functools
-
     sizes = [int(s) for s in args.sizes.split(",")]
     worker_counts = [int(w) for w in args.workers.split(",")]
     out: dict = {
@@ -184,12 +187,8 @@ def run(args: argparse.Namespace) -> dict:
         print(f"demos: {workers} worker(s): {r['episodes_per_minute']:.1f} episodes/min", flush=True)
     if args.eval_policy:
         if args.eval_policy == "scripted-expert":
-            from robot_dift.eval.expert_policy import ScriptedExpertPolicy
-
             factory = functools.partial(ScriptedExpertPolicy, n_action_steps=1, image_size=args.demo_size)
         else:
-            from robot_dift.policy import load_policy
-
             factory = functools.partial(load_policy, str(Path(args.eval_policy).resolve()))
         for workers in worker_counts:
             r = measure_eval_speed(factory, demo_tasks, args.eval_episodes, workers)
@@ -261,8 +260,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    from robot_dift.io_utils import write_json_atomic
-
     result = run(args)
     path = Path(args.out)
     write_json_atomic(path, result)

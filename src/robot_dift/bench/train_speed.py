@@ -32,10 +32,11 @@ import numpy as np
 import torch
 
 from robot_dift.bench.harness import bench_main, command_line, describe_machine, sample_stats
+from robot_dift.io_utils import write_json_atomic
 
 
 def _measure(cfg, steps: int, warmup: int) -> dict:
-    from robot_dift.train.stages import TrainJob
+    from robot_dift.train.stages import TrainJob  # lazy: keeps 'bench --help' free of transformers/diffusers
 
     job = TrainJob(cfg, progress=False)
     summary = job.run()
@@ -63,7 +64,7 @@ def _measure(cfg, steps: int, warmup: int) -> dict:
 
 
 def run_bench(args: argparse.Namespace) -> dict:
-    from robot_dift.presets import resolve_train
+    from robot_dift.presets import resolve_train  # lazy: keeps 'bench --help' free of transformers/diffusers
 
     torch.set_num_threads(args.threads)
     common = {
@@ -183,8 +184,6 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    from robot_dift.io_utils import write_json_atomic
-
     if args.steps < 1 or args.warmup < 0:
         raise ValueError(f"--steps must be >= 1 and --warmup >= 0, got {args.steps}, {args.warmup}")
     result = run_bench(args)
