@@ -24,6 +24,8 @@ The package uses sim/, encoders/, readout/ and policy/ only. docs/diagnostics.md
 
 from __future__ import annotations
 
+import importlib
+
 # kind -> (module, run function, plot function); each module also has HEADLINE (metric names)
 KINDS: dict[str, tuple[str, str, str]] = {
     "sensitivity": ("robot_dift.diagnose.sensitivity", "run", "plot"),
@@ -39,7 +41,6 @@ KINDS: dict[str, tuple[str, str, str]] = {
 
 def kind_functions(kind: str):
     """(run, plot, headline metric names) of a kind; ValueError naming the valid kinds."""
-    import importlib
 
     if kind not in KINDS:
         raise ValueError(f"unknown diagnostic kind {kind!r}; choose from {', '.join(KINDS)} or 'all'")

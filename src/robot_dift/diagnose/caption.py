@@ -106,10 +106,10 @@ def run(sources: list[FeatureSource], config: DiagnoseConfig) -> dict:
 
 
 def plot(result: dict, path) -> None:
-    import matplotlib
+    import matplotlib  # lazy: heavy dependency (matplotlib), plotting only
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: heavy dependency (matplotlib), plotting only
 
     names = list(result["encoders"])
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))

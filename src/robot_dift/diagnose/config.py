@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from robot_dift.diagnose.features import NOISE_MODES, FeatureSource
+from robot_dift.diagnose.groundtruth import object_body_of
 from robot_dift.sim.render import METAWORLD_CAMERAS
 
 PAIR_TYPES = ("moved", "camera", "time")
@@ -76,7 +77,6 @@ class DiagnoseConfig:
             setattr(self, name, tuple(value))
         if not self.tasks:
             raise ValueError("DiagnoseConfig.tasks is empty; give at least one task")
-        from robot_dift.diagnose.groundtruth import object_body_of
 
         for task in self.tasks:
             object_body_of(task)  # KeyError naming the task (and a close match) before any work starts

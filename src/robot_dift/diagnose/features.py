@@ -33,6 +33,8 @@ Adding a source: subclass `FeatureSource`, implement `_features(x, texts, start)
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import os
 from abc import ABC, abstractmethod
@@ -44,6 +46,15 @@ import torch
 import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
+
+from robot_dift.constants import OBS_IMAGES, OBS_STATE, TASK
+from robot_dift.hub import resolve_source
+from robot_dift.policy import load_policy
+from robot_dift.readout.language import LanguageReadout
+from robot_dift.readout.rope2d import grid_positions
+from robot_dift.readout.s2fpn import S2FPN, FPNConfig
+from robot_dift.readout.spatial_softmax import MapSelect
+from robot_dift.rng import STREAM_ENCODER_NOISE, KeyedRandom
 
 FUSED = "fused"
 
@@ -174,7 +185,6 @@ class RandomConvNet(nn.Module):
 
     def __init__(self, seed: int = 0, widths: tuple[int, int, int] = (32, 64, 64), fpn_width: int = 32):
         super().__init__()
-        from robot_dift.readout.s2fpn import S2FPN, FPNConfig
 
         gen_state = torch.random.get_rng_state()
         torch.manual_seed(seed)  # all init draws below come from this seed
@@ -261,9 +271,6 @@ class EncoderSource(FeatureSource):
         seed: int = 0,
         noise: str = "per-image",
     ):
-        from robot_dift.readout.s2fpn import S2FPN
-        from robot_dift.readout.spatial_softmax import MapSelect
-
         self.name, self.encoder, self.fpn, self.batch_size = name, encoder.eval(), fpn, batch_size
         if fpn is not None:
             fpn.eval()
@@ -292,8 +299,6 @@ class EncoderSource(FeatureSource):
         self.noise_seed, self.noise_mode = int(seed), mode
 
     def _noise(self, inputs: torch.Tensor, start: int) -> torch.Tensor | None:
-        from robot_dift.rng import STREAM_ENCODER_NOISE, KeyedRandom
-
         shape = self.encoder.noise_shape(inputs) if self.stochastic else None
         if shape is None:
             return None
@@ -302,6 +307,7 @@ class EncoderSource(FeatureSource):
         return KeyedRandom(self.noise_seed, 0, ids, inputs.device).randn(shape[1:], STREAM_ENCODER_NOISE)
 
     def _prepare(self, x: torch.Tensor) -> torch.Tensor:
+        # lazy: keeps 'diagnose --help' free of transformers/diffusers
         from robot_dift.policy.policy import preprocess_images
 
         # the policy's own image path: quantise back to uint8 (exact: x came from uint8), then its resize
@@ -353,7 +359,6 @@ def readout_attention(readout, visual: torch.Tensor, text: torch.Tensor) -> tupl
     where out = the module's own `cross_attn` output; the tests check out against it, so a change in
     `readout/language.py` that this recomputation misses fails loudly rather than drawing wrong maps.
     """
-    from robot_dift.readout.rope2d import grid_positions
 
     ca = readout.cross_attn
     h, w = visual.shape[-2:]
@@ -385,8 +390,6 @@ class PolicySource(EncoderSource):
     def __init__(
         self, policy, name: str = "policy", batch_size: int = 8, seed: int = 0, noise: str = "per-image"
     ):
-        from robot_dift.readout.language import LanguageReadout
-
         super().__init__(
             policy.encoder,
             policy.fpn,
@@ -419,8 +422,6 @@ class PolicySource(EncoderSource):
         states: np.ndarray | None = None,
         seed: int = 0,
     ) -> torch.Tensor:
-        from robot_dift.constants import OBS_IMAGES, OBS_STATE, TASK
-
         missing = [c for c in self.action_cameras if c not in views]
         if missing:
             raise ValueError(
@@ -462,8 +463,6 @@ def _random(arg: str | None, name: str) -> FeatureSource:
 
 
 def _policy(arg: str | None, name: str) -> FeatureSource:
-    from robot_dift.policy import load_policy
-
     if not arg:
         raise ValueError("policy:PATH needs the saved policy folder, e.g. policy:runs/stage2/policy")
     return PolicySource(load_policy(arg), name)
@@ -471,12 +470,11 @@ def _policy(arg: str | None, name: str) -> FeatureSource:
 
 def export_fpn(path: str | os.PathLike, encoder) -> nn.Module | None:
     """The S2-FPN an encoder export carries (a Stage I export: extras["fpn"] + fpn.safetensors), or None."""
-    from safetensors.torch import load_file
+    from safetensors.torch import load_file  # lazy: heavy dependency (safetensors.torch pulls torch)
 
+    # lazy: keeps 'diagnose --help' free of transformers/diffusers
     from robot_dift.encoders import export_extras
-    from robot_dift.hub import resolve_source
     from robot_dift.policy.policy import FPN_FILE
-    from robot_dift.readout.s2fpn import S2FPN, FPNConfig
 
     extras = export_extras(path)
     if not extras.get("fpn"):
@@ -493,6 +491,7 @@ def export_fpn(path: str | os.PathLike, encoder) -> nn.Module | None:
 
 
 def _backbone(arg: str | None, name: str) -> FeatureSource:
+    # lazy: keeps 'diagnose --help' free of transformers/diffusers
     from robot_dift.encoders import load_encoder
     from robot_dift.policy.policy import ENCODER_DIR, POLICY_CONFIG
 
@@ -509,7 +508,6 @@ def _backbone(arg: str | None, name: str) -> FeatureSource:
 def encoder_fields(text: str) -> dict[str, object]:
     """'ensemble_size=8;timestep=261' -> {"ensemble_size": 8, "timestep": 261} (values as JSON when
     they parse as JSON, else strings)."""
-    import json
 
     fields: dict[str, object] = {}
     for item in filter(None, (t.strip() for t in text.split(";"))):
@@ -524,6 +522,7 @@ def encoder_fields(text: str) -> dict[str, object]:
 
 
 def _encoder(arg: str | None, name: str) -> FeatureSource:
+    # lazy: keeps 'diagnose --help' free of transformers/diffusers
     from robot_dift.encoders import ENCODERS, build_encoder, export_config
     from robot_dift.presets import resolve_encoder
 
@@ -535,8 +534,7 @@ def _encoder(arg: str | None, name: str) -> FeatureSource:
     try:
         config = resolve_encoder(PRESET, entry, source or None, **fields)
     except TypeError as err:  # a field the config class does not have
-        import dataclasses
-
+        # lazy: keeps 'diagnose --help' free of transformers/diffusers
         from robot_dift.encoders import get_spec
 
         known = [f.name for f in dataclasses.fields(get_spec(entry).config_class) if f.name != "name"]

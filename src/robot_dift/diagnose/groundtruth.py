@@ -42,7 +42,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from robot_dift.sim.render import METAWORLD_CAMERAS, CameraRenderer, check_cameras, orient_image  # noqa: E402
+from robot_dift.sim.base import EnvConfig
+from robot_dift.sim.render import (  # noqa: E402
+    METAWORLD_CAMERAS,
+    CameraRenderer,
+    check_cameras,
+    orient_image,
+    project_points,
+)
 
 # task -> the manipulated object's body (its subtree's visible geoms are "the object")
 TASK_OBJECTS: dict[str, str] = {
@@ -207,7 +214,7 @@ class Scene:
         seed: int = 0,
         body: str | None = None,
     ):
-        from robot_dift.sim.base import EnvConfig
+        # lazy: keeps 'diagnose --help' free of gymnasium
         from robot_dift.sim.metaworld_env import MetaWorldEnv
 
         self.task, self.size, self.episode, self.split, self.seed = task, int(size), episode, split, seed
@@ -384,7 +391,6 @@ class Scene:
 
     def project(self, camera: str, world: np.ndarray) -> np.ndarray:
         """(N, 2) (column, row) pixel coordinates in the oriented image; NaN behind the camera."""
-        from robot_dift.sim.render import project_points
 
         world = np.asarray(world, dtype=np.float64)
         out = np.full((len(world), 2), np.nan)
@@ -532,7 +538,7 @@ class Scene:
 
     def proprio(self) -> np.ndarray:
         """(4,) float32 hand xyz + gripper opening of the current state (what MetaWorldEnv's "state" holds)."""
-        from robot_dift.sim.metaworld_env import STATE_DIM
+        from robot_dift.sim.metaworld_env import STATE_DIM  # lazy: keeps 'diagnose --help' free of gymnasium
 
         return np.asarray(self.env._env._get_obs()[:STATE_DIM], dtype=np.float32)
 

@@ -266,10 +266,10 @@ def _series(row: dict, prefix: str, values, unit: str):
 
 
 def plot(result: dict, path) -> None:
-    import matplotlib
+    import matplotlib  # lazy: heavy dependency (matplotlib), plotting only
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: heavy dependency (matplotlib), plotting only
 
     cfg = result["config"]
     task = cfg["tasks"][0]

@@ -124,10 +124,10 @@ def run(sources: list[FeatureSource], config: DiagnoseConfig) -> dict:
 
 
 def plot(result: dict, path) -> None:
-    import matplotlib
+    import matplotlib  # lazy: heavy dependency (matplotlib), plotting only
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: heavy dependency (matplotlib), plotting only
 
     task = result["config"]["tasks"][0]
     gt = result["ground_truth"][task]

@@ -161,10 +161,10 @@ def run_energy(sources, config):
 
 
 def plot(result: dict, path) -> None:
-    import matplotlib
+    import matplotlib  # lazy: heavy dependency (matplotlib), plotting only
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: heavy dependency (matplotlib), plotting only
 
     kind = result["kind"]
     names = list(result["encoders"])
