@@ -34,14 +34,14 @@ def hub_offline() -> bool:
 
 
 def hub_host() -> str:
-    from huggingface_hub import constants
+    from huggingface_hub import constants  # lazy: heavy dependency (huggingface_hub)
 
     return urlparse(constants.ENDPOINT).hostname or "huggingface.co"
 
 
 def hub_reachable(timeout_s: float = 3.0) -> bool:
     """One TCP connection attempt to the hub endpoint (no retries): can a download even start?"""
-    from huggingface_hub import constants
+    from huggingface_hub import constants  # lazy: heavy dependency (huggingface_hub)
 
     url = urlparse(constants.ENDPOINT)
     port = url.port or (443 if url.scheme == "https" else 80)
@@ -65,6 +65,7 @@ def resolve_source(
         if not path.exists():
             raise WeightsUnavailableError(f"{what}: folder {source!r} does not exist")
         return path
+    # lazy: heavy dependency (huggingface_hub)
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import LocalEntryNotFoundError
 
@@ -79,7 +80,7 @@ def resolve_source(
             f"{what}: {source!r} is not in the local Hugging Face cache and {why}. Download it on a "
             f"connected machine (`hf download {source}`) or pass a local folder."
         )
-    from huggingface_hub.utils import disable_progress_bars
+    from huggingface_hub.utils import disable_progress_bars  # lazy: heavy dependency (huggingface_hub)
 
     try:
         disable_progress_bars()

@@ -149,8 +149,9 @@ def load_clip_text(
 
 def byte_tokenizer(max_length: int = 77) -> PreTrainedTokenizerBase:
     """A byte-level tokenizer (256 byte tokens + start/end) built with `tokenizers`; no vocab download."""
+    # lazy: heavy dependency (tokenizers)
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors
-    from transformers import PreTrainedTokenizerFast
+    from transformers import PreTrainedTokenizerFast  # lazy: heavy dependency (transformers)
 
     alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())
     vocab = {ch: i for i, ch in enumerate(alphabet)}

@@ -58,7 +58,7 @@ HDF5_SUFFIXES = (".hdf5", ".h5", ".he5")
 
 def is_hdf5_file(path: Path) -> bool:
     """True when `path` is an HDF5 file, by its signature (not its name): the registry's probe."""
-    import h5py
+    import h5py  # lazy: heavy dependency (h5py)
 
     return path.is_file() and h5py.is_hdf5(path)
 
@@ -122,7 +122,7 @@ class RobomimicHDF5Reader(EpisodeReader):
         instruction: str | None = None,
         flip: FlipMode = "none",
     ) -> None:
-        import h5py
+        import h5py  # lazy: heavy dependency (h5py)
 
         self._path = Path(path)
         if flip not in FLIP_MODES:
@@ -154,7 +154,7 @@ class RobomimicHDF5Reader(EpisodeReader):
         return f"{self._path}:{key}"
 
     def _scan(self, f, cameras, state_keys) -> None:
-        import h5py
+        import h5py  # lazy: heavy dependency (h5py)
 
         if "data" not in f or not isinstance(f["data"], h5py.Group):
             raise DatasetFormatError(
@@ -280,14 +280,14 @@ class RobomimicHDF5Reader(EpisodeReader):
         )
 
     def _group(self, parent, key: str):
-        import h5py
+        import h5py  # lazy: heavy dependency (h5py)
 
         if key not in parent or not isinstance(parent[key], h5py.Group):
             raise DatasetFormatError(f"{self._where(parent.name.lstrip('/') + '/' + key)}: missing group")
         return parent[key]
 
     def _check_2d(self, group, key: str, where: str) -> tuple[int, int]:
-        import h5py
+        import h5py  # lazy: heavy dependency (h5py)
 
         full = f"{where}/{key}"
         if key not in group or not isinstance(group[key], h5py.Dataset):
@@ -359,7 +359,7 @@ class RobomimicHDF5Reader(EpisodeReader):
     # -- file handle (one per process) -------------------------------------------------------
 
     def _h5(self):
-        import h5py
+        import h5py  # lazy: heavy dependency (h5py)
 
         if self._file is None or self._pid != os.getpid():
             try:
@@ -515,7 +515,7 @@ def write_robomimic_hdf5(
     rewards (T,) float32 zeros: episodes carry no reward, and zeros are what SequenceDataset
     itself substitutes for a missing rewards key when it caches the file.
     """
-    import h5py
+    import h5py  # lazy: heavy dependency (h5py)
 
     count, cameras, total = 0, None, 0
     with atomic_file(path, fsync=False) as tmp:

@@ -57,7 +57,7 @@ def why_not_lerobot(path: Path) -> str | None:
 
 def _list_column_to_numpy(column, dim: int, n: int, where: str) -> np.ndarray:
     """A (fixed-size) list column of n rows -> (n, dim) numpy."""
-    import pyarrow as pa
+    import pyarrow as pa  # lazy: heavy dependency (pyarrow)
 
     arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
     if (
@@ -86,7 +86,7 @@ def decode_video_frames(
     Seeks once to the keyframe before the earliest timestamp and decodes forward; each requested
     time must be matched by a decoded frame within `tolerance_s`, else DatasetFormatError.
     """
-    import av
+    import av  # lazy: heavy dependency (PyAV)
 
     ts = np.asarray(timestamps, dtype=np.float64)
     query, inverse = np.unique(ts, return_inverse=True)
@@ -234,6 +234,7 @@ class LeRobotV3Reader(EpisodeReader):
         here, at open, rather than later as a stats.json or a data file mismatch. Variable-length
         list columns carry no width in their schema and are checked when read.
         """
+        # lazy: heavy dependency (pyarrow)
         import pyarrow as pa
         import pyarrow.parquet as pq
 
@@ -279,7 +280,7 @@ class LeRobotV3Reader(EpisodeReader):
         return mapping
 
     def _load_episodes(self, selected: Sequence[int] | None) -> list[dict]:
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # lazy: heavy dependency (pyarrow)
 
         files = sorted((self._root / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
         if not files:
@@ -342,7 +343,7 @@ class LeRobotV3Reader(EpisodeReader):
                 )
 
     def _load_tasks(self) -> dict[int, str]:
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # lazy: heavy dependency (pyarrow)
 
         path = self._root / TASKS_PATH
         if not path.is_file():
@@ -412,7 +413,7 @@ class LeRobotV3Reader(EpisodeReader):
 
     def _data_rows(self, i: int, columns: list[str]):
         """The pyarrow rows of episode i (sorted by frame_index), restricted to `columns`."""
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # lazy: heavy dependency (pyarrow)
 
         path = self._data_file(i)
         if path not in self._row_index:

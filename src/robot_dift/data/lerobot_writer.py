@@ -32,7 +32,7 @@ from robot_dift.io_utils import atomic_dir
 
 
 def _pick_codec(codec: str) -> str:
-    import av
+    import av  # lazy: heavy dependency (PyAV)
 
     if codec != "auto":
         if codec not in av.codecs_available:
@@ -48,7 +48,7 @@ class _VideoFile:
     """One MP4 being written: frames appended with consecutive pts at 1/fps."""
 
     def __init__(self, path: Path, fps: int, h: int, w: int, codec: str, crf: int, gop: int, pix_fmt: str):
-        import av
+        import av  # lazy: heavy dependency (PyAV)
 
         path.parent.mkdir(parents=True, exist_ok=True)
         self.container = av.open(str(path), "w")
@@ -63,7 +63,7 @@ class _VideoFile:
         self.frames = 0
 
     def append(self, frames: np.ndarray) -> None:
-        import av
+        import av  # lazy: heavy dependency (PyAV)
 
         for img in frames:  # (h, w, 3)
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
@@ -114,9 +114,9 @@ def write_lerobot_v3(
     access), state as `observation.state`.
     The directory is assembled next to `root` and renamed into place when complete.
     """
-    import av
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    import av  # lazy: heavy dependency (PyAV)
+    import pyarrow as pa  # lazy: heavy dependency (pyarrow)
+    import pyarrow.parquet as pq  # lazy: heavy dependency (pyarrow)
 
     if not isinstance(fps, int) or fps <= 0:
         raise ValueError(f"fps must be a positive int, got {fps!r}")
@@ -347,6 +347,7 @@ def write_lerobot_v3(
 
 def _write_tasks(path: Path, tasks: dict[str, int]) -> None:
     """tasks.parquet as pandas writes it (index "task", column "task_index"), so LeRobot reads it."""
+    # lazy: heavy dependency (pyarrow)
     import pyarrow as pa
     import pyarrow.parquet as pq
 

@@ -39,7 +39,7 @@ from torch import nn
 
 from robot_dift.config import Config, set_frozen
 from robot_dift.errors import UserFacingError
-from robot_dift.io_utils import write_json_atomic
+from robot_dift.io_utils import atomic_dir, write_json_atomic
 
 ENCODER_FILE = "encoder.json"  # what an export folder holds: {"name", "config", "format"}
 EXPORT_FORMAT = 1
@@ -219,9 +219,7 @@ class Encoder(nn.Module, ABC):
     ) -> Path:
         """Write the export folder atomically: the weights, `encoder.json` (name, config, `extras`) and
         any extra `tensors` as `<name>.safetensors` (e.g. the Stage I S2-FPN)."""
-        from safetensors.torch import save_file
-
-        from robot_dift.io_utils import atomic_dir
+        from safetensors.torch import save_file  # lazy: heavy dependency (safetensors.torch pulls torch)
 
         path = Path(path)
         with atomic_dir(path) as tmp:

@@ -22,12 +22,14 @@ import numpy as np
 import torch
 from safetensors.torch import save as safetensors_bytes
 
+from robot_dift.encoders import ENCODERS, build_encoder, load_encoder
 from robot_dift.io_utils import write_bytes_atomic
+from robot_dift.presets import PRESETS, resolve_encoder
 
 
 def load_images(paths: list[str], size: int) -> torch.Tensor:
     """PNG/JPEG files -> (N, 3, size, size) uint8 (RGB, bilinear resize with antialiasing)."""
-    from PIL import Image, UnidentifiedImageError
+    from PIL import Image, UnidentifiedImageError  # lazy: heavy dependency (Pillow)
 
     out = []
     for p in paths:
@@ -70,8 +72,6 @@ def parse_maps(text: str) -> tuple[str, ...]:
 
 def build_from_args(args: argparse.Namespace):
     """The encoder to extract with: an export folder (--backbone), else the registry entry at the preset."""
-    from robot_dift.encoders import build_encoder, load_encoder
-    from robot_dift.presets import resolve_encoder
 
     if args.backbone:
         return load_encoder(args.backbone), args.backbone
@@ -115,9 +115,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register_cli(subparsers) -> None:
-    from robot_dift.encoders import ENCODERS
-    from robot_dift.presets import PRESETS
-
     p = subparsers.add_parser(
         "extract",
         help=__doc__.splitlines()[0],

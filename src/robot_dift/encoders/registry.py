@@ -22,6 +22,8 @@ from typing import Any, Literal
 
 import torch
 
+from robot_dift.backbone.sd import SD21_UNET_CONFIG
+from robot_dift.backbone.unet_maps import UNetFeatureExtractor
 from robot_dift.encoders.base import READOUTS, Encoder, EncoderConfig, read_encoder_json
 from robot_dift.encoders.dift import DiftConfig, DiftEncoder
 from robot_dift.encoders.resnet import ResNetConfig, ResNetEncoder
@@ -82,10 +84,7 @@ class EncoderSpec:
 
 
 def _sd_channels() -> dict[str, int]:
-    from diffusers import UNet2DConditionModel
-
-    from robot_dift.backbone.sd import SD21_UNET_CONFIG
-    from robot_dift.backbone.unet_maps import UNetFeatureExtractor
+    from diffusers import UNet2DConditionModel  # lazy: heavy dependency (diffusers)
 
     with torch.device("meta"):
         return UNetFeatureExtractor(UNet2DConditionModel(**SD21_UNET_CONFIG)).map_channels()

@@ -50,6 +50,7 @@ from diffusers import AutoencoderKL, DiTTransformer2DModel
 from einops import rearrange
 
 from robot_dift.backbone.latents import LatentEncoder
+from robot_dift.backbone.sd import tiny_random_folder
 from robot_dift.encoders.base import Encoder, EncoderConfig, EncoderOutput, check_images_unit
 from robot_dift.hub import resolve_source
 
@@ -271,7 +272,6 @@ def _check_dit_folder(path: Path) -> None:
 
 def _tiny_vae_source() -> str:
     # CPU scale: the same tiny random VAE as the other latent encoders (robot-dift, dift)
-    from robot_dift.backbone.sd import tiny_random_folder
 
     return str(tiny_random_folder() / VAE_DIR)
 

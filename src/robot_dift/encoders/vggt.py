@@ -133,7 +133,7 @@ def import_aggregator(name: str) -> type[nn.Module]:
     """The installed package's Aggregator class, checked to be the fork `name` needs."""
     family = FAMILIES[name]
     try:
-        from vggt.models.aggregator import Aggregator
+        from vggt.models.aggregator import Aggregator  # lazy: optional dependency (vggt)
     except ImportError as err:
         raise EncoderUnavailableError(
             f"encoder {name!r} needs {family.display} ({family.repo}; not on PyPI), which is not installed "

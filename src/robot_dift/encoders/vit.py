@@ -22,6 +22,7 @@ costs do not depend on weights, and tests use tiny configs.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -167,7 +168,6 @@ def _processor_mean_std(path: Path) -> tuple[tuple | None, tuple | None]:
     file = path / "preprocessor_config.json"
     if not file.is_file():
         return None, None
-    import json
 
     data = json.loads(file.read_text())
     return data.get("image_mean"), data.get("image_std")

@@ -35,6 +35,8 @@ from torch import nn
 from robot_dift.errors import UserFacingError
 from robot_dift.export.graphs import BackboneGraph, DenoiserGraph, LatentGraph, SamplerGraph
 from robot_dift.io_utils import write_json_atomic
+from robot_dift.policy import load_policy
+from robot_dift.policy.inference import prepare_for_inference
 
 MANIFEST = "onnx_policy.json"
 GRAPHS = ("latents", "backbone", "denoiser", "sampler")
@@ -75,7 +77,7 @@ def _export_one(
     """Export `module` to `path`; returns the exporter that succeeded ("dynamo" / "torchscript")."""
     errors = []
     if exporter in ("auto", "dynamo"):
-        from torch.export import Dim
+        from torch.export import Dim  # lazy: heavy (torch.export is imported on first use only)
 
         dims = {}
         batch = Dim("batch", min=1, max=4096)
@@ -161,8 +163,6 @@ def export_onnx(
     `optimize`: run onnxscript's graph optimiser after the dynamo export (ONNX Runtime optimises
     the graph again when it loads it; off saves export time)."""
     require_onnx()
-    from robot_dift.policy import load_policy
-    from robot_dift.policy.inference import prepare_for_inference
 
     policy_dir = Path(policy_dir).resolve()
     policy = prepare_for_inference(load_policy(policy_dir), "fp32")
@@ -253,7 +253,7 @@ def export_policy_onnx(
 
 def ort_session(path: Path, threads: int | None = None):
     require_onnx("ONNX Runtime inference")
-    import onnxruntime as ort
+    import onnxruntime as ort  # lazy: optional dependency (robot-dift[onnx])
 
     options = ort.SessionOptions()
     if threads:

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from robot_dift.policy.history import ObservationHistory, collate
+from robot_dift.readout.rope2d import RoPE2D
 
 DType = Literal["fp32", "bf16", "fp16"]
 DTYPES: dict[str, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -48,8 +49,8 @@ def resolve_dtype(dtype: str, device: torch.device | str) -> torch.dtype:
 
 def use_sdpa_attention(module: nn.Module) -> nn.Module:
     """Set torch SDPA attention explicitly on every diffusers and transformers model inside `module`."""
-    from diffusers.models.attention_processor import AttnProcessor2_0
-    from transformers import PreTrainedModel
+    from diffusers.models.attention_processor import AttnProcessor2_0  # lazy: heavy dependency (diffusers)
+    from transformers import PreTrainedModel  # lazy: heavy dependency (transformers)
 
     for m in module.modules():
         if hasattr(m, "set_attn_processor") and hasattr(m, "attn_processors"):  # diffusers AttentionMixin
@@ -62,7 +63,6 @@ def use_sdpa_attention(module: nn.Module) -> nn.Module:
 
 def cast_module(module: nn.Module, dtype: torch.dtype) -> nn.Module:
     """Cast parameters and floating buffers once; RoPE frequencies stay fp32."""
-    from robot_dift.readout.rope2d import RoPE2D
 
     module.to(dtype)
     for m in module.modules():
@@ -81,9 +81,11 @@ def _compile_blocks(policy: nn.Module, mode: str) -> None:
     A Student U-Net's decoder taps carry the early-stop hooks of `UNetFeatureExtractor`, so the U-Net is
     compiled at its resnet / transformer-block granularity, skipping the tap modules themselves.
     """
+    # lazy: heavy dependency (diffusers)
     from diffusers.models.attention import BasicTransformerBlock
     from diffusers.models.resnet import ResnetBlock2D
 
+    # lazy: keeps 'eval/serve --help' free of transformers/diffusers
     from robot_dift.backbone.unet_maps import unet_tap_modules
 
     encoder = policy.encoder

@@ -29,9 +29,19 @@ from diffusers.utils.torch_utils import randn_tensor
 from safetensors.torch import load_file
 from torch import nn
 
+from robot_dift.backbone.sd import load_clip_text
+from robot_dift.backbone.text import CachedTextEncoder
 from robot_dift.constants import OBS_IMAGES, OBS_STATE, TASK
-from robot_dift.export.onnx import read_manifest, require_onnx
+from robot_dift.data.stats import MinMaxNormalizer
+from robot_dift.export.onnx import ort_session, read_manifest, require_onnx
 from robot_dift.policy.history import Frame, ObservationHistory
+from robot_dift.policy.policy import (
+    ENCODER_DIR,
+    POLICY_CONFIG,
+    POLICY_WEIGHTS,
+    READOUT_TEXT_DIR,
+    preprocess_images,
+)
 
 Sampler = Literal["loop", "unrolled"]
 Generators = torch.Generator | Sequence[torch.Generator] | None
@@ -54,7 +64,6 @@ class OnnxPolicy:
         """`path`: the export-onnx folder; `config`: the saved policy's config (as a dict); the two
         MinMaxNormalizers and the two CachedTextEncoders (Student captions, readout text) of that policy."""
         require_onnx("OnnxPolicy (ONNX Runtime inference)")
-        from robot_dift.export.onnx import ort_session
 
         if sampler not in ("loop", "unrolled"):
             raise ValueError(f"sampler={sampler!r}; allowed: 'loop', 'unrolled'")
@@ -89,12 +98,7 @@ class OnnxPolicy:
         cls, path: str | Path, threads: int | None = None, sampler: Sampler = "unrolled"
     ) -> OnnxPolicy:
         """From an export-onnx folder; config, normalisation and text encoders from its source policy."""
-        from transformers import AutoTokenizer, CLIPTextModel
-
-        from robot_dift.backbone.sd import load_clip_text
-        from robot_dift.backbone.text import CachedTextEncoder
-        from robot_dift.data.stats import MinMaxNormalizer
-        from robot_dift.policy.policy import ENCODER_DIR, POLICY_CONFIG, POLICY_WEIGHTS, READOUT_TEXT_DIR
+        from transformers import AutoTokenizer, CLIPTextModel  # lazy: heavy dependency (transformers)
 
         require_onnx("OnnxPolicy (ONNX Runtime inference)")
         path = Path(path)
@@ -166,7 +170,6 @@ class OnnxPolicy:
     @torch.inference_mode()
     def encode_frames(self, frames: torch.Tensor, tasks: Sequence[str]) -> torch.Tensor:
         """frames (M, V, 3, h, w) uint8 + M instructions -> per-frame embeddings e (M, E)."""
-        from robot_dift.policy.policy import preprocess_images
 
         m, v = frames.shape[:2]
         if v != len(self.camera_names) or len(tasks) != m:

@@ -71,6 +71,7 @@ from typing import Any
 import websockets
 from websockets.asyncio.server import Server, ServerConnection, serve
 
+from robot_dift.policy.inference import prepare_for_inference
 from robot_dift.serve import wire
 from robot_dift.serve.batching import PlanBatcher
 from robot_dift.serve.episodes import EpisodeRules, Session, append_frames, new_history
@@ -285,7 +286,7 @@ class PolicyServer:
 
         One per episode (per request when stateless): each row of a batched forward draws its noise
         from its own generator, so batching never couples two robots' actions."""
-        import torch
+        import torch  # lazy: heavy dependency (torch)
 
         generator = torch.Generator(device=self._device)
         if self.config.seed is None:
@@ -349,7 +350,7 @@ class PolicyServer:
 
 
 def _policy_device(policy: Any) -> Any:
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
     device = getattr(policy, "device", None)
     if device is None and isinstance(policy, torch.nn.Module):
@@ -452,12 +453,12 @@ def load_served_policy(
     if runtime == "onnx":
         if dtype not in (None, "fp32") or device not in (None, "cpu"):
             raise ValueError("--runtime onnx runs fp32 on the CPU (ONNX Runtime); drop --dtype / --device")
+        # lazy: keeps 'serve --help' free of transformers/diffusers
         from robot_dift.policy.onnx_runtime import load_onnx_policy
 
         return load_onnx_policy(path, threads=threads)
     if runtime != "torch":
         raise ValueError(f"runtime={runtime!r}; allowed: 'torch', 'onnx'")
     from robot_dift.policy import load_policy  # lazy: the policy stack pulls torch/diffusers
-    from robot_dift.policy.inference import prepare_for_inference
 
     return prepare_for_inference(load_policy(path), dtype=dtype or "fp32", device=device)
