@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from robot_dift.eval.video import tile_views
 from robot_dift.policy.history import ObservationHistory
 from robot_dift.policy.inference import plan_trajectories
 
@@ -100,8 +101,6 @@ def _set_render(env, on: bool) -> None:
 
 
 def _tile(obs: dict, env) -> np.ndarray:
-    from robot_dift.eval.video import tile_views
-
     return tile_views(obs["images"], env.camera_names)
 
 

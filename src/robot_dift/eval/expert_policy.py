@@ -22,6 +22,7 @@ import torch
 # OBS_ENV_STATE: privileged simulator state, added to the observation batch only for policies that
 # declare `use_env_state = True` (oracles, state-based baselines). (B, To, Dz) float32.
 from robot_dift.constants import OBS_ENV_STATE, TASK
+from robot_dift.sim.instructions import task_of_instruction
 
 
 class ScriptedExpertPolicy:
@@ -53,9 +54,7 @@ class ScriptedExpertPolicy:
         """The experts are memoryless."""
 
     def _expert(self, instruction: str):
-        from metaworld.policies import ENV_POLICY_MAP
-
-        from robot_dift.sim.instructions import task_of_instruction
+        from metaworld.policies import ENV_POLICY_MAP  # lazy: heavy dependency (metaworld/mujoco)
 
         task = task_of_instruction(instruction)
         if task not in self._experts:

@@ -40,11 +40,17 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import ClassVar
 
+from tqdm import tqdm
+
 from robot_dift.eval.episodes import EpisodeSettings, run_episodes
 from robot_dift.eval.records import RECORDS, RecordWriter, check_config, read_records
 from robot_dift.eval.report import results_markdown, summarize
+from robot_dift.eval.video import write_mp4
 from robot_dift.io_utils import write_json_atomic, write_text_atomic
+from robot_dift.policy.inference import prepare_for_inference
+from robot_dift.policy.interface import VisuomotorPolicy
 from robot_dift.sim import _workers
+from robot_dift.sim.base import EnvConfig
 from robot_dift.sim.registry import check_available, make_env
 from robot_dift.sim.suites import backend_of
 
@@ -132,10 +138,7 @@ _PROTOCOL_MEMBERS = (
 
 def load_policy_checked(policy_factory: PolicyFactory, device: str | None, dtype: str = "fp32"):
     """Call the factory once, move the policy to `device`, check the protocol, ready the deployed path."""
-    import torch
-
-    from robot_dift.policy.inference import prepare_for_inference
-    from robot_dift.policy.interface import VisuomotorPolicy
+    import torch  # lazy: heavy dependency (torch)
 
     policy = policy_factory()
     if not isinstance(policy, VisuomotorPolicy):
@@ -166,7 +169,7 @@ def policy_info(policy) -> dict:
 
 def _worker_init(policy_factory: PolicyFactory, device: str | None, threads: int, dtype: str) -> None:
     _workers.limit_threads(threads)
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
     torch.set_num_threads(threads)
     _WORKER.clear()
@@ -179,7 +182,6 @@ def _worker_init(policy_factory: PolicyFactory, device: str | None, threads: int
 
 def _worker_env(task: str, slot: int, config: EvalConfig):
     """The worker's environment for (task, slot): one instance per concurrently running episode."""
-    from robot_dift.sim.base import EnvConfig
 
     envs = _WORKER["envs"]
     if (task, slot) not in envs:
@@ -204,7 +206,6 @@ def run_jobs(jobs: Sequence[tuple[str, int]], config: EvalConfig) -> list[tuple[
 
 def iter_jobs(jobs: Sequence[tuple[str, int]], config: EvalConfig) -> Iterator[tuple[dict, dict]]:
     """`run_jobs`, yielding each (record, policy info) as its episode ends."""
-    from robot_dift.eval.video import write_mp4
 
     if "init_error" in _WORKER:
         raise _WORKER["init_error"]
@@ -240,8 +241,8 @@ def _distributed():
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return 0, 1, None, lambda: None
-    import torch
-    from accelerate import PartialState
+    import torch  # lazy: heavy dependency (torch)
+    from accelerate import PartialState  # lazy: heavy dependency (accelerate)
 
     # Without CUDA, accelerate only forms a multi-process (gloo) group when asked for CPU.
     state = PartialState(cpu=not torch.cuda.is_available())
@@ -280,7 +281,6 @@ def evaluate(
     e.g. `functools.partial(robot_dift.policy.load_policy, path)`). Resumes from `out_dir`.
     Returns the results dict also written to `out_dir/results.json`.
     """
-    from tqdm import tqdm
 
     config = EvalConfig(
         tasks=tuple(tasks),

@@ -18,7 +18,7 @@ def tile_views(images: dict[str, np.ndarray], cameras: Sequence[str]) -> np.ndar
 
 def write_mp4(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 20, crf: int = 23) -> Path:
     """Encode (h, w, 3) uint8 frames as H.264 (yuv420p) at `fps`; odd sizes are padded by one pixel."""
-    import av
+    import av  # lazy: heavy dependency (PyAV)
 
     if not frames:
         raise ValueError(f"no frames to write to {path}")

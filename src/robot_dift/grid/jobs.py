@@ -16,6 +16,7 @@ from typing import Any
 
 
 def run_demos(params: dict[str, Any], out: Path) -> None:
+    # lazy: one process per job, which loads only its own kind's stack
     from robot_dift.sim.demos import DemoConfig, format_summary, generate_demos
 
     summary = generate_demos(DemoConfig(**params), progress=False)
@@ -23,6 +24,7 @@ def run_demos(params: dict[str, Any], out: Path) -> None:
 
 
 def run_teacher(params: dict[str, Any], out: Path) -> None:
+    # lazy: one process per job, which loads only its own kind's stack
     from robot_dift.teacher import pretrain_teacher
 
     pretrain_teacher(
@@ -74,6 +76,7 @@ def run_dino(params: dict[str, Any], out: Path) -> None:
 
 
 def run_latent(params: dict[str, Any], out: Path) -> None:
+    # lazy: one process per job, which loads only its own kind's stack
     from robot_dift.latent.distill import LatentDistillConfig, distill_latent_encoder
     from robot_dift.train.runner import RunConfig, checkpoint_dirs
 
@@ -98,6 +101,7 @@ def run_latent(params: dict[str, Any], out: Path) -> None:
 
 
 def run_train(params: dict[str, Any], out: Path) -> None:
+    # lazy: one process per job, which loads only its own kind's stack
     from robot_dift.presets import resolve_train
     from robot_dift.train.runner import checkpoint_dirs
     from robot_dift.train.stages import train
@@ -120,6 +124,7 @@ def run_train(params: dict[str, Any], out: Path) -> None:
 
 
 def run_eval(params: dict[str, Any], out: Path) -> None:
+    # lazy: one process per job, which loads only its own kind's stack
     from robot_dift.eval.rollout import evaluate
     from robot_dift.policy import load_policy
 
@@ -152,7 +157,7 @@ RUNNERS = {
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     job = json.loads(Path(argv[0]).read_text())
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
     torch.set_num_threads(1)
     RUNNERS[job["kind"]](job["params"], Path(job["out"]))

@@ -225,10 +225,10 @@ def markdown(result: dict) -> str:
 
 
 def forest_plot(result: dict, path: Path) -> None:
-    import matplotlib
+    import matplotlib  # lazy: heavy dependency (matplotlib), plotting only
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: heavy dependency (matplotlib), plotting only
 
     rows = [
         (n, a["vs_reference"])

@@ -35,6 +35,7 @@ Paper symbol -> code: x -> `images`, z0 -> `targets` (VAE) / `pred` (tiny), s ->
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import statistics
 import time
@@ -55,9 +56,14 @@ from robot_dift.backbone.latents import (
     tiny_autoencoder_for,
     tiny_latents,
 )
+from robot_dift.backbone.text import CachedTextEncoder
+from robot_dift.backbone.unet_maps import UNetFeatureExtractor
 from robot_dift.config import Config, set_frozen
 from robot_dift.constants import DEFAULT_FPN_MAPS
+from robot_dift.data.cache import model_fingerprint
+from robot_dift.hub import resolve_source
 from robot_dift.io_utils import atomic_dir, save_safetensors_atomic, write_json_atomic
+from robot_dift.sim.random_layouts import DEFAULT_RANDOM_LAYOUT_TASKS
 from robot_dift.teacher.frames import FrameSet, load_or_build_frame_set
 from robot_dift.train.runner import CONFIG_FILE, RunConfig, StepRunner
 
@@ -119,10 +125,10 @@ class LatentDistillConfig(Config):
 
 def load_vae(source: str, torch_dtype: torch.dtype | None = None):
     """The VAE of a latent-diffusion folder / hub id (only vae/ is read)."""
-    from diffusers import AutoencoderKL
+    from diffusers import AutoencoderKL  # lazy: heavy dependency (diffusers)
 
+    # lazy: keeps 'distill-latent-encoder --help' free of the diffusers model stack
     from robot_dift.backbone.sd import check_model_folder
-    from robot_dift.hub import resolve_source
 
     path = resolve_source(source, "latent-diffusion VAE")
     check_model_folder(path, ("vae",))
@@ -165,7 +171,6 @@ def map_cosines(
 ) -> dict[str, float]:
     """Mean per-token cosine (along channels) between the U-Net's maps at t = 261 from two latents
     (N, c, h, w), conditioned on text_emb (N, L, D)."""
-    from robot_dift.backbone.unet_maps import UNetFeatureExtractor
 
     extractor = UNetFeatureExtractor(unet.eval(), early_stop=True)
     sums = dict.fromkeys(maps, 0.0)
@@ -184,7 +189,6 @@ def encoder_cpu_ms(
     encoders: dict[str, Any], images: torch.Tensor, repeats: int
 ) -> dict[str, dict[str, float]]:
     """Median wall / process-CPU ms of each encoder on `images` (fp32 and bf16, cast once)."""
-    import copy
 
     out = {}
     for name, module in encoders.items():
@@ -212,9 +216,7 @@ class DistillJob:
     """Frames, VAE targets, the AutoencoderTiny and the runner around them."""
 
     def __init__(self, config: LatentDistillConfig, progress: bool = True):
-        from accelerate import Accelerator
-
-        from robot_dift.data.cache import model_fingerprint
+        from accelerate import Accelerator  # lazy: heavy dependency (accelerate)
 
         self.t_start = time.perf_counter()
         self.config = cfg = config
@@ -233,8 +235,6 @@ class DistillJob:
         self.targets = self._targets(model_fingerprint(self.vae_latents))
         torch.manual_seed(cfg.run.seed)
         if cfg.init is not None:
-            from robot_dift.hub import resolve_source
-
             model = load_tiny_autoencoder(resolve_source(cfg.init, "tiny latent encoder"))
         else:
             model = tiny_autoencoder_for(self.vae, cfg.width, cfg.run.seed)
@@ -268,7 +268,6 @@ class DistillJob:
     def _frames(self) -> FrameSet:
         """Every camera of every episode (+ random layouts), held out by episode / layout; written once
         to frames.npz, so a resumed run reads exactly the same frames (its checkpoints check)."""
-        from robot_dift.sim.random_layouts import DEFAULT_RANDOM_LAYOUT_TASKS
 
         cfg = self.config
         selection = _FrameSelection(
@@ -294,7 +293,7 @@ class DistillJob:
         return frames
 
     def _targets(self, vae_fingerprint: str) -> torch.Tensor:
-        from safetensors.torch import load_file
+        from safetensors.torch import load_file  # lazy: heavy dependency (safetensors.torch pulls torch)
 
         self.target_key = f"{vae_fingerprint}:{self.frames_fingerprint}"
         file = self.out / TARGETS_FILE
@@ -308,6 +307,7 @@ class DistillJob:
         return z0
 
     def step_fn(self, step: int, micro: int) -> tuple[torch.Tensor, dict[str, Any]]:
+        # lazy: keeps 'distill-latent-encoder --help' free of the diffusers model stack
         from robot_dift.train.stages import global_batch_indices
 
         pos = global_batch_indices(step, len(self.train_idx), self.config.batch_size, self.config.run.seed)
@@ -368,13 +368,12 @@ class DistillJob:
 
     def _map_cosines(self, pred_val: torch.Tensor, val: np.ndarray, limit: int = 64) -> dict[str, Any] | None:
         """The U-Net's maps (the Student at init) from the tiny vs the VAE latents; None without a U-Net."""
-        from robot_dift.hub import resolve_source
 
         path = resolve_source(self.config.sd_source, "latent-diffusion components")
         if not self.config.compare_maps or not (path / "unet").is_dir():
             return None
+        # lazy: keeps 'distill-latent-encoder --help' free of the diffusers model stack
         from robot_dift.backbone.sd import load_sd_components
-        from robot_dift.backbone.text import CachedTextEncoder
 
         components = load_sd_components(path)
         n = min(limit, len(val))

@@ -14,6 +14,7 @@ the configured split, so training and evaluation scenes never overlap.
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 
 from robot_dift.errors import UserFacingError
@@ -72,7 +73,6 @@ class EnvConfig:
 
 def require_module(module: str, install_hint: str, simulator: str):
     """Import `module` or raise SimulatorUnavailableError naming the package and how to get it."""
-    import importlib
 
     try:
         return importlib.import_module(module)

@@ -52,6 +52,7 @@ import numpy as np
 
 from robot_dift.io_utils import atomic_file, write_json_atomic
 from robot_dift.sim import _workers
+from robot_dift.sim.base import EnvConfig
 from robot_dift.sim.suites import backend_of
 
 MANIFEST = "manifest.json"
@@ -160,7 +161,7 @@ def record_episode(env, attempt: int, max_steps: int, steps_after_success: int) 
 
 def _write_shard(path: Path, task: str, attempt: int, episode: dict, compression: str) -> None:
     """Write one attempt atomically: a successful one with its arrays, a failed one as attributes."""
-    import h5py
+    import h5py  # lazy: heavy dependency (h5py)
 
     comp = None if compression == "none" else compression
     with atomic_file(path, fsync=False) as tmp, h5py.File(tmp, "w") as f:
@@ -205,7 +206,7 @@ def _worker_init() -> None:
 
 def run_attempt(config: DemoConfig, task: str, attempt: int) -> tuple[str, int, bool, int]:
     """Simulate and write one attempt's shard; returns (task, attempt, success, num_samples)."""
-    from robot_dift.sim.base import EnvConfig
+    # lazy: keeps 'demos --help' free of gymnasium/mujoco
     from robot_dift.sim.metaworld_env import MetaWorldEnv
 
     key = (task, config.cameras, config.image_size, config.seed, config.max_steps)
@@ -264,7 +265,7 @@ def _check_or_write_manifest(config: DemoConfig) -> None:
 def scan_shards(config: DemoConfig) -> tuple[dict[str, dict[int, tuple[bool, int]]], int]:
     """Attempts already on disk per task: {task: {attempt: (success, num_samples)}}, and how many
     unreadable or half-written files were removed (they are simulated again)."""
-    import h5py
+    import h5py  # lazy: heavy dependency (h5py)
 
     done: dict[str, dict[int, tuple[bool, int]]] = {task: {} for task in config.tasks}
     removed = 0
@@ -313,7 +314,7 @@ def _next_jobs(config: DemoConfig, done: dict, in_flight: dict) -> list[tuple[st
 def generate_demos(config: DemoConfig, progress: bool = True) -> dict:
     """Generate (or resume) the demonstrations of `config`; returns a summary (also stored in
     the file as data.attrs["generation"])."""
-    from tqdm import tqdm
+    from tqdm import tqdm  # lazy: keeps 'demos --help' free of tqdm
 
     out = Path(config.out)
     if out.exists() and not config.shard_dir.exists():
@@ -383,7 +384,7 @@ def generate_demos(config: DemoConfig, progress: bool = True) -> dict:
 
 # ---------------------------------------------------------------------------- final file
 def _merge(config: DemoConfig, done: dict, seconds: float, new_attempts: dict) -> dict:
-    import h5py
+    import h5py  # lazy: heavy dependency (h5py)
 
     out = Path(config.out)
     per_task, names_by_task, total, index = {}, {}, 0, 0

@@ -18,6 +18,10 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
+
+from robot_dift.sim.base import EnvConfig
+from robot_dift.sim.suites import backend_of, check_task
 
 # Ten MetaWorld tasks whose scenes widen what a pretrained model has seen (FACTS.md section 7 used
 # 10 tasks beyond the 3 demonstration tasks). Only training layouts are rendered.
@@ -42,7 +46,6 @@ FALLBACK_CAMERAS: tuple[str, ...] = ("corner", "gripperPOV")
 
 def check_random_layout_tasks(tasks: Sequence[str]) -> None:
     """Raise unless `tasks` is a non-empty list of distinct, known MetaWorld tasks (did-you-mean)."""
-    from robot_dift.sim.suites import backend_of, check_task
 
     if not tasks:
         raise ValueError("random-layout frames need at least one task")
@@ -57,6 +60,7 @@ def check_random_layout_tasks(tasks: Sequence[str]) -> None:
 def resolve_cameras(requested: Sequence[str] | None, dataset_cameras: Sequence[str]) -> tuple[str, ...]:
     """The cameras to render: `requested`, else the datasets' cameras if all are MetaWorld cameras,
     else `FALLBACK_CAMERAS`."""
+    # lazy: keeps 'pretrain-*/distill-* --help' free of mujoco
     from robot_dift.sim.render import METAWORLD_CAMERAS
 
     cams = requested
@@ -97,9 +101,8 @@ def render_random_layout_frames(
     caption (the task instruction), whether it is held out (the last `val_fraction` of each task's
     layouts), and a summary of the source.
     """
-    from tqdm import tqdm
 
-    from robot_dift.sim.base import EnvConfig
+    # lazy: keeps 'pretrain-*/distill-* --help' free of gymnasium/mujoco
     from robot_dift.sim.metaworld_env import MetaWorldEnv
     from robot_dift.sim.render import CameraRenderer
 

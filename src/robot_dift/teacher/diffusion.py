@@ -32,6 +32,7 @@ from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from robot_dift.backbone.latents import LatentEncoder, to_signed_unit
 from robot_dift.config import Config, set_frozen
@@ -155,11 +156,13 @@ class TeacherConfig(Config):
         return self.image_size // 4
 
     def vae_config(self) -> dict:
+        # lazy: keeps 'distill-latent-encoder --help' free of the diffusers model stack
         from robot_dift.backbone.sd import TINY_VAE_CONFIG
 
         return dict(TINY_VAE_CONFIG, sample_size=self.image_size)
 
     def unet_config(self) -> dict:
+        # lazy: keeps 'distill-latent-encoder --help' free of the diffusers model stack
         from robot_dift.backbone.sd import TINY_UNET_CONFIG
 
         return dict(TINY_UNET_CONFIG, sample_size=self.latent_size)
@@ -259,7 +262,6 @@ def encode_latents(
 
     `precision` "bf16" autocasts the encoder (2x faster here; latents within ~1 % of fp32, FACTS.md 6).
     The VAE's scaling factor is set to 1 here (it is what these latents decide)."""
-    from tqdm import tqdm
 
     vae.register_to_config(scaling_factor=1.0)
     encoder = LatentEncoder(vae)  # frozen: eval, no grad

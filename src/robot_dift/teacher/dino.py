@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from robot_dift.config import Config
-from robot_dift.teacher.crops import MultiCropConfig
+from robot_dift.teacher.crops import MultiCropConfig, multi_crop
 
 
 def cpu_crops() -> MultiCropConfig:
@@ -291,8 +291,6 @@ class DinoObjective:
         self.ema = TeacherEMA(self.model.teacher, self.model.student, steps, config.momentum_teacher)
 
     def views(self, images: torch.Tensor, seed: int, step: int, ids: Sequence[int]) -> list[torch.Tensor]:
-        from robot_dift.teacher.crops import multi_crop
-
         return [self.normalize(v) for v in multi_crop(images, self.config.crops, seed, step, ids)]
 
     def batch_loss(self, images: torch.Tensor, step: int, ids: Sequence[int]) -> tuple[torch.Tensor, dict]:

@@ -38,6 +38,9 @@ import torch
 import torch.nn.functional as F
 
 from robot_dift.config import Config, set_frozen
+from robot_dift.encoders.base import write_encoder_json
+from robot_dift.encoders.registry import TINY_DINO
+from robot_dift.encoders.vit import DINOV2, ViTConfig, ViTEncoder
 from robot_dift.io_utils import atomic_dir, write_json_atomic
 from robot_dift.sim.random_layouts import DEFAULT_RANDOM_LAYOUT_TASKS, check_random_layout_tasks
 from robot_dift.teacher.dino import DinoConfig, DinoObjective, lr_warmup_cosine
@@ -77,7 +80,6 @@ CONTENT_FIELDS = (
 def tiny_dino_arch() -> dict[str, Any]:
     """The registry's CPU-scale DINO architecture (`TINY_DINO`: hidden 32, 12 layers, 2 heads, 8 px
     patches), so that `dinov2` / `robot-dino` at the tiny preset get the architecture they expect."""
-    from robot_dift.encoders.registry import TINY_DINO
 
     return dict(TINY_DINO)
 
@@ -155,7 +157,7 @@ class EncoderPretrainConfig(Config):
 
 def build_backbone(config: EncoderPretrainConfig, seed: int):
     """The ViT with random weights (seeded; the caller's RNG state is left untouched)."""
-    from transformers import Dinov2Config, Dinov2Model
+    from transformers import Dinov2Config, Dinov2Model  # lazy: heavy dependency (transformers)
 
     arch = {"image_size": config.image_size, "drop_path_rate": 0.0, **config.arch}
     with torch.random.fork_rng(devices=[]):
@@ -173,8 +175,6 @@ def build_objective(objective_class, config: EncoderPretrainConfig, steps: int, 
 
 
 def _normalizer():
-    from robot_dift.encoders.vit import DINOV2
-
     mean = torch.tensor(DINOV2.mean, dtype=torch.float32).view(1, 3, 1, 1)
     std = torch.tensor(DINOV2.std, dtype=torch.float32).view(1, 3, 1, 1)
     return (lambda x: (x - mean.to(x.device)) / std.to(x.device)), DINOV2.mean, DINOV2.std
@@ -420,8 +420,6 @@ def pretrain_encoder(
         "torch_threads": torch.get_num_threads(),
         "wall_time_s": {},
     }  # fmt: skip
-    from robot_dift.encoders.base import write_encoder_json
-    from robot_dift.encoders.vit import ViTConfig, ViTEncoder
 
     export_config = ViTConfig(name="dinov2", input_size=config.image_size, source=None)
     with atomic_dir(out_dir) as tmp:

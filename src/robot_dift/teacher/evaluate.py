@@ -57,7 +57,7 @@ def ddim_sample(
 ) -> torch.Tensor:
     """DDIM (eta = 0) samples z0 (n, c, s, s) with classifier-free guidance:
     eps = eps(z, t, "") + w (eps(z, t, c) - eps(z, t, "")) (Ho & Salimans 2022)."""
-    from diffusers import DDIMScheduler
+    from diffusers import DDIMScheduler  # lazy: heavy dependency (diffusers)
 
     sched = DDIMScheduler.from_config(scheduler_config, set_alpha_to_one=False)
     sched.set_timesteps(steps)

@@ -19,8 +19,12 @@ from typing import Protocol
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from robot_dift.data import open_dataset
+from robot_dift.data.windows import resize_frames
 from robot_dift.io_utils import atomic_file
+from robot_dift.sim.random_layouts import render_random_layout_frames, resolve_cameras
 
 
 class FrameSelection(Protocol):
@@ -93,10 +97,6 @@ def collect_dataset_frames(
     Returns per-chunk frames (n, 3, S, S) uint8 (one chunk per episode and camera), the chunk's
     caption, whether it is held out, one summary per dataset, and the union of camera names.
     """
-    from tqdm import tqdm
-
-    from robot_dift.data import open_dataset
-    from robot_dift.data.windows import resize_frames
 
     size = (selection.image_size, selection.image_size)
     chunks, captions, held, sources, cameras = [], [], [], [], []
@@ -138,8 +138,6 @@ def build_frame_set(
     """The datasets' frames, plus `random_layout_frames` rendered ones; raises if nothing is held out."""
     chunks, chunk_captions, held, sources, cameras = collect_dataset_frames(datasets, selection, progress)
     if selection.random_layout_frames:
-        from robot_dift.sim.random_layouts import render_random_layout_frames, resolve_cameras
-
         cams = resolve_cameras(selection.random_layout_cameras, cameras)
         more, more_captions, more_held, source = render_random_layout_frames(
             selection.random_layout_tasks, selection.random_layout_frames, selection.image_size, cams,

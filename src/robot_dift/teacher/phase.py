@@ -29,6 +29,7 @@ __all__ = ["PhaseResult", "global_batch_indices", "keyed_uniform", "lr_factor", 
 def global_batch_indices(step: int, num_samples: int, batch_size: int, seed: int) -> np.ndarray:
     """Stage I/II's `train.stages.global_batch_indices` (imported on first use: `train.stages` pulls in
     the whole policy stack, which `robot-dift pretrain-* --help` need not load)."""
+    # lazy: keeps 'pretrain-*/distill-* --help' free of the diffusers model stack
     from robot_dift.train.stages import global_batch_indices as indices
 
     return indices(step, num_samples, batch_size, seed)
@@ -54,7 +55,7 @@ def keyed_uniform(
 
 
 def make_accelerator():
-    from accelerate import Accelerator
+    from accelerate import Accelerator  # lazy: heavy dependency (accelerate)
 
     return Accelerator(cpu=not torch.cuda.is_available())
 

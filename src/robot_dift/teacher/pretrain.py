@@ -102,8 +102,9 @@ def pretrain_teacher(
     work = work_dir_of(out_dir)
     check_out_dir(out_dir, resume, overwrite, "tiny teacher", is_teacher_folder(out_dir))
 
-    from diffusers import UNet2DConditionModel
+    from diffusers import UNet2DConditionModel  # lazy: heavy dependency (diffusers)
 
+    # lazy: keeps 'pretrain-*/distill-* --help' free of the diffusers model stack
     from robot_dift.backbone.sd import SDComponents, build_tiny_clip_text, build_tiny_components
     from robot_dift.policy.ema import make_ema
 

@@ -38,10 +38,10 @@ def save_samples_png(
 ) -> None:
     """A 3-row grid: held-out frames, their reconstructions, DDIM samples (captions underneath);
     images (n, H, W, 3) uint8."""
-    import matplotlib
+    import matplotlib  # lazy: heavy dependency (matplotlib), plotting only
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: heavy dependency (matplotlib), plotting only
 
     n = len(frames)
     fig, axes = plt.subplots(3, n, figsize=(1.6 * n, 5.6), squeeze=False)

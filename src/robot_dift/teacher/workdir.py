@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from robot_dift.data.base import file_fingerprint
 from robot_dift.io_utils import write_json_atomic
 
 MANIFEST_FILE = "manifest.json"
@@ -65,7 +66,6 @@ def check_out_dir(out_dir: Path, resume: bool, overwrite: bool, what: str, is_ou
 
 def dataset_fingerprint(path: str | os.PathLike) -> str:
     """Changes whenever the dataset's content does (LeRobot: its meta files; HDF5: the file)."""
-    from robot_dift.data.base import file_fingerprint
 
     path = Path(path)
     if path.is_dir():

@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
+from tqdm.auto import tqdm
 
 from robot_dift.config import Config
 from robot_dift.io_utils import publish_dir, write_json_atomic, write_text_atomic
@@ -130,8 +131,6 @@ class _Progress:
     """A tqdm bar over steps, or over the time budget when the budget will stop the run first."""
 
     def __init__(self, name: str, start: int, steps: int, budget: float | None, enabled: bool):
-        from tqdm.auto import tqdm
-
         self.by_time = budget is not None
         self.start, self.steps, self.budget = start, steps, budget
         total = round(budget) if self.by_time else steps

@@ -275,7 +275,7 @@ def _build_cache(
 
 
 def make_accelerator(cfg: TrainConfig):
-    from accelerate import Accelerator, DistributedDataParallelKwargs
+    from accelerate import Accelerator, DistributedDataParallelKwargs  # lazy: heavy dependency (accelerate)
 
     return Accelerator(
         cpu=not torch.cuda.is_available(),  # lets a CPU-only `accelerate launch` form a gloo group
