@@ -32,11 +32,11 @@ probe's worst round trip overlapping each bomb and the server process's peak mem
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
 import json
 import multiprocessing as mp
 import os
-import platform
 import signal
 import statistics
 import sys
@@ -48,6 +48,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
+
+from robot_dift.bench.harness import (
+    Timer,
+    bench_main,
+    command_line,
+    describe_machine,
+    load_1min,
+    load_average,
+    percentile,
+    sample_stats,
+)
+from robot_dift.io_utils import write_json_atomic
+from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig
 
 HOST = "127.0.0.1"  # loopback only
 TINY_CAMERAS = ("corner", "gripperPOV")
@@ -98,8 +112,6 @@ class ServerLoadConfig:
 
 
 def _dummy_policy(config: ServerLoadConfig):
-    from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig
-
     return DummyPolicy(
         DummyPolicyConfig(
             camera_names=config.cameras,
@@ -114,8 +126,9 @@ def _dummy_policy(config: ServerLoadConfig):
 
 def build_tiny_policy(folder: Path) -> Path:
     """A tiny random-weight RobotDiftPolicy saved to `folder` (what `--policy tiny` serves)."""
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
+    # lazy: keeps 'bench --help' free of transformers/diffusers
     from robot_dift.policy.policy import RobotDiftPolicy
     from robot_dift.presets import resolve_encoder, resolve_policy
 
@@ -127,10 +140,10 @@ def build_tiny_policy(folder: Path) -> Path:
 
 def _server_process(config: ServerLoadConfig, policy_dir: str | None, server_kwargs: dict, port_pipe) -> None:
     """Child process: serve the policy on a free loopback port until SIGTERM."""
-    import asyncio
 
-    import torch
+    import torch  # lazy: heavy dependency (torch)
 
+    # lazy: keeps 'bench --help' free of websockets/msgpack
     from robot_dift.serve.server import PolicyServer, ServerConfig, load_served_policy
 
     if config.torch_threads is not None:
@@ -195,17 +208,13 @@ def observation_for(metadata: dict[str, Any], rng: np.random.Generator) -> dict[
     return obs
 
 
-def _percentile(values: list[float], q: float) -> float:
-    return float(np.percentile(np.asarray(values), q))
-
-
 def measure_level(
     config: ServerLoadConfig, port: int, n_clients: int, n_requests: int, progress: Any = None
 ) -> dict[str, Any]:
     """N concurrent clients, each `n_requests` timed requests; the raw round trips and timings."""
-    from robot_dift.serve.client import PolicyClient
+    from robot_dift.serve.client import PolicyClient  # lazy: keeps 'bench --help' free of websockets/msgpack
 
-    load_before = os.getloadavg()[0]
+    load_before = load_1min()
     clients = [PolicyClient(HOST, port, timeout_s=600) for _ in range(n_clients)]
     latencies: list[list[float]] = [[] for _ in range(n_clients)]
     timings: list[list[dict]] = [[] for _ in range(n_clients)]
@@ -224,9 +233,9 @@ def measure_level(
                 client.infer(frames[k % 4])
             start.wait()
             for k in range(n_requests):
-                t0 = time.perf_counter()
-                reply = client.infer(frames[k % 4])
-                latencies[i].append((time.perf_counter() - t0) * 1000)
+                with Timer() as t:
+                    reply = client.infer(frames[k % 4])
+                latencies[i].append(t.seconds * 1000)
                 timings[i].append(reply["server_timing"])
                 if progress is not None:
                     with lock:
@@ -242,10 +251,9 @@ def measure_level(
         start.wait()
     except threading.BrokenBarrierError:
         pass
-    t_start = time.perf_counter()
-    for t in threads:
-        t.join()
-    wall_s = time.perf_counter() - t_start
+    with Timer() as wall:
+        for t in threads:
+            t.join()
     for c in clients:
         c.close()
     if errors:
@@ -253,8 +261,8 @@ def measure_level(
     return {
         "latency_ms": [x for xs in latencies for x in xs],
         "timing": [x for xs in timings for x in xs],
-        "wall_s": wall_s,
-        "loadavg_1min": [load_before, os.getloadavg()[0]],
+        "wall_s": wall.seconds,
+        "loadavg_1min": [load_before, load_1min()],
     }
 
 
@@ -270,17 +278,11 @@ def summarise_level(config: ServerLoadConfig, n_clients: int, parts: list[dict[s
         "requests": len(lat),
         "wall_s": wall_s,
         "throughput_rps": len(lat) / wall_s,
-        "latency_ms": {
-            "p50": _percentile(lat, 50),
-            "p90": _percentile(lat, 90),
-            "p99": _percentile(lat, 99),
-            "mean": statistics.fmean(lat),
-            "max": max(lat),
-        },
-        "server_infer_ms_p50": _percentile(infer, 50),
-        "server_queue_ms_p50": _percentile(queue, 50),
+        "latency_ms": sample_stats(lat, "p50", "p90", "p99", "mean", "max"),
+        "server_infer_ms_p50": percentile(infer, 50),
+        "server_queue_ms_p50": percentile(queue, 50),
         "batch_size_mean": statistics.fmean(t["batch_size"] for t in tim),
-        "overhead_ms_p50": _percentile(
+        "overhead_ms_p50": percentile(
             [lt - it - qt for lt, it, qt in zip(lat, infer, queue, strict=True)], 50
         ),
         "loadavg_1min": [parts[0]["loadavg_1min"][0], parts[-1]["loadavg_1min"][1]],
@@ -294,7 +296,7 @@ def summarise_level(config: ServerLoadConfig, n_clients: int, parts: list[dict[s
 def hostile_messages(max_bytes: int, camera: str = "corner") -> dict[str, bytes]:
     """Container bombs and other expensive-to-decode messages of about `max_bytes` bytes, each under
     the byte limit: what msgpack would spend seconds and gigabytes on without structural limits."""
-    from robot_dift.serve import wire
+    from robot_dift.serve import wire  # lazy: keeps 'bench --help' free of msgpack
 
     n = max_bytes - 64
 
@@ -338,10 +340,10 @@ def run_hostile(
 ) -> dict[str, Any]:
     """A probe client re-plans continuously while another client sends every hostile message
     `repeats` times; returns the probe's round trips around each bomb and the server's memory growth."""
-    from websockets.sync.client import connect
+    from websockets.sync.client import connect  # lazy: keeps 'bench --help' free of websockets
 
-    from robot_dift.serve import wire
-    from robot_dift.serve.client import PolicyClient
+    from robot_dift.serve import wire  # lazy: keeps 'bench --help' free of msgpack
+    from robot_dift.serve.client import PolicyClient  # lazy: keeps 'bench --help' free of websockets/msgpack
 
     bombs = hostile_messages(max_bytes, metadata["camera_names"][0])
     probe_log: list[tuple[float, float]] = []  # (start, end) perf_counter of every probe round trip
@@ -353,9 +355,9 @@ def run_hostile(
             with PolicyClient(HOST, server.port, timeout_s=60) as client:
                 obs = observation_for(metadata, np.random.default_rng(0))
                 while not stop.is_set():
-                    t0 = time.perf_counter()
-                    client.infer(obs)
-                    probe_log.append((t0, time.perf_counter()))
+                    with Timer() as t:
+                        client.infer(obs)
+                    probe_log.append((t.start, t.end))
                     time.sleep(probe_gap_s)
         except BaseException as err:
             errors.append(err)
@@ -371,14 +373,13 @@ def run_hostile(
         for name, data in bombs.items():
             worst, replies, reply_bytes, overlaps = 0.0, [], 0, 0
             for _ in range(repeats):
-                t0 = time.perf_counter()
-                ws.send(data)
-                reply = ws.recv(timeout=120)
-                t1 = time.perf_counter()
+                with Timer() as t:
+                    ws.send(data)
+                    reply = ws.recv(timeout=120)
                 time.sleep(0.05)  # let the probe finish the round trip that overlapped the bomb
-                replies.append((t1 - t0) * 1000)
+                replies.append(t.seconds * 1000)
                 reply_bytes = max(reply_bytes, len(reply))
-                overlapping = [e - s for s, e in list(probe_log) if e >= t0 and s <= t1]
+                overlapping = [e - s for s, e in list(probe_log) if e >= t.start and s <= t.end]
                 worst = max([worst, *overlapping])
                 overlaps += len(overlapping)
             error = json.loads(reply)["error"] if isinstance(reply, str) else str(wire.unpackb(reply))[:80]
@@ -403,7 +404,7 @@ def run_hostile(
     return {
         "max_message_bytes": max_bytes,
         "repeats": repeats,
-        "probe_round_trip_ms_p50_before": _percentile(baseline, 50) * 1000 if baseline else None,
+        "probe_round_trip_ms_p50_before": percentile(baseline, 50) * 1000 if baseline else None,
         "probe_round_trip_ms_max_during_bombs": max(r["probe_round_trip_ms_max"] or 0.0 for r in results),
         "server_rss_mib_before": memory_before["rss_mib"],
         "server_peak_rss_mib_after": memory_after["peak_rss_mib"],
@@ -445,11 +446,9 @@ def _comparison(runs: dict[str, dict]) -> list[dict[str, Any]]:
 
 
 def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[str, Any]:
-    from tqdm import tqdm
+    from robot_dift.serve.client import PolicyClient  # lazy: keeps 'bench --help' free of websockets/msgpack
 
-    from robot_dift.serve.client import PolicyClient
-
-    load_before = os.getloadavg()
+    load_before = load_average()
     with tempfile.TemporaryDirectory(prefix="robot-dift-load-") as tmp:
         if config.is_dummy:
             policy_dir = None
@@ -498,11 +497,11 @@ def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[
             with ServerProcess(probe_config, None, **_modes(config)["batched"]) as srv:
                 with PolicyClient(HOST, srv.port) as c:
                     hostile = run_hostile(srv, c.get_server_metadata(), 16 * 2**20)
-    import msgpack
-    import torch
-    import websockets
+    import msgpack  # lazy: keeps 'bench --help' free of msgpack
+    import torch  # lazy: heavy dependency (torch)
+    import websockets  # lazy: keeps 'bench --help' free of websockets
 
-    from robot_dift.serve import wire
+    from robot_dift.serve import wire  # lazy: keeps 'bench --help' free of msgpack
 
     p50_vs_single = {
         mode: {
@@ -520,17 +519,14 @@ def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[
         },
         "request_bytes": len(wire.packb(observation_for(metadata, np.random.default_rng(0)))),
         "machine": {
-            "platform": platform.platform(),
-            "python": sys.version.split()[0],
-            "cpu_count": os.cpu_count(),
-            "torch": torch.__version__,
+            **describe_machine("platform", "python", "cpu_count", "torch"),
             "server_torch_threads": config.torch_threads or torch.get_num_threads(),
             "websockets": websockets.__version__,
             "msgpack": ".".join(map(str, msgpack.version)),
             "transport": f"loopback {HOST}, server in its own process, clients as threads of one process",
             # other work on the machine inflates latency: os.getloadavg() around the run (and per level)
-            "loadavg_before": list(load_before),
-            "loadavg_after": list(os.getloadavg()),
+            "loadavg_before": load_before,
+            "loadavg_after": load_average(),
         },
         "runs": runs,
         "comparison": _comparison(runs),
@@ -602,13 +598,6 @@ def format_table(report: dict[str, Any]) -> str:
                 f"{f'{probe:.1f}' if probe is not None else '-':>12}"
             )
     return "\n".join(lines)
-
-
-def _write_json_atomic(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
 
 
 def _int_list(text: str) -> tuple[int, ...]:
@@ -700,8 +689,8 @@ def run(args: argparse.Namespace) -> int:
         rounds=args.rounds,
     )
     report = run_benchmark(config, show_progress=not args.no_progress)
-    report["command"] = getattr(args, "command_line", None)
-    _write_json_atomic(args.out, report)
+    report["command"] = command_line(args)
+    write_json_atomic(args.out, report, fsync=False)
     print(format_table(report))
     print(f"wrote {args.out}")
     return 0
@@ -719,9 +708,7 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from robot_dift.cli import main as cli_main
-
-    return cli_main(["bench", "load", *(sys.argv[1:] if argv is None else argv)])
+    return bench_main("load", argv)
 
 
 if __name__ == "__main__":

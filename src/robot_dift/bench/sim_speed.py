@@ -17,20 +17,25 @@ Measures, for MetaWorld with two camera views (corner + gripperPOV):
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
-import sys
 import tempfile
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import functools
+
 import numpy as np  # noqa: E402
 
+from robot_dift.bench.harness import Timer, bench_main, describe_machine, load_1min, timed_evaluate  # noqa: E402
+from robot_dift.eval.expert_policy import ScriptedExpertPolicy
+from robot_dift.io_utils import write_json_atomic
+from robot_dift.policy import load_policy
 from robot_dift.sim import _workers  # noqa: E402
+from robot_dift.sim.base import EnvConfig
+from robot_dift.sim.demos import DemoConfig, generate_demos
+from robot_dift.sim.registry import make_env
 
 BENCH_TASK = "peg-insert-side-v3"
 CAMERAS = ("corner", "gripperPOV")
@@ -39,8 +44,6 @@ CAMERAS = ("corner", "gripperPOV")
 # ---------------------------------------------------------------------------- env steps/s
 def _step_loop(task: str, size: int, steps: int, render: bool, barrier=None, seed: int = 0) -> dict:
     """Step one env `steps` times with random actions (after 20 warm-up steps); returns timings."""
-    from robot_dift.sim.base import EnvConfig
-    from robot_dift.sim.registry import make_env
 
     env = make_env(EnvConfig(task, cameras=CAMERAS, image_size=size, render_images=render, max_steps=500))
     rng = np.random.default_rng(seed)
@@ -49,14 +52,13 @@ def _step_loop(task: str, size: int, steps: int, render: bool, barrier=None, see
         env.step(rng.uniform(-1, 1, 4).astype(np.float32))
     if barrier is not None:
         barrier.wait()
-    start, cpu = time.perf_counter(), time.process_time()
-    for _ in range(steps):
-        _, _, _, truncated, _ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
-        if truncated:
-            env.reset()
-    end, cpu = time.perf_counter(), time.process_time() - cpu
+    with Timer() as t:
+        for _ in range(steps):
+            _, _, _, truncated, _ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+            if truncated:
+                env.reset()
     env.close()
-    return {"start": start, "end": end, "steps": steps, "cpu": cpu}
+    return {"start": t.start, "end": t.end, "steps": steps, "cpu": t.cpu_seconds}
 
 
 _BARRIER = None
@@ -100,7 +102,6 @@ def measure_env_steps(
 # ---------------------------------------------------------------------------- demos / eval
 def measure_demo_speed(tasks: Sequence[str], episodes: int, size: int, workers: int) -> dict:
     """Scripted-expert demonstrations: attempts simulated and written per minute (end to end)."""
-    from robot_dift.sim.demos import DemoConfig, generate_demos
 
     with tempfile.TemporaryDirectory() as tmp:
         config = DemoConfig(
@@ -110,9 +111,9 @@ def measure_demo_speed(tasks: Sequence[str], episodes: int, size: int, workers: 
             image_size=size,
             workers=workers,
         )
-        start = time.perf_counter()
-        summary = generate_demos(config, progress=False)
-        seconds = time.perf_counter() - start
+        with Timer() as t:
+            summary = generate_demos(config, progress=False)
+        seconds = t.seconds
         size_mb = Path(config.out).stat().st_size / 2**20
     attempts = sum(s["attempts"] for s in summary["tasks"].values())
     return {
@@ -136,22 +137,14 @@ def measure_eval_speed(
 ) -> dict:
     """Closed-loop evaluation episodes per minute for the policy `policy_factory` builds (end to
     end, including policy loading and env creation), and the success rate reached."""
-    from robot_dift.eval.rollout import evaluate
-
-    with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
-        result = evaluate(
-            policy_factory,
-            tasks,
-            episodes=episodes,
-            out_dir=tmp,
-            workers=workers,
-            max_steps=max_steps,
-            image_size=image_size,
-            progress=False,
-        )
-        seconds = time.perf_counter() - start
-        records = [json.loads(line) for line in (Path(tmp) / "episodes.jsonl").read_text().splitlines()]
+    result, records, seconds = timed_evaluate(
+        policy_factory,
+        tasks,
+        episodes=episodes,
+        workers=workers,
+        max_steps=max_steps,
+        image_size=image_size,
+    )
     steps = sum(r["steps"] for r in records)
     calls = sum(r["policy_calls"] for r in records)
     return {
@@ -167,14 +160,11 @@ def measure_eval_speed(
 
 # ---------------------------------------------------------------------------- script
 def run(args: argparse.Namespace) -> dict:
-    import functools
-
     sizes = [int(s) for s in args.sizes.split(",")]
     worker_counts = [int(w) for w in args.workers.split(",")]
     out: dict = {
         "machine": {
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
+            **describe_machine(cpus="cpu_count", platform="platform"),
             "mujoco_gl": os.environ.get("MUJOCO_GL"),
         },
         "task": BENCH_TASK,
@@ -183,8 +173,7 @@ def run(args: argparse.Namespace) -> dict:
         "demos": [],
         "eval": [],
     }
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    out["machine"]["loadavg_1min_at_start"] = load
+    out["machine"]["loadavg_1min_at_start"] = load_1min()
     out["physics_only"] = measure_env_steps(sizes[0], 1, args.steps, render=False)
     for size in sizes:
         for workers in worker_counts:
@@ -198,12 +187,8 @@ def run(args: argparse.Namespace) -> dict:
         print(f"demos: {workers} worker(s): {r['episodes_per_minute']:.1f} episodes/min", flush=True)
     if args.eval_policy:
         if args.eval_policy == "scripted-expert":
-            from robot_dift.eval.expert_policy import ScriptedExpertPolicy
-
             factory = functools.partial(ScriptedExpertPolicy, n_action_steps=1, image_size=args.demo_size)
         else:
-            from robot_dift.policy import load_policy
-
             factory = functools.partial(load_policy, str(Path(args.eval_policy).resolve()))
         for workers in worker_counts:
             r = measure_eval_speed(factory, demo_tasks, args.eval_episodes, workers)
@@ -212,7 +197,7 @@ def run(args: argparse.Namespace) -> dict:
                 f"eval ({args.eval_policy}): {workers} worker(s): {r['episodes_per_minute']:.1f} episodes/min",
                 flush=True,
             )
-    out["machine"]["loadavg_1min_at_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    out["machine"]["loadavg_1min_at_end"] = load_1min()
     return out
 
 
@@ -275,8 +260,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    from robot_dift.io_utils import write_json_atomic
-
     result = run(args)
     path = Path(args.out)
     write_json_atomic(path, result)
@@ -294,9 +277,7 @@ def register_cli(subparsers) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from robot_dift.cli import main as cli_main
-
-    return cli_main(["bench", "sim", *(argv if argv is not None else sys.argv[1:])])
+    return bench_main("sim", argv)
 
 
 if __name__ == "__main__":

@@ -39,10 +39,8 @@ Layout (the dataset readers in `robot_dift.data` read exactly this):
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import os
 import shutil
 import sys
 import time
@@ -52,8 +50,10 @@ from pathlib import Path
 
 import numpy as np
 
+from robot_dift.io_utils import atomic_file, write_json_atomic
 from robot_dift.sim import _workers
-from robot_dift.sim.suites import DEFAULT_SUITE, backend_of, resolve_tasks
+from robot_dift.sim.base import EnvConfig
+from robot_dift.sim.suites import backend_of
 
 MANIFEST = "manifest.json"
 COMPRESSIONS = ("none", "lzf", "gzip")
@@ -161,11 +161,10 @@ def record_episode(env, attempt: int, max_steps: int, steps_after_success: int) 
 
 def _write_shard(path: Path, task: str, attempt: int, episode: dict, compression: str) -> None:
     """Write one attempt atomically: a successful one with its arrays, a failed one as attributes."""
-    import h5py
+    import h5py  # lazy: heavy dependency (h5py)
 
     comp = None if compression == "none" else compression
-    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-    with h5py.File(tmp, "w") as f:
+    with atomic_file(path, fsync=False) as tmp, h5py.File(tmp, "w") as f:
         g = f.create_group("demo")
         g.attrs.update(
             num_samples=int(len(episode["actions"])),
@@ -191,7 +190,6 @@ def _write_shard(path: Path, task: str, attempt: int, episode: dict, compression
             for cam, frame in episode["final_images"].items():
                 final.create_dataset(f"{cam}_image", data=frame)
             final.create_dataset("robot0_proprio", data=episode["final_proprio"])
-    os.replace(tmp, path)
 
 
 def shard_path(shard_dir: Path, task: str, attempt: int) -> Path:
@@ -208,7 +206,7 @@ def _worker_init() -> None:
 
 def run_attempt(config: DemoConfig, task: str, attempt: int) -> tuple[str, int, bool, int]:
     """Simulate and write one attempt's shard; returns (task, attempt, success, num_samples)."""
-    from robot_dift.sim.base import EnvConfig
+    # lazy: keeps 'demos --help' free of gymnasium/mujoco
     from robot_dift.sim.metaworld_env import MetaWorldEnv
 
     key = (task, config.cameras, config.image_size, config.seed, config.max_steps)
@@ -261,16 +259,13 @@ def _check_or_write_manifest(config: DemoConfig) -> None:
                 f"original settings to resume, or delete {shard_dir} to start over."
             )
         return
-    shard_dir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(MANIFEST + ".tmp")
-    tmp.write_text(json.dumps(want, indent=1))
-    os.replace(tmp, path)
+    write_json_atomic(path, want, indent=1, fsync=False)
 
 
 def scan_shards(config: DemoConfig) -> tuple[dict[str, dict[int, tuple[bool, int]]], int]:
     """Attempts already on disk per task: {task: {attempt: (success, num_samples)}}, and how many
     unreadable or half-written files were removed (they are simulated again)."""
-    import h5py
+    import h5py  # lazy: heavy dependency (h5py)
 
     done: dict[str, dict[int, tuple[bool, int]]] = {task: {} for task in config.tasks}
     removed = 0
@@ -279,7 +274,7 @@ def scan_shards(config: DemoConfig) -> tuple[dict[str, dict[int, tuple[bool, int
         if not folder.is_dir():
             continue
         for path in sorted(folder.iterdir()):
-            if ".tmp" in path.name:  # a write interrupted before its os.replace
+            if ".tmp" in path.name:  # a write interrupted before its rename
                 path.unlink()
                 removed += 1
                 continue
@@ -319,7 +314,7 @@ def _next_jobs(config: DemoConfig, done: dict, in_flight: dict) -> list[tuple[st
 def generate_demos(config: DemoConfig, progress: bool = True) -> dict:
     """Generate (or resume) the demonstrations of `config`; returns a summary (also stored in
     the file as data.attrs["generation"])."""
-    from tqdm import tqdm
+    from tqdm import tqdm  # lazy: keeps 'demos --help' free of tqdm
 
     out = Path(config.out)
     if out.exists() and not config.shard_dir.exists():
@@ -389,12 +384,11 @@ def generate_demos(config: DemoConfig, progress: bool = True) -> dict:
 
 # ---------------------------------------------------------------------------- final file
 def _merge(config: DemoConfig, done: dict, seconds: float, new_attempts: dict) -> dict:
-    import h5py
+    import h5py  # lazy: heavy dependency (h5py)
 
     out = Path(config.out)
-    tmp = out.with_name(out.name + ".tmp")
     per_task, names_by_task, total, index = {}, {}, 0, 0
-    with h5py.File(tmp, "w") as f:
+    with atomic_file(out, fsync=False) as tmp, h5py.File(tmp, "w") as f:
         data = f.create_group("data")
         for task in config.tasks:
             kept = sorted(a for a, (ok, _) in done[task].items() if ok)[: config.episodes]
@@ -449,7 +443,6 @@ def _merge(config: DemoConfig, done: dict, seconds: float, new_attempts: dict) -
             },
         }
         data.attrs["generation"] = json.dumps(summary)
-    os.replace(tmp, out)
     return summary
 
 
@@ -490,95 +483,3 @@ def format_summary(summary: dict) -> str:
             f"{summary['episodes_per_minute_this_run']:.1f} episodes/minute this run ({summary['seconds_this_run']:.1f} s)"
         )
     return "\n".join(lines)
-
-
-# ---------------------------------------------------------------------------- CLI
-def register_cli(subparsers) -> None:
-    p = subparsers.add_parser(
-        "demos",
-        help="scripted-expert MetaWorld demonstrations -> robomimic HDF5",
-        description=__doc__.split("\n\n")[0]
-        + "\n\nResumable: re-run the same command after an interruption.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    which = p.add_mutually_exclusive_group()
-    which.add_argument(
-        "--suite", help=f"a named suite (default {DEFAULT_SUITE} when --tasks is not given), e.g. mw-24"
-    )
-    which.add_argument(
-        "--tasks", help="comma-separated MetaWorld v3 tasks, e.g. drawer-open-v3,button-press-v3"
-    )
-    p.add_argument("--episodes", type=int, required=True, help="successful demonstrations to keep per task")
-    p.add_argument("--out", required=True, help="output .hdf5 file (robomimic layout)")
-    p.add_argument(
-        "--size", type=int, default=128, help="square image side in pixels (paper: 256; default 128)"
-    )
-    p.add_argument(
-        "--cameras", default="corner,gripperPOV", help="comma-separated cameras (default corner,gripperPOV)"
-    )
-    p.add_argument(
-        "--workers", type=int, default=1, help="worker processes (one per core is right; default 1)"
-    )
-    p.add_argument("--seed", type=int, default=0, help="base seed of the training layouts (default 0)")
-    p.add_argument("--max-steps", type=int, default=300, help="episode length cap (default 300)")
-    p.add_argument(
-        "--steps-after-success",
-        type=int,
-        default=10,
-        help="steps recorded after the first success (default 10)",
-    )
-    p.add_argument(
-        "--max-attempts",
-        type=int,
-        default=None,
-        help="attempts per task before giving up (default 2 x episodes + 10); exit code 1 if a task falls short",
-    )
-    p.add_argument(
-        "--compression",
-        choices=COMPRESSIONS,
-        default="lzf",
-        help="HDF5 compression of the images (default lzf)",
-    )
-    p.add_argument(
-        "--keep-shards", action="store_true", help="keep the per-episode shards (to extend the dataset later)"
-    )
-    p.add_argument(
-        "--no-next-obs",
-        dest="next_obs",
-        action="store_false",
-        help="leave out data/demo_<i>/next_obs (about half the file); robomimic then needs load_next_obs=False",
-    )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
-    p.set_defaults(func=_main)
-
-
-def _main(args: argparse.Namespace) -> int:
-    suite = args.suite if args.suite or args.tasks else DEFAULT_SUITE
-    try:
-        tasks = resolve_tasks(suite=suite if not args.tasks else None, tasks=args.tasks)
-        config = DemoConfig(
-            tasks=tuple(tasks),
-            episodes=args.episodes,
-            out=args.out,
-            image_size=args.size,
-            cameras=tuple(c.strip() for c in args.cameras.split(",") if c.strip()),
-            seed=args.seed,
-            max_steps=args.max_steps,
-            steps_after_success=args.steps_after_success,
-            max_attempts=args.max_attempts,
-            workers=args.workers,
-            compression=args.compression,
-            keep_shards=args.keep_shards,
-            next_obs=args.next_obs,
-        )
-        from robot_dift.sim.render import check_cameras
-
-        check_cameras(config.cameras)
-    except ValueError as err:
-        print(f"robot-dift demos: {err}", file=sys.stderr)
-        return 2
-    if args.overwrite and Path(config.out).exists() and not config.shard_dir.exists():
-        Path(config.out).unlink()
-    summary = generate_demos(config)
-    print(format_summary(summary))
-    return 1 if any(s["short"] for s in summary["tasks"].values()) else 0
