@@ -20,3 +20,20 @@ def test_bench_eval_rows_ratios_and_identical_records(tmp_path, capsys):
         assert all(r["episodes_differing_from_baseline"] == 0 for r in rows.values())
     assert rows["batch=2"]["policy_calls"] == rows["baseline"]["policy_calls"]
     assert "| scripted-expert | batch=2 |" in out.with_suffix(".md").read_text()
+
+
+def test_bench_eval_adds_rows_per_precision_and_rejects_unknown_ones(tmp_path, capsys):
+    from robot_dift.bench import eval_speed
+    from robot_dift.eval import rollout
+
+    assert eval_speed.DTYPES == rollout.DTYPES
+    tiny_policy().save_pretrained(tmp_path / "policy")
+    out = tmp_path / "eval_speed.json"
+    argv = ["bench", "eval", "--policy", str(tmp_path / "policy"), "--tasks", "handle-press-v3", "--no-expert"]
+    argv += ["--episodes", "1", "--workers", "1", "--batches", "2", "--max-steps", "8", "--out", str(out)]
+    assert main([*argv, "--dtypes", "fp32,bf16"]) == 0
+    rows = json.loads(out.read_text())["results"]["policy"]
+    assert list(rows) == ["baseline", "batch=1", "batch=2", "batch=1 bf16", "batch=2 bf16"]
+    assert rows["batch=2 bf16"]["dtype"] == "bf16" and rows["baseline"]["dtype"] == "fp32"
+    assert main([*argv, "--dtypes", "fp8"]) == 2
+    assert "--dtypes 'fp8'" in capsys.readouterr().err

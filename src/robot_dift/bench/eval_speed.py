@@ -8,6 +8,8 @@ For the learned policy and for MetaWorld's scripted expert, on the same held-out
     baseline       one episode at a time, every frame rendered (the evaluation before batching)
     batch=1        one episode at a time, only the frames a plan reads rendered
     batch=B        B episodes per worker planned in one policy call (each B of --batches)
+    batch=B bf16   the same with the learned policy cast once to bf16 (each dtype of --dtypes
+                   besides fp32); its 'episodes differing' column counts what the rounding changed
 
 Each row is a full `robot_dift.eval.rollout.evaluate` (policy loading and env creation included)
 into a fresh folder. The JSON has episodes/min per row, its speed-up over the baseline, the
@@ -30,10 +32,19 @@ from robot_dift.policy import load_policy
 from robot_dift.sim.suites import resolve_tasks
 
 DEFAULT_TASKS = "button-press-topdown-v3,peg-insert-side-v3"
+DTYPES = ("fp32", "bf16", "fp16")
 
 
 def measure(
-    factory, tasks, episodes: int, workers: int, batch: int, render: str, max_steps: int, seed: int
+    factory,
+    tasks,
+    episodes: int,
+    workers: int,
+    batch: int,
+    render: str,
+    max_steps: int,
+    seed: int,
+    dtype: str = "fp32",
 ) -> dict:
     load_before = load_1min(2)
     result, records, seconds = timed_evaluate(
@@ -45,11 +56,13 @@ def measure(
         batch_episodes=batch,
         render=render,
         max_steps=max_steps,
+        dtype=dtype,
     )
     keyed = {(r["task"], r["episode"]): (r["success"], r["steps"], r["policy_calls"]) for r in records}
     return {
         "batch_episodes": batch,
         "render": render,
+        "dtype": dtype,
         "episodes": len(records),
         "seconds": round(seconds, 2),
         "episodes_per_minute": round(60.0 * len(records) / seconds, 2),
@@ -67,6 +80,10 @@ def run_bench(args: argparse.Namespace) -> dict:
     batches = [int(b) for b in args.batches.split(",")]
     if any(b < 1 for b in batches):
         raise ValueError(f"--batches {args.batches!r}: every batch size must be >= 1")
+    dtypes = [d.strip() for d in args.dtypes.split(",") if d.strip()]
+    bad = [d for d in dtypes if d not in DTYPES]
+    if bad or not dtypes:
+        raise ValueError(f"--dtypes {args.dtypes!r}: each must be one of {', '.join(DTYPES)}")
     policies = {}
     if args.policy:
         policy_path = str(resolve_source(args.policy, "--policy").resolve())
@@ -91,9 +108,14 @@ def run_bench(args: argparse.Namespace) -> dict:
     }
     for name, factory in policies.items():
         rows = {}
-        plan = [("baseline", 1, "all")] + [(f"batch={b}", b, "needed") for b in dict.fromkeys([1, *batches])]
-        for label, batch, render in plan:
-            r = measure(factory, tasks, args.episodes, args.workers, batch, render, args.max_steps, args.seed)
+        sizes = list(dict.fromkeys([1, *batches]))
+        plan = [("baseline", 1, "all", "fp32")] + [(f"batch={b}", b, "needed", "fp32") for b in sizes]
+        if name == "policy":  # the scripted expert has no weights to cast
+            plan += [(f"batch={b} {d}", b, "needed", d) for d in dtypes if d != "fp32" for b in sizes]
+        for label, batch, render, dtype in plan:
+            r = measure(
+                factory, tasks, args.episodes, args.workers, batch, render, args.max_steps, args.seed, dtype
+            )
             rows[label] = r
             print(
                 f"{name:<16}{label:<10} {r['episodes_per_minute']:8.1f} episodes/min  success {r['success_rate']}",
@@ -155,6 +177,12 @@ def register_cli(subparsers) -> None:
     p.add_argument("--episodes", type=int, default=16, help="held-out layouts per task per row (default 16)")
     p.add_argument("--workers", type=int, default=2, help="worker processes per row (default 2)")
     p.add_argument("--batches", default="8,16", help="batch sizes to measure besides 1 (default 8,16)")
+    p.add_argument(
+        "--dtypes",
+        default="fp32",
+        help="the learned policy's precisions, comma-separated (fp32, bf16, fp16); each besides fp32 "
+        "adds its rows (the baseline stays fp32) (default fp32)",
+    )
     p.add_argument("--max-steps", type=int, default=250, help="episode cap (default 250, the quickstart's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output JSON (a .md table is written beside it)")
