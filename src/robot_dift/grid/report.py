@@ -172,8 +172,9 @@ def markdown(result: dict) -> str:
     lines = [
         f"# Grid {result['grid']}: success rates",
         "",
-        f"{len(result['seeds'])} training seeds x {result['episodes_per_cell']} held-out layouts per task "
-        f"(the same layouts for every arm). Pooled rate [Wilson 95%]; reference arm: {result['reference']}.",
+        f"{len(result['seeds'])} training seeds in the spec x {result['episodes_per_cell']} held-out layouts per "
+        f"task (the same layouts for every arm). Pooled rate [Wilson 95%] over the seeds complete so far (row "
+        f"'seeds counted'); reference arm: {result['reference']}.",
         "",
         "## Table 1 layout (arms as columns)",
         "",
@@ -188,6 +189,8 @@ def markdown(result: dict) -> str:
             for n in names
         ]
         lines.append(f"| {task} ({task_category(task)}) | " + " | ".join(row) + " |")
+    counted = {n: max((r["seeds"] for r in result["arm_task"] if r["arm"] == n), default=0) for n in names}
+    lines.append("| seeds counted | " + " | ".join(str(counted[n]) for n in names) + " |")
     lines.append("| **Average** | " + " | ".join(_fmt(arms[n]["average"]) for n in names) + " |")
     lines.append(
         "| **Contact-sensitive average** | "
@@ -202,8 +205,9 @@ def markdown(result: dict) -> str:
         "",
         "## Table 2 layout (difference from the reference, paired bootstrap 95% over seeds and layouts)",
         "",
-        "| arm | encoder | readout | stage I | training | average | diff [95%] | contact avg | diff [95%] |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| arm | encoder | readout | stage I | training | paired seeds | average | diff [95%] | contact avg "
+        "| diff [95%] |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for n in names:
         a = arms[n]
@@ -216,7 +220,8 @@ def markdown(result: dict) -> str:
                 mark = "**" if d["excludes_zero"] else ""
                 cols.append(f"{mark}{d['diff']:+.2f} [{d['ci95'][0]:+.2f}, {d['ci95'][1]:+.2f}]{mark}")
         lines.append(
-            f"| {n} | {a['encoder']} | {a['readout']} | {a['stage1']} | {a['training']} | {_fmt(a['average'])} | "
+            f"| {n} | {a['encoder']} | {a['readout']} | {a['stage1']} | {a['training']} | "
+            f"{a.get('vs_reference', {}).get('seeds', '-')} | {_fmt(a['average'])} | "
             f"{cols[0]} | {_fmt(a['contact_sensitive_average'])} | {cols[1]} |"
         )
     if result["missing_cells"]:
