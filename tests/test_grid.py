@@ -160,3 +160,27 @@ def test_tiny_grid_end_to_end_resumes_and_recomputes_only_a_deleted_cell(tmp_pat
     out = capsys.readouterr().out
     assert "1 to run" in out and f"start eval/{cell.relative_to(root / 'eval').as_posix()}" in out
     assert main(["grid", "--spec", str(spec_file), "--out", str(root), "--report"]) == 0
+
+
+def test_a_partial_grid_reports_how_many_seeds_each_row_counts():
+    from robot_dift.grid.report import markdown
+
+    cell = {"arm": "a", "task": "button-press-topdown-v3", "seeds": 1, "rate": 0.5, "ci95": [0.3, 0.7]}
+    arm = {"encoder": "e", "readout": "s2fpn", "stage1": "none", "training": "stage2"}
+    result = {
+        "grid": "g",
+        "seeds": [0, 1, 2],
+        "episodes_per_cell": 50,
+        "reference": "a",
+        "tasks": ["button-press-topdown-v3"],
+        "arm_task": [cell],
+        "arms": {
+            "a": {**arm, "average": 0.5, "contact_sensitive_average": 0.5},
+            "b": {**arm, "average": None, "contact_sensitive_average": None, "vs_reference": {"seeds": 0}},
+        },
+        "missing_cells": [{"arm": "b", "task": "button-press-topdown-v3", "seed": s} for s in range(3)],
+    }
+    text = markdown(result)
+    assert "| seeds counted | 1 | 0 |" in text
+    assert "| b | e | s2fpn | none | stage2 | 0 | - |" in text
+    assert "3 cells not complete yet" in text
