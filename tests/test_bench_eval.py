@@ -23,14 +23,15 @@ def test_bench_eval_rows_ratios_and_identical_records(tmp_path, capsys):
 
 
 def test_bench_eval_adds_rows_per_precision_and_rejects_unknown_ones(tmp_path, capsys):
-    from robot_dift.bench import eval_speed
-    from robot_dift.eval import rollout
+    from robot_dift.constants import PRECISIONS
+    from robot_dift.policy.inference import DTYPES
 
-    assert eval_speed.DTYPES == rollout.DTYPES
+    assert tuple(DTYPES) == PRECISIONS  # the light list the CLIs check matches the torch mapping
     tiny_policy().save_pretrained(tmp_path / "policy")
     out = tmp_path / "eval_speed.json"
-    argv = ["bench", "eval", "--policy", str(tmp_path / "policy"), "--tasks", "handle-press-v3", "--no-expert"]
-    argv += ["--episodes", "1", "--workers", "1", "--batches", "2", "--max-steps", "8", "--out", str(out)]
+    argv = ["bench", "eval", "--policy", str(tmp_path / "policy"), "--tasks", "handle-press-v3"]
+    argv += ["--no-expert", "--episodes", "1", "--workers", "1", "--batches", "2", "--max-steps", "8"]
+    argv += ["--out", str(out)]
     assert main([*argv, "--dtypes", "fp32,bf16"]) == 0
     rows = json.loads(out.read_text())["results"]["policy"]
     assert list(rows) == ["baseline", "batch=1", "batch=2", "batch=1 bf16", "batch=2 bf16"]

@@ -25,6 +25,7 @@ import functools
 from pathlib import Path
 
 from robot_dift.bench.harness import describe_machine, load_1min, timed_evaluate
+from robot_dift.constants import PRECISIONS
 from robot_dift.eval.expert_policy import ScriptedExpertPolicy
 from robot_dift.hub import resolve_source
 from robot_dift.io_utils import write_json_atomic, write_text_atomic
@@ -32,7 +33,6 @@ from robot_dift.policy import load_policy
 from robot_dift.sim.suites import resolve_tasks
 
 DEFAULT_TASKS = "button-press-topdown-v3,peg-insert-side-v3"
-DTYPES = ("fp32", "bf16", "fp16")
 
 
 def measure(
@@ -81,9 +81,9 @@ def run_bench(args: argparse.Namespace) -> dict:
     if any(b < 1 for b in batches):
         raise ValueError(f"--batches {args.batches!r}: every batch size must be >= 1")
     dtypes = [d.strip() for d in args.dtypes.split(",") if d.strip()]
-    bad = [d for d in dtypes if d not in DTYPES]
+    bad = [d for d in dtypes if d not in PRECISIONS]
     if bad or not dtypes:
-        raise ValueError(f"--dtypes {args.dtypes!r}: each must be one of {', '.join(DTYPES)}")
+        raise ValueError(f"--dtypes {args.dtypes!r}: each must be one of {', '.join(PRECISIONS)}")
     policies = {}
     if args.policy:
         policy_path = str(resolve_source(args.policy, "--policy").resolve())

@@ -62,7 +62,7 @@ from typing import Any, Literal
 from tqdm import tqdm
 
 from robot_dift.bench.harness import Timer, cpu_model, describe_machine, load_1min, load_average, sample_stats
-from robot_dift.constants import OBS_IMAGES, TASK
+from robot_dift.constants import OBS_IMAGES, PRECISIONS, TASK
 from robot_dift.hub import resolve_source
 from robot_dift.io_utils import write_json_atomic
 from robot_dift.policy.inference import (
@@ -150,7 +150,7 @@ class LatencyConfig:
         self.dtypes, self.views, self.models = tuple(self.dtypes), tuple(self.views), tuple(self.models)
         if self.preset not in DEFAULT_REPEATS:
             raise ValueError(f"{self.preset=}; allowed: {', '.join(DEFAULT_REPEATS)}")
-        bad = [d for d in self.dtypes if d not in ("fp32", "bf16", "fp16")]
+        bad = [d for d in self.dtypes if d not in PRECISIONS]
         if bad or not self.dtypes:
             raise ValueError(f"dtypes {self.dtypes} invalid ({bad}); allowed: fp32, bf16, fp16 (CUDA only)")
         if not self.views or any(v not in (1, 2) for v in self.views):
@@ -1003,7 +1003,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=("tiny", "paper"), default="tiny", help="model sizes (default tiny)")
     p.add_argument(
         "--dtype",
-        type=_csv(str, ("fp32", "bf16", "fp16")),
+        type=_csv(str, PRECISIONS),
         default=("fp32", "bf16"),
         help="precision(s), comma-separated: fp32, bf16, fp16 (CUDA only); default fp32,bf16",
     )

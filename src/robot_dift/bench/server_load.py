@@ -60,6 +60,7 @@ from robot_dift.bench.harness import (
     percentile,
     sample_stats,
 )
+from robot_dift.constants import PRECISIONS
 from robot_dift.io_utils import write_json_atomic
 from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig
 
@@ -620,9 +621,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="tiny (default: a tiny random-weight RobotDiftPolicy saved and loaded by the server), dummy, "
         "or a saved policy folder",
     )
-    p.add_argument(
-        "--dtype", choices=("fp32", "bf16", "fp16"), default="fp32", help="served dtype (not dummy)"
-    )
+    p.add_argument("--dtype", choices=PRECISIONS, default="fp32", help="served dtype (not dummy)")
     p.add_argument(
         "--clients", type=_int_list, default=(1, 2, 4, 8), help="concurrent client counts (default 1,2,4,8)"
     )

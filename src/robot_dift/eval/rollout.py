@@ -44,6 +44,7 @@ from typing import ClassVar
 
 from tqdm import tqdm
 
+from robot_dift.constants import PRECISIONS
 from robot_dift.eval.episodes import EpisodeSettings, run_episodes
 from robot_dift.eval.records import RECORDS, RecordWriter, check_config, read_records
 from robot_dift.eval.report import results_markdown, summarize
@@ -63,7 +64,7 @@ RESULTS_MD = "results.md"
 # RoboCasa: their usual evaluation horizons)
 DEFAULT_MAX_STEPS = {"metaworld": 300, "libero": 520, "robocasa": 500}
 EXPERT_POLICY = "scripted-expert"
-DTYPES = ("fp32", "bf16", "fp16")
+DTYPES = PRECISIONS
 
 PolicyFactory = Callable[[], object]
 

@@ -12,6 +12,7 @@ import argparse
 import logging
 import math
 
+from robot_dift.constants import PRECISIONS
 from robot_dift.serve.server import ServerConfig, load_served_policy, serve_policy
 from robot_dift.serve.server import __doc__ as server_doc
 
@@ -117,7 +118,7 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--dtype",
-        choices=("fp32", "bf16", "fp16"),
+        choices=PRECISIONS,
         default=None,
         help="--policy weights cast once to this dtype (default fp32; fp16 needs CUDA); the action head stays fp32",
     )
