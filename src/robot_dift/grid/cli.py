@@ -51,9 +51,9 @@ def run(args: argparse.Namespace) -> int:
         print_plan(plan, args.lanes)
         return 0
     if args.report:
-        result = write_report(plan, args.latency)
-        print((root / "results.md").read_text())
-        return 0 if not result["missing_cells"] else 0
+        write_report(plan, args.latency)
+        print((root / "results.md").read_text())  # incomplete cells are listed there, not an error
+        return 0
     root.mkdir(parents=True, exist_ok=True)
     print_plan(plan, args.lanes)
     runner = GridRunner(plan, args.lanes, on_cell=lambda: write_report(plan, args.latency))
