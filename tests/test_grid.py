@@ -113,6 +113,26 @@ def test_shipped_specs_parse_and_plan(tmp_path):
     assert any(n.startswith("stage1/") for n in shared) and any(n.startswith("standins/") for n in shared)
 
 
+def test_seeds_subset_plans_only_those_seeds_with_the_same_job_names(tmp_path):
+    import dataclasses
+
+    from robot_dift.grid.cli import parse_seeds
+
+    spec = load_spec("cpu-table2")
+    assert parse_seeds(None, spec.seeds) == spec.seeds
+    assert parse_seeds("2,0", spec.seeds) == (2, 0)
+    for bad in ("5", "0,0", "x", ""):
+        with pytest.raises(SystemExit, match="--seeds"):
+            parse_seeds(bad, spec.seeds)
+    full = GridPlan(spec, tmp_path)
+    first = GridPlan(dataclasses.replace(spec, seeds=(0,)), tmp_path)
+    assert set(first.jobs) < set(full.jobs)  # a subset run shares the full run's records
+    per_seed = {n for n in full.jobs if "/seed" in n}
+    assert {n for n in first.jobs if "/seed" in n} == {
+        n for n in per_seed if n.endswith("/seed0") or "/seed0/" in n
+    }
+
+
 TINY = {
     "data": {"image_size": 32, "pretrain_episodes": 1, "target_episodes": 2},
     "budgets": {"stage2_steps": 2, "stage2_batch": 4, "stage2_budget_s": None, "ddim_steps": 2},

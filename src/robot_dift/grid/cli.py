@@ -3,18 +3,22 @@
     robot-dift grid --spec cpu-table1 --dry-run          # the plan and its estimated time
     robot-dift grid --spec cpu-table1 --out runs/grid    # run (re-run the same command to resume)
     robot-dift grid --spec cpu-table1 --out runs/grid --report --latency docs/measured/latency_paper_cpu.json
+    robot-dift grid --spec cpu-table2 --out runs/grid --seeds 0   # a first look: one seed of every arm
     robot-dift grid --spec my_grid.toml --lanes 8        # on a bigger machine
 
 `--spec` takes a TOML file or the name of a shipped spec (table1, table2 at paper scale;
 cpu-table1, cpu-table2, cpu-pilot at CPU scale; see robot_dift/grid/specs/). Several specs may
 share one `--out` root: jobs they have in common (demonstrations, stand-ins, Stage I runs, even
 whole arms) are built once. Finished jobs are never recomputed; deleting a cell's folder
-(`<out>/eval/<arm>/seed<k>/<task>`) recomputes only that cell.
+(`<out>/eval/<arm>/seed<k>/<task>`) recomputes only that cell. `--seeds` runs a subset of the
+spec's training seeds (the plan is seed-major anyway; this lets one spec's first seed land before
+another spec's later seeds); the report always covers every seed of the spec found on disk.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from collections import Counter
 from pathlib import Path
 
@@ -43,23 +47,41 @@ def print_plan(plan: GridPlan, lanes: int) -> None:
     )
 
 
+def parse_seeds(text: str | None, spec_seeds: tuple[int, ...]) -> tuple[int, ...]:
+    """`--seeds 0,2` -> (0, 2), each one of the spec's seeds; None -> all of them."""
+    if text is None:
+        return spec_seeds
+    try:
+        seeds = tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise SystemExit(f"--seeds: {text!r} is not a comma-separated list of integers") from None
+    unknown = [s for s in seeds if s not in spec_seeds]
+    if not seeds or unknown or len(set(seeds)) != len(seeds):
+        raise SystemExit(
+            f"--seeds: {text!r} must name distinct seeds of the spec, which has {list(spec_seeds)}"
+        )
+    return seeds
+
+
 def run(args: argparse.Namespace) -> int:
     spec = load_spec(args.spec)
     root = Path(args.out or Path("runs/grid") / spec.name)
-    plan = GridPlan(spec, root)
+    full = GridPlan(spec, root)  # the report always reads every seed on disk
+    seeds = parse_seeds(args.seeds, spec.seeds)
+    plan = full if seeds == spec.seeds else GridPlan(dataclasses.replace(spec, seeds=seeds), root)
     if args.dry_run:
         print_plan(plan, args.lanes)
         return 0
     if args.report:
-        write_report(plan, args.latency)
+        write_report(full, args.latency)
         print((root / "results.md").read_text())  # incomplete cells are listed there, not an error
         return 0
     root.mkdir(parents=True, exist_ok=True)
     print_plan(plan, args.lanes)
-    runner = GridRunner(plan, args.lanes, on_cell=lambda: write_report(plan, args.latency))
+    runner = GridRunner(plan, args.lanes, on_cell=lambda: write_report(full, args.latency))
     status = runner.run()
-    write_status(root, {"spec": spec.name, **status})
-    write_report(plan, args.latency)
+    write_status(root, {"spec": spec.name, "seeds": list(seeds), **status})
+    write_report(full, args.latency)
     print((root / "results.md").read_text())
     if status["failed"]:
         print(f"{len(status['failed'])} job(s) failed: {', '.join(status['failed'])}; see {root / 'logs'}")
@@ -82,6 +104,9 @@ def register_cli(subparsers) -> None:
     )
     p.add_argument(
         "--report", action="store_true", help="rebuild the tables from the records on disk, run nothing"
+    )
+    p.add_argument(
+        "--seeds", help="run only these of the spec's training seeds, comma-separated (default: all)"
     )
     p.add_argument("--latency", help="a `robot-dift bench latency` JSON for the latency column")
     p.set_defaults(func=run)
