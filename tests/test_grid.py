@@ -113,6 +113,19 @@ def test_shipped_specs_parse_and_plan(tmp_path):
     assert any(n.startswith("stage1/") for n in shared) and any(n.startswith("standins/") for n in shared)
 
 
+def test_specs_sharing_a_root_keep_one_report_each(tmp_path):
+    from robot_dift.grid.report import report_dir, write_report
+
+    plans = [GridPlan(load_spec(name), tmp_path) for name in ("cpu-table1", "cpu-table2")]
+    for plan in plans:
+        write_report(plan)  # nothing has run: every cell is listed as missing, not an error
+    for plan in plans:
+        result = json.loads((report_dir(plan) / "results.json").read_text())
+        assert result["grid"] == plan.spec.name
+        assert {a for a in result["arms"]} == {a.name for a in plan.spec.arms}
+        assert (report_dir(plan) / "forest.png").is_file()
+
+
 def test_seeds_subset_plans_only_those_seeds_with_the_same_job_names(tmp_path):
     import dataclasses
 
@@ -160,12 +173,13 @@ def test_tiny_grid_end_to_end_resumes_and_recomputes_only_a_deleted_cell(tmp_pat
     spec_file.write_text("\n".join(lines) + "\n")
     root = tmp_path / "root"
     assert main(["grid", "--spec", str(spec_file), "--out", str(root)]) == 0
-    result = json.loads((root / "results.json").read_text())
+    reports = root / "reports" / spec["name"]
+    result = json.loads((reports / "results.json").read_text())
     assert len(result["cells"]) == 2 * 2 * 1 and not result["missing_cells"]
     for cell in result["cells"]:
         assert cell["episodes"] == 3 and cell["ci95"][0] <= cell["rate"] <= cell["ci95"][1]
     assert result["arms"]["clip"]["vs_reference"]["seeds"] == 2
-    assert "Table 2 layout" in (root / "results.md").read_text() and (root / "forest.png").stat().st_size > 0
+    assert "Table 2 layout" in (reports / "results.md").read_text() and (reports / "forest.png").stat().st_size > 0
     timings = json.loads((root / "timings.json").read_text())  # every job's wall time and machine load
     assert {t["kind"] for t in timings.values()} == {"demos", "train", "eval"}
     assert all(t["wall_s"] > 0 and t["cpu_count"] == os.cpu_count() for t in timings.values())

@@ -12,7 +12,8 @@ share one `--out` root: jobs they have in common (demonstrations, stand-ins, Sta
 whole arms) are built once. Finished jobs are never recomputed; deleting a cell's folder
 (`<out>/eval/<arm>/seed<k>/<task>`) recomputes only that cell. `--seeds` runs a subset of the
 spec's training seeds (the plan is seed-major anyway; this lets one spec's first seed land before
-another spec's later seeds); the report always covers every seed of the spec found on disk.
+another spec's later seeds); the report always covers every seed of the spec found on disk. Each
+spec's report (results.json, results.md, forest.png) goes to `<out>/reports/<spec name>/`.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from collections import Counter
 from pathlib import Path
 
 from robot_dift.grid.plan import GridPlan
-from robot_dift.grid.report import write_report
+from robot_dift.grid.report import report_dir, write_report
 from robot_dift.grid.runner import GridRunner, write_status
 from robot_dift.grid.spec import load_spec
 
@@ -74,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.report:
         write_report(full, args.latency)
-        print((root / "results.md").read_text())  # incomplete cells are listed there, not an error
+        print((report_dir(full) / "results.md").read_text())  # incomplete cells are listed there, not an error
         return 0
     root.mkdir(parents=True, exist_ok=True)
     print_plan(plan, args.lanes)
@@ -82,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     status = runner.run()
     write_status(root, {"spec": spec.name, "seeds": list(seeds), **status})
     write_report(full, args.latency)
-    print((root / "results.md").read_text())
+    print((report_dir(full) / "results.md").read_text())
     if status["failed"]:
         print(f"{len(status['failed'])} job(s) failed: {', '.join(status['failed'])}; see {root / 'logs'}")
         return 1

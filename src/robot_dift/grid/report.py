@@ -1,5 +1,7 @@
 """A grid's results, rebuilt from the records on disk: JSON, tables in the paper's layouts, a forest plot.
 
+They go to `<root>/reports/<spec name>/` (`report_dir`), so specs sharing one root keep one report each.
+
 results.json:
     cells     one row per (arm, task, seed): {"arm", "task", "seed", "successes", "episodes",
               "rate", "ci95": [lo, hi]} (Wilson)
@@ -261,6 +263,11 @@ def forest_plot(result: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def report_dir(plan: GridPlan) -> Path:
+    """Where a spec's report goes: one folder per spec, since several specs may share a root."""
+    return plan.root / "reports" / plan.spec.name
+
+
 def write_report(plan: GridPlan, latency_file: str | None = None) -> dict:
     latency = None
     if latency_file:
@@ -271,7 +278,8 @@ def write_report(plan: GridPlan, latency_file: str | None = None) -> dict:
             if r.get("views") == 2 and r.get("median_ms") is not None:
                 latency[r["model"]] = min(latency.get(r["model"], float("inf")), r["median_ms"])
     result = collect(plan, latency)
-    write_json_atomic(plan.root / "results.json", result)
-    write_text_atomic(plan.root / "results.md", markdown(result))
-    forest_plot(result, plan.root / "forest.png")
+    out = report_dir(plan)
+    write_json_atomic(out / "results.json", result)
+    write_text_atomic(out / "results.md", markdown(result))
+    forest_plot(result, out / "forest.png")
     return result
