@@ -179,7 +179,10 @@ def test_tiny_grid_end_to_end_resumes_and_recomputes_only_a_deleted_cell(tmp_pat
     for cell in result["cells"]:
         assert cell["episodes"] == 3 and cell["ci95"][0] <= cell["rate"] <= cell["ci95"][1]
     assert result["arms"]["clip"]["vs_reference"]["seeds"] == 2
-    assert "Table 2 layout" in (reports / "results.md").read_text() and (reports / "forest.png").stat().st_size > 0
+    assert (
+        "Table 2 layout" in (reports / "results.md").read_text()
+        and (reports / "forest.png").stat().st_size > 0
+    )
     timings = json.loads((root / "timings.json").read_text())  # every job's wall time and machine load
     assert {t["kind"] for t in timings.values()} == {"demos", "train", "eval"}
     assert all(t["wall_s"] > 0 and t["cpu_count"] == os.cpu_count() for t in timings.values())

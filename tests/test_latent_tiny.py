@@ -257,7 +257,12 @@ def test_the_grid_distils_a_latent_encoder_for_an_arm_without_one(frames_file, t
     from robot_dift.grid.plan import GridPlan
     from robot_dift.grid.spec import parse_spec
 
-    arm = {"name": "rd-tiny", "encoder": "robot-dift", "stage1": "anneal", "encoder_options": {"latent_encoder": "tiny"}}
+    arm = {
+        "name": "rd-tiny",
+        "encoder": "robot-dift",
+        "stage1": "anneal",
+        "encoder_options": {"latent_encoder": "tiny"},
+    }
     raw = {
         "name": "t",
         "preset": "tiny",

@@ -75,7 +75,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.report:
         write_report(full, args.latency)
-        print((report_dir(full) / "results.md").read_text())  # incomplete cells are listed there, not an error
+        print(
+            (report_dir(full) / "results.md").read_text()
+        )  # incomplete cells are listed there, not an error
         return 0
     root.mkdir(parents=True, exist_ok=True)
     print_plan(plan, args.lanes)

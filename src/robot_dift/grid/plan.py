@@ -33,7 +33,9 @@ from robot_dift.encoders import get_spec
 from robot_dift.grid.spec import Arm, GridSpec
 from robot_dift.train.config import DataConfig
 
-_NOISE_DRAWS = {f.name: f.default for f in fields(DataConfig)}["noise_draws"]  # cached per frame (stochastic encoders)
+_NOISE_DRAWS = {f.name: f.default for f in fields(DataConfig)}[
+    "noise_draws"
+]  # cached per frame (stochastic encoders)
 
 # Time estimates (`--dry-run`), per lane (one core), measured in the CPU pilot
 # (docs/measured/grid/pilot.md) at 64 px, two cameras, machine load about 4 on 2 cores:
@@ -286,7 +288,10 @@ class GridPlan:
     def _cache_estimate(self, arm: Arm) -> float:
         spec = self.spec
         images = (
-            len(spec.target_tasks) * spec.data.target_episodes * _EST_FRAMES_PER_EPISODE * len(spec.data.cameras)
+            len(spec.target_tasks)
+            * spec.data.target_episodes
+            * _EST_FRAMES_PER_EPISODE
+            * len(spec.data.cameras)
         )
         return images * self._passes(arm, draws=_NOISE_DRAWS) / _EST_PASSES_PER_S
 
@@ -326,7 +331,10 @@ class GridPlan:
                 "overrides": overrides,
                 "export": "policy",
             }
-            est = spec.budgets.stage2_budget_s or spec.budgets.stage2_steps * _EST_STEP_S[get_spec(arm.encoder).stage2]
+            est = (
+                spec.budgets.stage2_budget_s
+                or spec.budgets.stage2_steps * _EST_STEP_S[get_spec(arm.encoder).stage2]
+            )
             if get_spec(arm.encoder).stage2 == "frozen" and (arm.stage1 != "none" or seed == spec.seeds[0]):
                 est += self._cache_estimate(arm)  # a source-frozen encoder's cache is shared by its seeds
             name = f"train/{arm.name}-{_hash(params | {'overrides': {**overrides, 'run.seed': None}})}/seed{seed}"

@@ -151,7 +151,9 @@ class Standins:
     sd_source: str | None = None  # paper scale: SD2.1 (no teacher is trained)
     dino_source: str | None = None  # paper scale: DINOv2 weights (no stand-in is trained)
     latent_budget_s: float = 600.0  # the fast latent encoder distilled from the teacher's VAE (arms with
-    latent_source: str | None = None  # latent_encoder = "tiny" and no latent_encoder_source); or a TAESD folder
+    latent_source: str | None = (
+        None  # latent_encoder = "tiny" and no latent_encoder_source); or a TAESD folder
+    )
 
 
 @dataclass(frozen=True)
