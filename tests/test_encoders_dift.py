@@ -39,6 +39,9 @@ def test_noise_changes_maps_and_the_same_noise_gives_the_same_maps(tiny_folder):
     }
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert not torch.allclose(a["us8"], c["us8"])
+    for bad in (None, torch.zeros(2, 4, 16, 16)):  # missing, or without the draws axis
+        with pytest.raises(ValueError, match=r"needs noise of shape \(2, 1, 4, 16, 16\)"):
+            dift.forward_inputs(z0, TEXTS, noise=bad)
     with pytest.raises(ValueError, match=r"noise of shape \(2, 1, 4, 16, 16\)"):
         dift.forward_inputs(z0, TEXTS)
 

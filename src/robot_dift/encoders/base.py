@@ -156,6 +156,20 @@ class Encoder(nn.Module, ABC):
         """Shape of the noise `forward_inputs` needs for these inputs (None: deterministic)."""
         return None
 
+    def ensemble_noise_shape(self, inputs: torch.Tensor, draws: int) -> tuple[int, ...]:
+        """(N, n, c, h, w): `draws` noise draws per input, for encoders that average an ensemble."""
+        return (inputs.shape[0], draws, *inputs.shape[1:])
+
+    def flat_noise(self, inputs: torch.Tensor, noise: torch.Tensor | None) -> torch.Tensor:
+        """`noise` checked against `noise_shape(inputs)`, as (N n, c, h, w) in the inputs' dtype."""
+        want = self.noise_shape(inputs)
+        if noise is None or tuple(noise.shape) != want:
+            raise ValueError(
+                f"{self.config.name} needs noise of shape {want} (N, n, c, h, w); got "
+                f"{None if noise is None else tuple(noise.shape)}"
+            )
+        return noise.to(inputs).flatten(0, 1)
+
     @abstractmethod
     def forward_inputs(
         self,

@@ -97,7 +97,7 @@ class DiftEncoder(LatentDiffusionEncoder):
         """(N, n, c, h, w): n draws of eps per image."""
         if not self.noised:
             return None
-        return (inputs.shape[0], self.config.ensemble_size, *inputs.shape[1:])
+        return self.ensemble_noise_shape(inputs, self.config.ensemble_size)
 
     def forward_inputs(
         self,
@@ -112,12 +112,7 @@ class DiftEncoder(LatentDiffusionEncoder):
         text_emb = self.text_embeddings(texts, b).to(z0.device, z0.dtype)  # (N, L, D)
         t = torch.full((b * n,), self.config.timestep, device=z0.device, dtype=torch.long)
         if self.noised:
-            if noise is None or tuple(noise.shape) != self.noise_shape(z0):
-                raise ValueError(
-                    f"dift needs noise of shape {self.noise_shape(z0)} (N, n, c, h, w); got "
-                    f"{None if noise is None else tuple(noise.shape)}"
-                )
-            eps = noise.to(z0).flatten(0, 1)  # (N n, c, h, w)
+            eps = self.flat_noise(z0, noise)  # (N n, c, h, w)
             z = self.scheduler.add_noise(
                 z0.repeat_interleave(n, 0), eps, t
             )  # sqrt(abar_t) z0 + sqrt(1-abar_t) eps

@@ -361,7 +361,7 @@ class SiTEncoder(Encoder):
         """(N, n, c, h, w): n draws of eps per image."""
         if not self.stochastic:
             return None
-        return (inputs.shape[0], self.config.ensemble_size, *inputs.shape[1:])
+        return self.ensemble_noise_shape(inputs, self.config.ensemble_size)
 
     def forward_inputs(
         self,
@@ -375,13 +375,8 @@ class SiTEncoder(Encoder):
         z0 = inputs
         b, n = z0.shape[0], self.config.ensemble_size if self.stochastic else 1
         if self.stochastic:
-            if noise is None or tuple(noise.shape) != self.noise_shape(z0):
-                raise ValueError(
-                    f"sit needs noise of shape {self.noise_shape(z0)} (N, n, c, h, w); got "
-                    f"{None if noise is None else tuple(noise.shape)}"
-                )
             t = self.config.time  # x_t = alpha_t z0 + sigma_t eps, alpha_t = t, sigma_t = 1 - t
-            x = t * z0.repeat_interleave(n, 0) + (1 - t) * noise.to(z0).flatten(0, 1)  # (N n, c, h, w)
+            x = t * z0.repeat_interleave(n, 0) + (1 - t) * self.flat_noise(z0, noise)  # (N n, c, h, w)
         else:
             x = z0  # t = 1: the data end
         dtype = self.transformer.dtype
