@@ -184,7 +184,7 @@ def test_correlate_errors_name_the_fix(hand_case, tmp_path):
     other = _write_grid(tmp_path / "other", {"A": {"peg-insert-side-v3": 1}})
     with pytest.raises(ValueError, match="--tasks all"):
         correlate_grid(other, diag, {"A": ["a"]})
-    with pytest.raises(FileNotFoundError, match="no comparison-grid results.json"):
+    with pytest.raises(FileNotFoundError, match="no results.json \\(a comparison grid\\)"):
         correlate_grid(tmp_path, diag, mapping)
     assert (
         main(["diagnose", "correlate", "--grid", str(grid), "--diagnostics", str(diag), "--map", "Z=a"]) == 2

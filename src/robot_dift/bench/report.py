@@ -1,7 +1,7 @@
 """`robot-dift bench report`: success, per-chunk latency, peak memory and episodes/min, one row per policy.
 
     robot-dift bench report --out runs/report \\
-        --success robot-dift=runs/eval/robot_dift  --success runs/grid \\
+        --success robot-dift=runs/eval/robot_dift  --success runs/grid/reports/cpu-table1 \\
         --latency robot-dift=docs/measured/latency_paper_cpu.json:policy_chunk \\
         --speed robot-dift=runs/bench/eval_speed.json:policy
 
@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from robot_dift.io_utils import write_json_atomic, write_text_atomic
+from robot_dift.records import results_json
 
 COLUMNS = (
     ("success", "success", "{:.2f}"),
@@ -49,16 +50,9 @@ def _named(item: str, flag: str) -> tuple[str | None, str]:
     return name, rest
 
 
-def _results_file(path: Path) -> Path:
-    file = path / "results.json" if path.is_dir() else path
-    if not file.is_file():
-        raise FileNotFoundError(f"{path}: no results.json (an eval folder or a comparison grid)")
-    return file
-
-
 def read_success(path: str | Path, name: str | None = None) -> dict[str, dict[str, Any]]:
     """{policy: {success, contact_success, episodes, source}} from an eval or grid results.json."""
-    file = _results_file(Path(path))
+    file = results_json(path)
     data = json.loads(file.read_text())
     if "arms" in data and "cells" in data:  # a comparison grid: one policy per arm
         arms = data["arms"] if name is None else {name: data["arms"].get(name)}

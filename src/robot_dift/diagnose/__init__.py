@@ -1,7 +1,7 @@
 """Correspondence diagnostics with simulator ground truth (paper Sec. 4.1 / Fig. 3, appendix Figs. S6, S7).
 
     robot-dift diagnose correspondence --encoders encoder:dift,policy:runs/x/policy --out diag/
-    robot-dift diagnose correlate --grid runs/grid --diagnostics diag/ --map ARM=SOURCE ...
+    robot-dift diagnose correlate --grid runs/grid/reports/cpu-table1 --diagnostics diag/ --map ARM=SOURCE ...
 
 One module per kind, each with `run(sources, config) -> dict` and `plot(result, path)`:
 

@@ -2,7 +2,7 @@
 
     robot-dift diagnose correspondence --encoders encoder:dift,backbone:runs/s1/backbone_ema --out runs/diag
     robot-dift diagnose all --encoders robot-dift=backbone:runs/s1/backbone_ema,policy:runs/q/policy --out runs/diag
-    robot-dift diagnose correlate --grid runs/grid --diagnostics runs/diag --map "Robot-DIFT=robot-dift" ...
+    robot-dift diagnose correlate --grid runs/grid/reports/cpu-table1 --diagnostics runs/diag --map "Robot-DIFT=robot-dift" ...
 
 Each kind writes DIR/KIND.json ({"kind", "config", "encoders": {name: {metric: value, "maps":
 {map: {metric: value}}}}, ...}) and DIR/KIND.png; `all` runs every kind and writes DIR/summary.md.
@@ -181,7 +181,12 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
             "the kind's tasks; writes OUT (default DIAGNOSTICS/correlation.json) and its .md beside it."
         ),
     )
-    c.add_argument("--grid", required=True, type=Path, help="comparison-grid folder (or its results.json)")
+    c.add_argument(
+        "--grid",
+        required=True,
+        type=Path,
+        help="a grid report folder (<root>/reports/<spec>), a grid root with one spec, or a results.json",
+    )
     c.add_argument("--diagnostics", required=True, type=Path, help="folder of KIND.json files")
     c.add_argument(
         "--map",

@@ -5,7 +5,7 @@
     -> {"rho": 1.0, "n": 3, "p_value": 0.333, "p_method": "exact", "note": "n = 3 < 4: ...", ...}
 
     correlate_grid("runs/grid", "runs/diag", {"robot-dift": ["backbone:backbone_ema"], ...})
-    robot-dift diagnose correlate --grid runs/grid --diagnostics runs/diag --map robot-dift=backbone:backbone_ema ...
+    robot-dift diagnose correlate --grid runs/grid/reports/cpu-table1 --diagnostics runs/diag --map robot-dift=backbone:backbone_ema ...
 
 A comparison grid's `results.json` holds `cells: [{"arm", "task", "seed", "successes", "episodes",
 "rate", "ci95"}]`; a diagnostics folder holds `KIND.json` files (`robot-dift diagnose KIND|all`).
@@ -33,6 +33,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from robot_dift.records import results_json
 
 EXACT_MAX_N = 9  # 9! = 362880 orderings
 MIN_MEANINGFUL_N = 4
@@ -129,17 +131,9 @@ def spearman(metric: Mapping[str, float], success: Mapping[str, float]) -> dict[
 # ---------------------------------------------------------------------------- reading the inputs
 
 
-def _results_file(grid: str | Path) -> Path:
-    path = Path(grid)
-    file = path / "results.json" if path.is_dir() else path
-    if not file.is_file():
-        raise FileNotFoundError(f"{grid}: no comparison-grid results.json")
-    return file
-
-
 def read_grid(grid: str | Path) -> list[dict[str, Any]]:
     """The cells of a comparison grid (DIR/results.json or the file itself)."""
-    file = _results_file(grid)
+    file = results_json(grid, "a comparison grid")
     data = json.loads(file.read_text())
     cells = data.get("cells") if isinstance(data, Mapping) else None
     if not isinstance(cells, list):
@@ -235,7 +229,7 @@ def correlate_grid(
         raise ValueError(f"arms {unknown} are not in the grid; it has {', '.join(grid_arms)}")
     results = read_diagnostics(diagnostics)
     report: dict[str, Any] = {
-        "grid": str(_results_file(grid)),
+        "grid": str(results_json(grid, "a comparison grid")),
         "diagnostics": str(diagnostics),
         "mapping": mapping,
         "tasks": tasks,
