@@ -1,0 +1,542 @@
+"""What `bench latency` times: the rows (MODELS), and per job family the builders that make them.
+
+Each builder takes (config, dtype name, torch dtype, device, notes) and returns `_Measure`s: the
+call to time, the modules whose weights it holds, and optional per-call setup / teardown. How they
+are timed, in which process, and how the report is made: `robot_dift.bench.latency`.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import dataclasses
+import gc
+import itertools
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+from robot_dift.constants import OBS_IMAGES, TASK
+from robot_dift.hub import resolve_source
+from robot_dift.policy.inference import (
+    InferenceSession,
+    cast_module,
+    prepare_for_inference,
+    use_sdpa_attention,
+)
+
+if TYPE_CHECKING:
+    from robot_dift.bench.latency import LatencyConfig
+
+CAMERAS = ("corner", "gripperPOV")
+TASK_TEXT = "insert the peg into the hole"
+TINY_VIT_SIZE = 64  # tiny ViT stand-ins: 8 px patches -> 8 x 8 grid, as the tiny U-Net's us6/us8
+PAPER_VIT_SIZE = 224
+
+# model -> (job family, description); the order is the table's order
+MODELS: dict[str, tuple[str, str]] = {
+    "robot_dift": ("robot_dift", "VAE + Student to us8 + S2-FPN + readout"),
+    "robot_dift_maps": ("robot_dift", "VAE + Student to us8 (maps only)"),
+    "robot_dift_full_unet": ("robot_dift", "robot_dift, whole U-Net"),
+    "robot_dift_tiny_latents": ("robot_dift", "robot_dift with the fast latent encoder (TAESD design)"),
+    "policy_chunk_tiny_latents": ("robot_dift", "policy_chunk with the fast latent encoder"),
+    "robot_dift_no_text_cache": ("robot_dift", "robot_dift, text encoders every call"),
+    "robot_dift_autocast": ("naive", "robot_dift, fp32 weights + autocast per call"),
+    "robot_dift_naive": ("naive", "whole U-Net + autocast per call + no text cache"),
+    "dift_n1": ("dift", "raw DIFT t=261, 1 noise draw (VAE + U-Net to us8)"),
+    "dift_n8": ("dift", "raw DIFT t=261, ensemble of 8 draws"),
+    "dinov2_b14": ("dinov2", "DINOv2 ViT-B/14, maps L2/L5/L8/L11"),
+    "siglip_b16": ("siglip", "SigLIP B/16 vision, patch grid"),
+    "clip_b16": ("clip", "CLIP ViT-B/16 vision, patch grid"),
+    "head_ddim": ("robot_dift", "action head: DDIM over a 16-step chunk"),
+    "policy_chunk": ("robot_dift", "full policy per chunk, To frames (stateless)"),
+    "policy_chunk_session": ("robot_dift", "full policy per chunk, 1 new frame (history reuse)"),
+    "robot_dift_onnx": ("onnx", "robot_dift_tiny_latents in ONNX Runtime (fp32, text cached)"),
+    "head_onnx": ("onnx", "head_ddim in ONNX Runtime, DDIM unrolled into the graph"),
+    "head_onnx_loop": ("onnx", "head_ddim in ONNX Runtime, DDIM loop in Python around the denoiser"),
+    "policy_chunk_onnx": ("onnx", "policy_chunk in ONNX Runtime (OnnxPolicy.predict_trajectory)"),
+}
+ONNX_MODELS = tuple(m for m, (family, _) in MODELS.items() if family == "onnx")
+NOT_BACKBONE = (
+    "head_ddim",
+    "policy_chunk",
+    "policy_chunk_session",
+    "head_onnx",
+    "head_onnx_loop",
+    "policy_chunk_onnx",
+)
+
+
+def onnx_available() -> bool:
+    try:
+        import onnxruntime  # noqa: F401
+        import onnxscript  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+FAMILIES = tuple(dict.fromkeys(family for family, _ in MODELS.values()))
+
+WeightsMode = Literal["auto", "random", "pretrained"]
+
+
+def _module_mb(*modules) -> float:
+    seen, total = set(), 0
+    for m in modules:
+        for t in (*m.parameters(), *m.buffers()):
+            if t.data_ptr() not in seen:
+                seen.add(t.data_ptr())
+                total += t.numel() * t.element_size()
+    return total / 2**20
+
+
+def _local_weights(source: str | None, mode: WeightsMode, what: str) -> str | None:
+    """A local folder for `source` (a path, or a hub id in the local cache), None for random weights."""
+    if mode == "random" or source is None:
+        return None
+    if os.path.isdir(os.path.expanduser(source)):
+        return os.path.expanduser(source)
+    # lazy: heavy dependency (huggingface_hub)
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import LocalEntryNotFoundError
+
+    try:
+        return snapshot_download(source, local_files_only=True)
+    except LocalEntryNotFoundError:
+        if mode == "pretrained":
+            raise FileNotFoundError(
+                f"--weights pretrained: {what} weights {source!r} are neither a local folder nor in the "
+                f"hub cache (huggingface-cli download {source}); use --weights auto or random"
+            ) from None
+        return None
+
+
+@dataclass
+class _Measure:
+    model: str
+    views: int | None
+    fn: Callable[[], Any]
+    modules: tuple = ()
+    images_per_call: int = 0
+    image_size: int = 0
+    setup: Callable[[], Any] | None = None
+    teardown: Callable[[], Any] | None = None
+
+
+def _latent_encoder(config: LatencyConfig, vae, dtype, notes: list[str]):
+    """The fast latent encoder (TAESD design): `--latent-encoder-source` when given, else random weights
+    at TAESD's architecture for the VAE's latent shape (cost does not depend on the weights)."""
+    # lazy: keeps 'bench --help' free of transformers/diffusers
+    from robot_dift.backbone.latents import TinyLatentEncoder, load_tiny_autoencoder, tiny_autoencoder_for
+    from robot_dift.backbone.sd import default_dtype
+
+    if config.latent_encoder_source:
+        notes.append(f"tiny latent encoder from {config.latent_encoder_source}")
+
+        path = resolve_source(config.latent_encoder_source, "tiny latent encoder")
+        return TinyLatentEncoder(load_tiny_autoencoder(path, dtype))
+    notes.append("tiny latent encoder: AutoencoderTiny (TAESD) architecture, random weights")
+    with default_dtype(dtype):
+        return TinyLatentEncoder(tiny_autoencoder_for(vae, seed=config.seed))
+
+
+def _robot_dift_parts(config: LatencyConfig, dtype, device, weights_note: list[str], tiny_latents=False):
+    """Robot-DIFT encoders (Student = the U-Net itself, no copy; the VAE and, with `tiny_latents`, the
+    fast latent encoder in front of the same U-Net) and the readout text tower for the preset.
+    Returns ({"vae": encoder[, "tiny": encoder]}, readout text)."""
+    import torch  # lazy: heavy dependency (torch)
+    from transformers import CLIPTextConfig, CLIPTextModel  # lazy: heavy dependency (transformers)
+
+    # lazy: keeps 'bench --help' free of transformers/diffusers
+    from robot_dift.backbone.sd import (
+        build_random_sd_components,
+        byte_tokenizer,
+        default_dtype,
+        load_clip_text,
+    )
+    from robot_dift.backbone.text import CachedTextEncoder
+    from robot_dift.encoders import build_encoder
+    from robot_dift.encoders.latent_diffusion import LatentDiffusionEncoder, default_input_size
+    from robot_dift.encoders.robot_dift import RobotDiftConfig, RobotDiftEncoder
+    from robot_dift.presets import clip_text_source, get_preset, resolve_encoder
+
+    preset = get_preset(config.preset)
+    torch.manual_seed(config.seed)
+    if config.preset == "tiny":
+        enc_config = resolve_encoder(preset, "robot-dift")
+        weights_note.append(f"tiny random-weight folder {enc_config.source}")
+        encoder = build_encoder(enc_config)
+        readout_text = CachedTextEncoder(*load_clip_text(clip_text_source(preset)))
+    else:
+        sd = _local_weights(config.sd_source or preset.sd_source, config.weights, "SD2.1")
+        enc_config = RobotDiftConfig(source=sd, input_size=preset.image_size)
+        if sd:
+            weights_note.append(f"SD components from {sd}")
+            encoder = build_encoder(enc_config, torch_dtype=dtype)
+        else:
+            weights_note.append("SD2.1 architecture from configs, random weights (byte tokenizer)")
+            components = build_random_sd_components(torch_dtype=dtype)
+            encoder = RobotDiftEncoder(components, enc_config, default_input_size(enc_config, components))
+        clip = _local_weights(preset.clip_text_source, config.weights, "CLIP text")
+        if clip:
+            weights_note.append(f"readout text tower from {clip}")
+            readout_text = CachedTextEncoder(*load_clip_text(clip, torch_dtype=dtype))
+        else:
+            weights_note.append("readout text: CLIP ViT-B/32 text architecture, random weights")
+            with default_dtype(dtype):
+                readout_text = CachedTextEncoder(byte_tokenizer(), CLIPTextModel(CLIPTextConfig()))
+    encoders = {"vae": encoder}
+    if tiny_latents:  # the same U-Net, VAE and text tower behind the fast latent encoder
+        assert isinstance(encoder, LatentDiffusionEncoder)
+        tiny = _latent_encoder(config, encoder.latents.vae, dtype, weights_note)
+        encoders["tiny"] = RobotDiftEncoder(
+            encoder.components(encoder.student.unet),
+            encoder.config.replace(latent_encoder="tiny", source=None),
+            encoder.input_size,
+            float(encoder.student.timestep.detach()),
+            latent_encoder=tiny,
+        )
+    return encoders, readout_text
+
+
+def _policies(config, encoder, readout_text, dtype_name, device) -> dict:
+    import torch  # lazy: heavy dependency (torch)
+
+    # lazy: keeps 'bench --help' free of transformers/diffusers
+    from robot_dift.policy.policy import RobotDiftPolicy
+    from robot_dift.presets import resolve_policy
+
+    out = {}
+    for v in config.views:
+        torch.manual_seed(config.seed)
+        policy_config = resolve_policy(
+            config.preset, encoder.config, clip_text="readout_text", camera_names=CAMERAS[:v]
+        )
+        policy = RobotDiftPolicy(policy_config, encoder=encoder, readout_text=readout_text)
+        out[v] = prepare_for_inference(
+            policy, dtype_name, compile=config.compile, cuda_graphs=config.cuda_graphs, device=device
+        )
+    return out
+
+
+def _clear_text(policy) -> None:
+    policy.encoder.text.clear_cache()
+    policy.readout_text.clear_cache()
+
+
+def _warm_text(policy, views: int) -> None:
+    """Encode the benchmark caption into both text caches (outside the timed call)."""
+    policy.encoder.text_embeddings([TASK_TEXT] * views, views)
+    policy.readout_text([TASK_TEXT])
+
+
+def _frames(n_frames: int, views: int, size: int, device):
+    import torch  # lazy: heavy dependency (torch)
+
+    g = torch.Generator().manual_seed(n_frames * 10 + views)
+    return torch.randint(0, 256, (n_frames, views, 3, size, size), generator=g, dtype=torch.uint8).to(device)
+
+
+def _unit_images(n: int, size: int, device):
+    import torch  # lazy: heavy dependency (torch)
+
+    return torch.rand(n, 3, size, size, generator=torch.Generator().manual_seed(n)).to(device)
+
+
+def _measures_robot_dift(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+    import torch  # lazy: heavy dependency (torch)
+
+    tiny_latents = bool({"robot_dift_tiny_latents", "policy_chunk_tiny_latents"} & set(config.models))
+    encoders, readout_text = _robot_dift_parts(config, dtype, device, notes, tiny_latents=tiny_latents)
+    backbone = encoders["vae"]
+    policies = _policies(config, backbone, readout_text, dtype_name, device)
+    any_policy = next(iter(policies.values()))
+    size = any_policy.image_size
+    to = any_policy.n_obs_steps
+    extractor = backbone.student.extractor
+    measures = []
+    if tiny_latents:
+        for v, policy in _policies(config, encoders["tiny"], readout_text, dtype_name, device).items():
+            every = (encoders["tiny"], readout_text, policy.fpn, policy.readout)
+            frames = _frames(1, v, size, device)
+            fn = lambda p=policy, f=frames: p.encode_frames(f, [TASK_TEXT])
+            measures.append(_Measure("robot_dift_tiny_latents", v, fn, every, v, size))
+            obs = {OBS_IMAGES: _frames(to, v, size, device)[None].cpu(), TASK: [TASK_TEXT]}
+            gen = torch.Generator(device=device)
+            fn = lambda p=policy, o=obs, g=gen: p.predict_trajectory(o, g.manual_seed(0))
+            measures.append(_Measure("policy_chunk_tiny_latents", v, fn, (*every, policy.head), to * v, size))
+    for v, policy in policies.items():
+        frames = _frames(1, v, size, device)  # (1, V, 3, S, S) uint8
+        images = _unit_images(v, size, device)  # (V, 3, S, S) in [0, 1]
+        every = (backbone, readout_text, policy.fpn, policy.readout)
+        measures += [
+            _Measure(
+                "robot_dift", v, lambda p=policy, f=frames: p.encode_frames(f, [TASK_TEXT]), every, v, size
+            ),
+            _Measure(
+                "robot_dift_maps", v, lambda x=images, v=v: backbone(x, [TASK_TEXT] * v), (backbone,), v, size
+            ),
+            _Measure(
+                "robot_dift_full_unet",
+                v,
+                lambda p=policy, f=frames: p.encode_frames(f, [TASK_TEXT]),
+                every,
+                v,
+                size,
+                setup=lambda: setattr(extractor, "early_stop", False),
+                teardown=lambda: setattr(extractor, "early_stop", True),
+            ),
+        ]
+
+        measures.append(
+            _Measure(
+                "robot_dift_no_text_cache",
+                v,
+                lambda p=policy, f=frames: p.encode_frames(f, [TASK_TEXT]),
+                every,
+                v,
+                size,
+                setup=lambda p=policy: _clear_text(p),
+                teardown=lambda p=policy, v=v: _warm_text(p, v),  # the other rows find the cache warm
+            )
+        )
+        generator = torch.Generator(device=device)
+        obs = {OBS_IMAGES: _frames(to, v, size, device)[None].cpu(), TASK: [TASK_TEXT]}  # (1, To, V, 3, S, S)
+        measures.append(
+            _Measure(
+                "policy_chunk",
+                v,
+                lambda p=policy, o=obs, g=generator: p.predict_trajectory(o, g.manual_seed(0)),
+                (*every, policy.head),
+                to * v,
+                size,
+            )
+        )
+        session = InferenceSession(policy, torch.Generator(device=device).manual_seed(0))
+        camera_frames = [
+            {cam: f[i].permute(1, 2, 0).cpu().numpy() for i, cam in enumerate(CAMERAS[:v])}
+            for f in _frames(4, v, size, "cpu")
+        ]
+        session.observe(camera_frames[0], TASK_TEXT)
+        session.conditioning()  # the first frame is embedded before timing: each timed call embeds one
+
+        upcoming = itertools.cycle(camera_frames)
+
+        def session_chunk(s=session, frames=upcoming):
+            s.observe(next(frames), TASK_TEXT)  # a new frame: embedded once
+            return s.plan()  # the previous frame's embedding is reused
+
+        measures.append(_Measure("policy_chunk_session", v, session_chunk, (*every, policy.head), v, size))
+    cond_dim = to * any_policy.readout.out_dim
+    cond = torch.randn(1, cond_dim, device=device)
+    head_gen = torch.Generator(device=device)
+    measures.append(
+        _Measure(
+            "head_ddim",
+            None,
+            lambda: any_policy.head.sample(cond, head_gen.manual_seed(0)),
+            (any_policy.head,),
+        )
+    )
+    notes.append(
+        f"DDIM steps {any_policy.head.config.num_inference_steps}, horizon {any_policy.horizon}, "
+        f"To {to}, head down_dims {list(any_policy.head.config.down_dims)}, "
+        + ("torch.compile" + (" + CUDA graphs" if config.cuda_graphs else "") if config.compile else "eager")
+    )
+    return measures
+
+
+def _measures_naive(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+    import torch  # lazy: heavy dependency (torch)
+
+    encoders, readout_text = _robot_dift_parts(config, torch.float32, device, notes)
+    fp32_backbone = encoders["vae"]
+    naive_config = dataclasses.replace(config, compile=False, cuda_graphs=False)
+    policies = _policies(naive_config, fp32_backbone, readout_text, "fp32", device)  # weights stay fp32
+    extractor = fp32_backbone.student.extractor
+    size = next(iter(policies.values())).image_size
+
+    def autocast():
+        if dtype == torch.float32:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=device.type, dtype=dtype)
+
+    measures = []
+    for v, policy in policies.items():
+        frames = _frames(1, v, size, device)
+        every = (fp32_backbone, readout_text, policy.fpn, policy.readout)
+
+        def call(p=policy, f=frames):
+            with autocast():
+                return p.encode_frames(f, [TASK_TEXT])
+
+        def naive_setup(p=policy):
+            _clear_text(p)
+            extractor.early_stop = False
+
+        def naive_teardown(p=policy, v=v):
+            extractor.early_stop = True
+            with autocast():
+                _warm_text(p, v)
+
+        measures.append(
+            _Measure("robot_dift_naive", v, call, every, v, size, setup=naive_setup, teardown=naive_teardown)
+        )
+        if dtype != torch.float32:  # at fp32 autocast is a no-op: the row would repeat robot_dift
+            measures.append(_Measure("robot_dift_autocast", v, call, every, v, size))
+    return measures
+
+
+def _measures_dift(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+    import torch  # lazy: heavy dependency (torch)
+
+    # lazy: keeps 'bench --help' free of transformers/diffusers
+    from robot_dift.backbone.sd import build_random_sd_components, load_sd_components
+    from robot_dift.encoders.dift import DiftConfig, DiftEncoder
+    from robot_dift.presets import get_preset, sd_source
+
+    preset = get_preset(config.preset)
+    torch.manual_seed(config.seed)
+    if config.preset == "tiny":
+        components = load_sd_components(sd_source(preset))
+        notes.append("tiny random-weight SD components")
+    else:
+        sd = _local_weights(config.sd_source or preset.sd_source, config.weights, "SD2.1")
+        notes.append(f"SD components from {sd}" if sd else "SD2.1 architecture from configs, random weights")
+        components = load_sd_components(sd, dtype) if sd else build_random_sd_components(torch_dtype=dtype)
+    size = preset.image_size
+    models = {
+        n: DiftEncoder(components, DiftConfig(name="dift", ensemble_size=n, input_size=size), size)
+        for n in (1, 8)
+    }
+    for m in models.values():
+        cast_module(use_sdpa_attention(m.to(device).eval().requires_grad_(False)), dtype)
+    measures = []
+    for v in config.views:
+        images = _unit_images(v, size, device)
+        for n, model in models.items():
+            f = model.latents.downsample_factor
+            shape = (v, n, int(components.vae.config.latent_channels), size // f, size // f)
+            noise = torch.randn(shape, generator=torch.Generator().manual_seed(0)).to(device, dtype)
+            measures.append(
+                _Measure(
+                    f"dift_n{n}",
+                    v,
+                    lambda m=model, x=images, e=noise, v=v: m(x, [TASK_TEXT] * v, noise=e),
+                    (model,),
+                    v * n,
+                    size,
+                )
+            )
+    return measures
+
+
+def _measures_vit(family: str):
+    def build(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+        import torch  # lazy: heavy dependency (torch)
+
+        # lazy: keeps 'bench --help' free of transformers/diffusers
+        from robot_dift.encoders import build_encoder, get_spec
+        from robot_dift.encoders.vit import FAMILIES
+
+        name = {"dinov2": "dinov2_b14", "siglip": "siglip_b16", "clip": "clip_b16"}[family]
+        spec = get_spec(family)
+        torch.manual_seed(config.seed)
+        if config.preset == "tiny":
+            size = TINY_VIT_SIZE
+            enc_config = spec.config("tiny", input_size=size)
+            notes.append(f"tiny {family} config, random weights")
+        else:
+            size = PAPER_VIT_SIZE
+            local = _local_weights(FAMILIES[family].default_source, config.weights, family)
+            enc_config = spec.config("paper", source=local, input_size=size)
+            notes.append(
+                f"{family} weights from {local}" if local else f"{family} B-size config, random weights"
+            )
+        model = build_encoder(enc_config, torch_dtype=dtype)
+        cast_module(use_sdpa_attention(model.to(device).eval().requires_grad_(False)), dtype)
+        inputs = {v: _unit_images(v, size, device) for v in config.views}  # (V, 3, S, S) in [0, 1]
+        return [_Measure(name, v, lambda x=inputs[v]: model(x), (model,), v, size) for v in config.views]
+
+    return build
+
+
+def _measures_onnx(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+    """The deployed path in ONNX Runtime (CPU, fp32): exported in this worker (build time) from the
+    same random-weight policies as the torch rows, then run through `OnnxPolicy`."""
+
+    import torch  # lazy: heavy dependency (torch)
+
+    # lazy: keeps 'bench --help' free of transformers/diffusers
+    from robot_dift.export.onnx import export_policy_onnx
+    from robot_dift.policy.onnx_runtime import OnnxPolicy
+
+    encoders, readout_text = _robot_dift_parts(config, torch.float32, device, notes, tiny_latents=True)
+    policies = _policies(config, encoders["tiny"], readout_text, "fp32", device)
+    tmp = Path(tempfile.mkdtemp(prefix="robot_dift_onnx_bench_"))
+    atexit.register(shutil.rmtree, tmp, True)  # the worker's own files (GBs at paper width)
+    runs = {}
+    for v, policy in policies.items():
+        t0 = time.perf_counter()
+        manifest = export_policy_onnx(policy, tmp / f"views{v}", verify=False)
+        size_mb = sum(f.stat().st_size for f in (tmp / f"views{v}").iterdir()) / 2**20
+        notes.append(
+            f"ONNX export for {v} view(s): {time.perf_counter() - t0:.0f} s "
+            f"({manifest['graphs']['backbone']['exporter']}, {size_mb:.0f} MB of files)"
+        )
+        runs[v] = OnnxPolicy.from_policy(policy, tmp / f"views{v}", threads=config.threads)
+    size, to, cond_dim = policy.image_size, policy.n_obs_steps, policy.n_obs_steps * policy.readout.out_dim
+    del policy, policies, encoders  # keep only what ONNX Runtime needs: the peak is its own
+
+    gc.collect()
+    measures = []
+    for v, onnx in runs.items():
+        texts = (onnx.text, onnx.readout_text)  # the torch text encoders (captions cached)
+        frames = _frames(1, v, size, device)
+        onnx.encode_frames(frames, [TASK_TEXT])  # text embeddings cached before timing
+        measures.append(
+            _Measure(
+                "robot_dift_onnx", v, lambda o=onnx, f=frames: o.encode_frames(f, [TASK_TEXT]), texts, v, size
+            )
+        )
+        obs = {OBS_IMAGES: _frames(to, v, size, device)[None].cpu(), TASK: [TASK_TEXT]}
+        gen = torch.Generator()
+        measures.append(
+            _Measure(
+                "policy_chunk_onnx",
+                v,
+                lambda o=onnx, x=obs, g=gen: o.predict_trajectory(x, g.manual_seed(0)),
+                texts,
+                to * v,
+                size,
+            )
+        )
+    cond = torch.randn(1, cond_dim)
+    gen = torch.Generator()
+    onnx = next(iter(runs.values()))
+    for name, sampler in (("head_onnx", "unrolled"), ("head_onnx_loop", "loop")):
+        fn = lambda s=sampler, g=gen: onnx.sample(cond, g.manual_seed(0), sampler=s)
+        measures.append(_Measure(name, None, fn))
+    notes.append(
+        f"ONNX Runtime CPUExecutionProvider, fp32, intra-op threads {config.threads or 'default'}, "
+        "latent encoder tiny; weights MB of these rows: the torch text encoders only (the graphs' "
+        "weights are in the files)"
+    )
+    return measures
+
+
+_BUILDERS = {
+    "robot_dift": _measures_robot_dift,
+    "naive": _measures_naive,
+    "dift": _measures_dift,
+    "dinov2": _measures_vit("dinov2"),
+    "siglip": _measures_vit("siglip"),
+    "clip": _measures_vit("clip"),
+    "onnx": _measures_onnx,
+}
