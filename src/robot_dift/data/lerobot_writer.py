@@ -89,6 +89,266 @@ def _feature_stats(x: np.ndarray) -> dict[str, list]:
     }
 
 
+class _V3Writer:
+    """The state of one `write_lerobot_v3` call: the episodes seen so far, the open data / video
+    files, and the running statistics; `add` takes one episode, `finish` writes the metadata."""
+
+    def __init__(
+        self,
+        tmp: Path,
+        fps: int,
+        codec: str,
+        crf: int,
+        gop: int,
+        pix_fmt: str,
+        episodes_per_file: int | None,
+        chunks_size: int,
+    ):
+        self.tmp, self.fps, self.codec, self.crf, self.gop, self.pix_fmt = tmp, fps, codec, crf, gop, pix_fmt
+        self.episodes_per_file, self.chunks_size = episodes_per_file, chunks_size
+        self.cameras: list[str] | None = None
+        self.shapes: dict[str, tuple[int, int]] = {}
+        self.action_dim: int | None = None
+        self.state_dim: int | None = None
+        self.tasks: dict[str, int] = {}
+        self.episode_rows: list[dict] = []
+        self.all_actions: list[np.ndarray] = []
+        self.all_states: list[np.ndarray] = []
+        self.image_sums: dict[str, np.ndarray] = {}
+        self.image_sq: dict[str, np.ndarray] = {}
+        self.image_min: dict[str, np.ndarray] = {}
+        self.image_max: dict[str, np.ndarray] = {}
+        self.file_number = self.file_episodes = 0
+        self.file_rows: dict[str, list] = {}
+        self.videos: dict[str, _VideoFile] = {}
+        self.global_index = 0
+
+    def location(self, n: int) -> tuple[int, int]:
+        return n // self.chunks_size, n % self.chunks_size
+
+    # -- episodes ---------------------------------------------------------------------------------
+    def _check(self, ep: Episode) -> None:
+        """The first episode fixes cameras, frame sizes and dims; every later one must match."""
+        if self.cameras is None:
+            self.cameras = list(ep.images)
+            self.action_dim = ep.actions.shape[1]
+            self.state_dim = ep.state.shape[1] if ep.state is not None else None
+            for cam in self.cameras:
+                h, w = ep.images[cam].shape[1:3]
+                if self.pix_fmt == "yuv420p" and (h % 2 or w % 2):
+                    raise ValueError(f"camera {cam!r}: {h}x{w} frames; yuv420p video needs even sides")
+                self.shapes[cam] = (h, w)
+        n, state_dim = len(self.episode_rows), self.state_dim
+        if list(ep.images) != self.cameras:
+            raise ValueError(f"episode {n}: cameras {list(ep.images)}, expected {self.cameras}")
+        if ep.actions.shape[1] != self.action_dim:
+            raise ValueError(f"episode {n}: action dim {ep.actions.shape[1]}, expected {self.action_dim}")
+        if (ep.state is None) != (state_dim is None) or (
+            ep.state is not None and ep.state.shape[1] != state_dim
+        ):
+            raise ValueError(
+                f"episode {n}: state {None if ep.state is None else ep.state.shape}, expected dim {state_dim}"
+            )
+        for cam in self.cameras:
+            if ep.images[cam].shape[1:3] != self.shapes[cam]:
+                raise ValueError(
+                    f"episode {n}: camera {cam!r} frames {ep.images[cam].shape[1:3]}, expected {self.shapes[cam]}"
+                )
+
+    def add(self, ep: Episode) -> None:
+        self._check(ep)
+        if self.episodes_per_file is not None and self.file_episodes == self.episodes_per_file:
+            self.flush_file()
+            self.file_number += 1
+            self.file_episodes = 0
+        n, T, start_index = len(self.episode_rows), ep.length, self.global_index
+        task_index = self.tasks.setdefault(ep.instruction, len(self.tasks))
+        chunk, fidx = self.location(self.file_number)
+        row = {
+            "episode_index": n,
+            "tasks": [ep.instruction],
+            "length": T,
+            "data/chunk_index": chunk,
+            "data/file_index": fidx,
+            "dataset_from_index": start_index,
+            "dataset_to_index": start_index + T,
+        }
+        for cam in self.cameras:
+            row |= self._add_video(cam, ep.images[cam], chunk, fidx)
+        row["meta/episodes/chunk_index"] = 0
+        row["meta/episodes/file_index"] = 0
+        for stat, value in _feature_stats(ep.actions).items():
+            row[f"stats/action/{stat}"] = value
+        if ep.state is not None:
+            for stat, value in _feature_stats(ep.state).items():
+                row[f"stats/observation.state/{stat}"] = value
+        self.episode_rows.append(row)
+        rows = self.file_rows
+        rows.setdefault("index", []).extend(range(start_index, start_index + T))
+        rows.setdefault("episode_index", []).extend([n] * T)
+        rows.setdefault("frame_index", []).extend(range(T))
+        rows.setdefault("timestamp", []).extend((np.arange(T) / self.fps).tolist())
+        rows.setdefault("task_index", []).extend([task_index] * T)
+        rows.setdefault("action", []).append(ep.actions)
+        if ep.state is not None:
+            rows.setdefault("state", []).append(ep.state)
+            self.all_states.append(ep.state)
+        self.all_actions.append(ep.actions)
+        self.global_index += T
+        self.file_episodes += 1
+
+    def _add_video(self, cam: str, frames: np.ndarray, chunk: int, fidx: int) -> dict:
+        """Append one episode's frames (T, h, w, 3) to the camera's open MP4; its episode-row fields."""
+        key = IMAGE_KEY_PREFIX + cam
+        if cam not in self.videos:
+            path = self.tmp / DEFAULT_VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=fidx)
+            self.videos[cam] = _VideoFile(
+                path, self.fps, *self.shapes[cam], self.codec, self.crf, self.gop, self.pix_fmt
+            )
+        start = self.videos[cam].frames / self.fps
+        self.videos[cam].append(frames)
+        px = frames.reshape(-1, 3).astype(np.float64) / 255.0  # (T*h*w, 3)
+        self.image_sums[cam] = self.image_sums.get(cam, 0) + px.sum(0)
+        self.image_sq[cam] = self.image_sq.get(cam, 0) + (px**2).sum(0)
+        self.image_min[cam] = np.minimum(self.image_min.get(cam, np.ones(3)), px.min(0))
+        self.image_max[cam] = np.maximum(self.image_max.get(cam, np.zeros(3)), px.max(0))
+        return {
+            f"videos/{key}/chunk_index": chunk,
+            f"videos/{key}/file_index": fidx,
+            f"videos/{key}/from_timestamp": start,
+            f"videos/{key}/to_timestamp": start + len(frames) / self.fps,
+        }
+
+    def flush_file(self) -> None:
+        """Write the open data file's rows as parquet and close its videos."""
+        import pyarrow as pa  # lazy: heavy dependency (pyarrow)
+        import pyarrow.parquet as pq  # lazy: heavy dependency (pyarrow)
+
+        rows = self.file_rows
+        if not rows.get("index"):
+            return
+        chunk, fidx = self.location(self.file_number)
+        columns = {
+            "index": pa.array(rows["index"], pa.int64()),
+            "episode_index": pa.array(rows["episode_index"], pa.int64()),
+            "frame_index": pa.array(rows["frame_index"], pa.int64()),
+            "timestamp": pa.array(rows["timestamp"], pa.float32()),
+            "task_index": pa.array(rows["task_index"], pa.int64()),
+        }
+        acts = np.concatenate(rows["action"]).astype(np.float32)  # (N, Da)
+        columns["action"] = pa.FixedSizeListArray.from_arrays(pa.array(acts.reshape(-1)), self.action_dim)
+        if self.state_dim is not None:
+            st = np.concatenate(rows["state"]).astype(np.float32)  # (N, Ds)
+            columns["observation.state"] = pa.FixedSizeListArray.from_arrays(
+                pa.array(st.reshape(-1)), self.state_dim
+            )
+        path = self.tmp / DEFAULT_DATA_PATH.format(chunk_index=chunk, file_index=fidx)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table(columns), path)
+        for video in self.videos.values():
+            video.close()
+        self.file_rows, self.videos = {}, {}
+
+    def abort(self) -> None:
+        for video in self.videos.values():
+            try:
+                video.container.close()
+            except Exception:
+                pass
+
+    # -- metadata ---------------------------------------------------------------------------------
+    def finish(self, robot_type, action_names, state_names) -> dict:
+        """Flush the last file; write meta/episodes, tasks, info.json and stats.json; return the info."""
+        import pyarrow as pa  # lazy: heavy dependency (pyarrow)
+        import pyarrow.parquet as pq  # lazy: heavy dependency (pyarrow)
+
+        if not self.episode_rows:
+            raise ValueError("write_lerobot_v3: no episodes given")
+        self.flush_file()
+        ep_path = self.tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+        ep_path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.Table.from_pylist(self.episode_rows), ep_path)
+        _write_tasks(self.tmp / "meta" / "tasks.parquet", self.tasks)
+        info = {
+            "codebase_version": CODEBASE_VERSION,
+            "robot_type": robot_type,
+            "total_episodes": len(self.episode_rows),
+            "total_frames": self.global_index,
+            "total_tasks": len(self.tasks),
+            "chunks_size": self.chunks_size,
+            "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 500,
+            "fps": self.fps,
+            "splits": {"train": f"0:{len(self.episode_rows)}"},
+            "data_path": DEFAULT_DATA_PATH,
+            "video_path": DEFAULT_VIDEO_PATH,
+            "features": self._features(action_names, state_names),
+        }
+        (self.tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+        (self.tmp / "meta" / "stats.json").write_text(json.dumps(self._stats(), indent=4))
+        return info
+
+    def _features(self, action_names, state_names) -> dict[str, dict]:
+        import av  # lazy: heavy dependency (PyAV)
+
+        features: dict[str, dict] = {}
+        for cam in self.cameras:
+            h, w = self.shapes[cam]
+            features[IMAGE_KEY_PREFIX + cam] = {
+                "dtype": "video",
+                "shape": [h, w, 3],
+                "names": ["height", "width", "channels"],
+                "info": {
+                    "video.height": h,
+                    "video.width": w,
+                    "video.codec": av.codec.Codec(self.codec, "w").canonical_name,  # h264, av1, mpeg4
+                    "video.pix_fmt": self.pix_fmt,
+                    "video.is_depth_map": False,
+                    "video.fps": self.fps,
+                    "video.channels": 3,
+                    "has_audio": False,
+                },
+            }
+        features["action"] = {
+            "dtype": "float32",
+            "shape": [self.action_dim],
+            "names": list(action_names) if action_names else None,
+        }
+        if self.state_dim is not None:
+            features["observation.state"] = {
+                "dtype": "float32",
+                "shape": [self.state_dim],
+                "names": list(state_names) if state_names else None,
+            }
+        for name, dtype in (
+            ("timestamp", "float32"),
+            ("frame_index", "int64"),
+            ("episode_index", "int64"),
+            ("index", "int64"),
+            ("task_index", "int64"),
+        ):
+            features[name] = {"dtype": dtype, "shape": [1], "names": None}
+        return features
+
+    def _stats(self) -> dict[str, dict]:
+        total = self.global_index
+        stats = {"action": _feature_stats(np.concatenate(self.all_actions))}
+        if self.all_states:
+            stats["observation.state"] = _feature_stats(np.concatenate(self.all_states))
+        for cam in self.cameras:
+            n_px = total * self.shapes[cam][0] * self.shapes[cam][1]
+            mean = self.image_sums[cam] / n_px
+            std = np.sqrt(np.maximum(self.image_sq[cam] / n_px - mean**2, 0.0))
+            stats[IMAGE_KEY_PREFIX + cam] = {
+                "min": self.image_min[cam].reshape(3, 1, 1).tolist(),
+                "max": self.image_max[cam].reshape(3, 1, 1).tolist(),
+                "mean": mean.reshape(3, 1, 1).tolist(),
+                "std": std.reshape(3, 1, 1).tolist(),
+                "count": [total],
+            }
+        return stats
+
+
 def write_lerobot_v3(
     root: str | os.PathLike,
     episodes: Iterable[Episode],
@@ -114,10 +374,6 @@ def write_lerobot_v3(
     access), state as `observation.state`.
     The directory is assembled next to `root` and renamed into place when complete.
     """
-    import av  # lazy: heavy dependency (PyAV)
-    import pyarrow as pa  # lazy: heavy dependency (pyarrow)
-    import pyarrow.parquet as pq  # lazy: heavy dependency (pyarrow)
-
     if not isinstance(fps, int) or fps <= 0:
         raise ValueError(f"fps must be a positive int, got {fps!r}")
     if episodes_per_file is not None and episodes_per_file < 1:
@@ -129,220 +385,14 @@ def write_lerobot_v3(
         raise FileExistsError(f"{root} exists; pass overwrite=True to replace it")
     codec = _pick_codec(codec)
     with atomic_dir(root) as tmp:  # assembled next to `root`, renamed into place when complete
-        cameras: list[str] | None = None
-        shapes: dict[str, tuple[int, int]] = {}
-        action_dim = state_dim = None
-        tasks: dict[str, int] = {}
-        episode_rows: list[dict] = []
-        all_actions, all_states = [], []
-        image_sums: dict[str, np.ndarray] = {}
-        image_sq: dict[str, np.ndarray] = {}
-        image_min: dict[str, np.ndarray] = {}
-        image_max: dict[str, np.ndarray] = {}
-        file_number, file_episodes = 0, 0
-        file_rows: dict[str, list] = {}
-        videos: dict[str, _VideoFile] = {}
-        global_index = 0
-
-        def location(n: int) -> tuple[int, int]:
-            return n // chunks_size, n % chunks_size
-
-        def flush_file() -> None:
-            nonlocal file_rows, videos
-            if not file_rows.get("index"):
-                return
-            chunk, fidx = location(file_number)
-            columns = {
-                "index": pa.array(file_rows["index"], pa.int64()),
-                "episode_index": pa.array(file_rows["episode_index"], pa.int64()),
-                "frame_index": pa.array(file_rows["frame_index"], pa.int64()),
-                "timestamp": pa.array(file_rows["timestamp"], pa.float32()),
-                "task_index": pa.array(file_rows["task_index"], pa.int64()),
-            }
-            acts = np.concatenate(file_rows["action"]).astype(np.float32)  # (N, Da)
-            columns["action"] = pa.FixedSizeListArray.from_arrays(pa.array(acts.reshape(-1)), action_dim)
-            if state_dim is not None:
-                st = np.concatenate(file_rows["state"]).astype(np.float32)  # (N, Ds)
-                columns["observation.state"] = pa.FixedSizeListArray.from_arrays(
-                    pa.array(st.reshape(-1)), state_dim
-                )
-            path = tmp / DEFAULT_DATA_PATH.format(chunk_index=chunk, file_index=fidx)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            pq.write_table(pa.table(columns), path)
-            for video in videos.values():
-                video.close()
-            file_rows = {}
-            videos = {}
-
+        writer = _V3Writer(tmp, fps, codec, crf, gop, pix_fmt, episodes_per_file, chunks_size)
         try:
             for ep in episodes:
-                if cameras is None:
-                    cameras = list(ep.images)
-                    action_dim = ep.actions.shape[1]
-                    state_dim = ep.state.shape[1] if ep.state is not None else None
-                    for cam in cameras:
-                        h, w = ep.images[cam].shape[1:3]
-                        if pix_fmt == "yuv420p" and (h % 2 or w % 2):
-                            raise ValueError(
-                                f"camera {cam!r}: {h}x{w} frames; yuv420p video needs even sides"
-                            )
-                        shapes[cam] = (h, w)
-                n = len(episode_rows)
-                if list(ep.images) != cameras:
-                    raise ValueError(f"episode {n}: cameras {list(ep.images)}, expected {cameras}")
-                if ep.actions.shape[1] != action_dim:
-                    raise ValueError(f"episode {n}: action dim {ep.actions.shape[1]}, expected {action_dim}")
-                if (ep.state is None) != (state_dim is None) or (
-                    ep.state is not None and ep.state.shape[1] != state_dim
-                ):
-                    raise ValueError(
-                        f"episode {n}: state {None if ep.state is None else ep.state.shape}, expected dim {state_dim}"
-                    )
-                for cam in cameras:
-                    if ep.images[cam].shape[1:3] != shapes[cam]:
-                        raise ValueError(
-                            f"episode {n}: camera {cam!r} frames {ep.images[cam].shape[1:3]}, expected {shapes[cam]}"
-                        )
-                if episodes_per_file is not None and file_episodes == episodes_per_file:
-                    flush_file()
-                    file_number += 1
-                    file_episodes = 0
-                T = ep.length
-                task_index = tasks.setdefault(ep.instruction, len(tasks))
-                chunk, fidx = location(file_number)
-                row = {
-                    "episode_index": n,
-                    "tasks": [ep.instruction],
-                    "length": T,
-                    "data/chunk_index": chunk,
-                    "data/file_index": fidx,
-                    "dataset_from_index": global_index,
-                    "dataset_to_index": global_index + T,
-                }
-                for cam in cameras:
-                    key = IMAGE_KEY_PREFIX + cam
-                    if cam not in videos:
-                        path = tmp / DEFAULT_VIDEO_PATH.format(
-                            video_key=key, chunk_index=chunk, file_index=fidx
-                        )
-                        videos[cam] = _VideoFile(path, fps, *shapes[cam], codec, crf, gop, pix_fmt)
-                    start = videos[cam].frames / fps
-                    videos[cam].append(ep.images[cam])
-                    row[f"videos/{key}/chunk_index"] = chunk
-                    row[f"videos/{key}/file_index"] = fidx
-                    row[f"videos/{key}/from_timestamp"] = start
-                    row[f"videos/{key}/to_timestamp"] = start + T / fps
-                    px = ep.images[cam].reshape(-1, 3).astype(np.float64) / 255.0  # (T*h*w, 3)
-                    image_sums[cam] = image_sums.get(cam, 0) + px.sum(0)
-                    image_sq[cam] = image_sq.get(cam, 0) + (px**2).sum(0)
-                    image_min[cam] = np.minimum(image_min.get(cam, np.ones(3)), px.min(0))
-                    image_max[cam] = np.maximum(image_max.get(cam, np.zeros(3)), px.max(0))
-                row["meta/episodes/chunk_index"] = 0
-                row["meta/episodes/file_index"] = 0
-                for stat, value in _feature_stats(ep.actions).items():
-                    row[f"stats/action/{stat}"] = value
-                if ep.state is not None:
-                    for stat, value in _feature_stats(ep.state).items():
-                        row[f"stats/observation.state/{stat}"] = value
-                episode_rows.append(row)
-                file_rows.setdefault("index", []).extend(range(global_index, global_index + T))
-                file_rows.setdefault("episode_index", []).extend([n] * T)
-                file_rows.setdefault("frame_index", []).extend(range(T))
-                file_rows.setdefault("timestamp", []).extend((np.arange(T) / fps).tolist())
-                file_rows.setdefault("task_index", []).extend([task_index] * T)
-                file_rows.setdefault("action", []).append(ep.actions)
-                if ep.state is not None:
-                    file_rows.setdefault("state", []).append(ep.state)
-                    all_states.append(ep.state)
-                all_actions.append(ep.actions)
-                global_index += T
-                file_episodes += 1
-            if not episode_rows:
-                raise ValueError("write_lerobot_v3: no episodes given")
-            flush_file()
-
-            ep_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
-            ep_path.parent.mkdir(parents=True, exist_ok=True)
-            pq.write_table(pa.Table.from_pylist(episode_rows), ep_path)
-            _write_tasks(tmp / "meta" / "tasks.parquet", tasks)
-
-            total = global_index
-            features: dict[str, dict] = {}
-            for cam in cameras:
-                h, w = shapes[cam]
-                features[IMAGE_KEY_PREFIX + cam] = {
-                    "dtype": "video",
-                    "shape": [h, w, 3],
-                    "names": ["height", "width", "channels"],
-                    "info": {
-                        "video.height": h,
-                        "video.width": w,
-                        "video.codec": av.codec.Codec(codec, "w").canonical_name,  # h264, av1, mpeg4
-                        "video.pix_fmt": pix_fmt,
-                        "video.is_depth_map": False,
-                        "video.fps": fps,
-                        "video.channels": 3,
-                        "has_audio": False,
-                    },
-                }
-            features["action"] = {
-                "dtype": "float32",
-                "shape": [action_dim],
-                "names": list(action_names) if action_names else None,
-            }
-            if state_dim is not None:
-                features["observation.state"] = {
-                    "dtype": "float32",
-                    "shape": [state_dim],
-                    "names": list(state_names) if state_names else None,
-                }
-            for name, dtype in (
-                ("timestamp", "float32"),
-                ("frame_index", "int64"),
-                ("episode_index", "int64"),
-                ("index", "int64"),
-                ("task_index", "int64"),
-            ):
-                features[name] = {"dtype": dtype, "shape": [1], "names": None}
-            info = {
-                "codebase_version": CODEBASE_VERSION,
-                "robot_type": robot_type,
-                "total_episodes": len(episode_rows),
-                "total_frames": total,
-                "total_tasks": len(tasks),
-                "chunks_size": chunks_size,
-                "data_files_size_in_mb": 100,
-                "video_files_size_in_mb": 500,
-                "fps": fps,
-                "splits": {"train": f"0:{len(episode_rows)}"},
-                "data_path": DEFAULT_DATA_PATH,
-                "video_path": DEFAULT_VIDEO_PATH,
-                "features": features,
-            }
-            stats = {"action": _feature_stats(np.concatenate(all_actions))}
-            if all_states:
-                stats["observation.state"] = _feature_stats(np.concatenate(all_states))
-            for cam in cameras:
-                n_px = total * shapes[cam][0] * shapes[cam][1]
-                mean = image_sums[cam] / n_px
-                std = np.sqrt(np.maximum(image_sq[cam] / n_px - mean**2, 0.0))
-                stats[IMAGE_KEY_PREFIX + cam] = {
-                    "min": image_min[cam].reshape(3, 1, 1).tolist(),
-                    "max": image_max[cam].reshape(3, 1, 1).tolist(),
-                    "mean": mean.reshape(3, 1, 1).tolist(),
-                    "std": std.reshape(3, 1, 1).tolist(),
-                    "count": [total],
-                }
-            (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4))
-            (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
+                writer.add(ep)
+            return writer.finish(robot_type, action_names, state_names)
         except BaseException:
-            for video in videos.values():
-                try:
-                    video.container.close()
-                except Exception:
-                    pass
+            writer.abort()
             raise
-    return info
 
 
 def _write_tasks(path: Path, tasks: dict[str, int]) -> None:
