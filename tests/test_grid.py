@@ -126,6 +126,29 @@ def test_specs_sharing_a_root_keep_one_report_each(tmp_path):
         assert (report_dir(plan) / "forest.png").is_file()
 
 
+def test_latency_column_reads_each_arms_bench_row(tmp_path):
+    from robot_dift.grid.report import latency_row, read_latency
+
+    assert latency_row("dift", {"ensemble_size": 8}) == "dift_n8"
+    assert latency_row("robot-dift", {}) == latency_row("dift-clean", {}) == "robot_dift"
+    assert latency_row("robot-dift", {"latent_encoder": "tiny"}) == "robot_dift_tiny_latents"
+    assert latency_row("resnet18-gn", {"width": 64}) == "resnet18_gn"
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    rec = lambda model, views, ms: {"model": model, "views": views, "median_ms": ms}  # noqa: E731
+    a.write_text(json.dumps({"records": [rec("robot_dift", 2, 900.0), rec("robot_dift", 1, 10.0)]}))
+    b.write_text(json.dumps({"records": [rec("robot_dift", 2, 800.0), rec("resnet18_gn", 2, None)]}))
+    assert read_latency([str(a), str(b)]) == {"robot_dift": 800.0}  # 2 views, the best over files
+    one_thread = {"config": {"threads": 1, "device": "cpu"}}
+    a.write_text(
+        json.dumps({**one_thread, "records": [{**rec("dinov2_b14", 2, 400.0), "cpu_median_ms": 210.0}]})
+    )
+    assert read_latency(str(a)) == {"dinov2_b14": 210.0}  # 1 thread on a shared CPU: its own CPU time
+    assert read_latency(None) is None
+    a.write_text("[]")
+    with pytest.raises(ValueError, match="not a `robot-dift bench latency` JSON"):
+        read_latency(str(a))
+
+
 def test_seeds_subset_plans_only_those_seeds_with_the_same_job_names(tmp_path):
     import dataclasses
 

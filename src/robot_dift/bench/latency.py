@@ -17,6 +17,7 @@ memory is that model's own), with warm-up calls, `--repeats` timed calls under
   dift_n1, dift_n8         raw DIFT: VAE + U-Net (stopped after us8) on the latent noised at
                            t = 261, one noise draw / the DIFT paper's ensemble of 8 (batched)
   dinov2_b14, siglip_b16, clip_b16   transformers encoders at 224 px (paper preset)
+  resnet18_gn              Diffusion Policy's ResNet-18-GN (width 64) at the frames' size (paper: 256 px)
   head_ddim                the action head alone: DDIM over a 16-step chunk (steps as configured)
   policy_chunk             full policy per chunk, stateless: predict_trajectory on To frames
   policy_chunk_session     full policy per chunk with history reuse (InferenceSession): one new

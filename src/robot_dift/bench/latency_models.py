@@ -53,6 +53,7 @@ MODELS: dict[str, tuple[str, str]] = {
     "dinov2_b14": ("dinov2", "DINOv2 ViT-B/14, maps L2/L5/L8/L11"),
     "siglip_b16": ("siglip", "SigLIP B/16 vision, patch grid"),
     "clip_b16": ("clip", "CLIP ViT-B/16 vision, patch grid"),
+    "resnet18_gn": ("resnet", "DP ResNet-18-GN (width 64, from scratch), maps res4/res3/res2"),
     "head_ddim": ("robot_dift", "action head: DDIM over a 16-step chunk"),
     "policy_chunk": ("robot_dift", "full policy per chunk, To frames (stateless)"),
     "policy_chunk_session": ("robot_dift", "full policy per chunk, 1 new frame (history reuse)"),
@@ -467,6 +468,23 @@ def _measures_vit(family: str):
     return build
 
 
+def _measures_resnet(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+    """Diffusion Policy's encoder at the registry's preset (paper: width 64 at 256 px, the frames' size).
+    It has no pretrained weights (trained from scratch with the policy): random weights always."""
+    import torch  # lazy: heavy dependency (torch)
+
+    from robot_dift.encoders import build_encoder, get_spec  # lazy: keeps 'bench --help' light
+
+    torch.manual_seed(config.seed)
+    enc_config = get_spec("resnet18-gn").config(config.preset)
+    size = enc_config.input_size
+    notes.append(f"resnet18-gn {config.preset} config: width {enc_config.width}, {size} px, random weights")
+    model = build_encoder(enc_config, torch_dtype=dtype)
+    cast_module(model.to(device).eval().requires_grad_(False), dtype)
+    inputs = {v: _unit_images(v, size, device) for v in config.views}  # (V, 3, S, S) in [0, 1]
+    return [_Measure("resnet18_gn", v, lambda x=inputs[v]: model(x), (model,), v, size) for v in config.views]
+
+
 def _measures_onnx(config, dtype_name, dtype, device, notes) -> list[_Measure]:
     """The deployed path in ONNX Runtime (CPU, fp32): exported in this worker (build time) from the
     same random-weight policies as the torch rows, then run through `OnnxPolicy`."""
@@ -538,5 +556,6 @@ _BUILDERS = {
     "dinov2": _measures_vit("dinov2"),
     "siglip": _measures_vit("siglip"),
     "clip": _measures_vit("clip"),
+    "resnet": _measures_resnet,
     "onnx": _measures_onnx,
 }

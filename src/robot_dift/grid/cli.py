@@ -111,5 +111,9 @@ def register_cli(subparsers) -> None:
     p.add_argument(
         "--seeds", help="run only these of the spec's training seeds, comma-separated (default: all)"
     )
-    p.add_argument("--latency", help="a `robot-dift bench latency` JSON for the latency column")
+    p.add_argument(
+        "--latency",
+        action="append",
+        help="a `robot-dift bench latency` JSON for the latency column (repeat to join several runs' rows)",
+    )
     p.set_defaults(func=run)

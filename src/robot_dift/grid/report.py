@@ -20,6 +20,7 @@ Only complete cells count; incomplete ones are listed. No number here is written
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,21 +32,26 @@ from robot_dift.grid.stats import paired_bootstrap, wilson
 from robot_dift.io_utils import write_json_atomic, write_text_atomic
 from robot_dift.sim.suites import CONTACT_SENSITIVE_CATEGORIES, task_category
 
-# bench latency rows of each encoder (robot-dift bench latency), for the latency column
+# bench latency rows of each encoder (robot-dift bench latency), for the latency column. The clean
+# Teacher is the fresh Student (the same U-Net at t = 261), so it costs what Robot-DIFT costs.
 LATENCY_ROWS = {
     "robot-dift": "robot_dift",
-    "dift-clean": "robot_dift_maps",
+    "dift-clean": "robot_dift",
     "dinov2": "dinov2_b14",
     "robot-dino": "dinov2_b14",
     "clip": "clip_b16",
     "siglip": "siglip_b16",
+    "resnet18-gn": "resnet18_gn",
 }
 
 
 def latency_row(encoder: str, options: dict) -> str | None:
-    """The `bench latency` row that times this encoder's backbone (raw DIFT by its ensemble size)."""
+    """The `bench latency` row that times this encoder's backbone (raw DIFT by its ensemble size; the
+    Robot-DIFT family with `latent_encoder = "tiny"` by the fast-latent row)."""
     if encoder == "dift":
         return f"dift_n{options.get('ensemble_size', 1)}"
+    if options.get("latent_encoder") == "tiny" and encoder in ("robot-dift", "dift-clean"):
+        return "robot_dift_tiny_latents"
     return LATENCY_ROWS.get(encoder)
 
 
@@ -127,6 +133,7 @@ def collect(plan: GridPlan, latency: dict | None = None, resamples: int = 10_000
         if latency is not None:
             row = latency_row(arm.encoder, arm.encoder_options)
             arms[arm.name]["latency_ms"] = latency.get(row) if row else None
+            arms[arm.name]["latency_row"] = row
     ref = spec.reference
     for arm in spec.arms:
         if ref is None or arm.name == ref:
@@ -200,9 +207,16 @@ def markdown(result: dict) -> str:
         + " |"
     )
     if any("latency_ms" in arms[n] for n in names):
+        ms = [arms[n].get("latency_ms") for n in names]
         lines.append(
-            "| backbone latency (ms) | " + " | ".join(_fmt(arms[n].get("latency_ms")) for n in names) + " |"
+            "| backbone latency (ms) | " + " | ".join("-" if m is None else f"{m:.0f}" for m in ms) + " |"
         )
+        rows = ", ".join(f"{n}: {arms[n].get('latency_row') or 'none'}" for n in names)
+        lines += [
+            "",
+            f"Backbone latency: the 2-view `bench latency` row of each arm, best precision, process CPU time"
+            f" for single-threaded CPU runs ({rows}; '-': the row is not in the given files).",
+        ]
     lines += [
         "",
         "## Table 2 layout (difference from the reference, paired bootstrap 95% over seeds and layouts)",
@@ -268,16 +282,30 @@ def report_dir(plan: GridPlan) -> Path:
     return plan.root / "reports" / plan.spec.name
 
 
-def write_report(plan: GridPlan, latency_file: str | None = None) -> dict:
-    latency = None
-    if latency_file:
-        data = json.loads(Path(latency_file).read_text())
-        # `robot-dift bench latency` records: the 2-view rows, at the best (smallest) time over dtypes
-        latency: dict[str, float] = {}
-        for r in data.get("records", []):
-            if r.get("views") == 2 and r.get("median_ms") is not None:
-                latency[r["model"]] = min(latency.get(r["model"], float("inf")), r["median_ms"])
-    result = collect(plan, latency)
+def read_latency(files: str | Sequence[str] | None) -> dict[str, float] | None:
+    """{bench row: ms} from `robot-dift bench latency` JSONs: the 2-view rows, at the best (smallest)
+    median over precisions and files (None: no latency column). A single-threaded CPU run gives its
+    rows' process CPU time (`cpu_median_ms`), which a machine shared with other jobs does not inflate;
+    any other run gives the wall-clock median."""
+    if not files:
+        return None
+    latency: dict[str, float] = {}
+    for file in [files] if isinstance(files, str) else files:
+        data = json.loads(Path(file).read_text())
+        records = data.get("records") if isinstance(data, dict) else None
+        if not isinstance(records, list):
+            raise ValueError(f"--latency {file}: not a `robot-dift bench latency` JSON (no 'records' list)")
+        config = data.get("config") or {}
+        key = "cpu_median_ms" if config.get("threads") == 1 and config.get("device") == "cpu" else "median_ms"
+        for r in records:
+            ms = r.get(key, r.get("median_ms"))
+            if r.get("views") == 2 and ms is not None:
+                latency[r["model"]] = min(latency.get(r["model"], float("inf")), ms)
+    return latency
+
+
+def write_report(plan: GridPlan, latency_files: str | Sequence[str] | None = None) -> dict:
+    result = collect(plan, read_latency(latency_files))
     out = report_dir(plan)
     write_json_atomic(out / "results.json", result)
     write_text_atomic(out / "results.md", markdown(result))
