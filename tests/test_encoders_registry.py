@@ -135,3 +135,16 @@ def test_lookup_errors_suggest_a_name():
         get_spec("fast-vggt")
     with pytest.raises(ValueError, match="unknown encoder 'sitt' \\(did you mean 'sit'\\?\\)"):
         EncoderConfig.from_dict({"name": "sitt"})
+
+
+@pytest.mark.parametrize("name", _names())
+def test_bf16_weights_take_fp32_images(name, tiny_folder, monkeypatch):
+    """The deployed bf16 path (`bench latency --dtype bf16`, eval/serve `--dtype bf16`) hands every encoder
+    float [0, 1] frames: each must bring them to its weights' dtype itself."""
+    from robot_dift.policy.inference import cast_module
+
+    torch.manual_seed(0)
+    encoder = cast_module(build_encoder(_config(name, tiny_folder, monkeypatch)).freeze(), torch.bfloat16)
+    with torch.inference_mode():
+        out = encoder(_images(), ["push the button", "open the drawer"])
+    assert out and all(t.is_floating_point() and torch.isfinite(t.float()).all() for t in out.values())

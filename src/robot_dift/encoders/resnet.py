@@ -108,8 +108,10 @@ class ResNetEncoder(Encoder):
         return {"res4": 8 * w, "res3": 4 * w, "res2": 2 * w, "res1": w}  # coarse (stride 32) to fine (4)
 
     def encode_inputs(self, images: torch.Tensor) -> torch.Tensor:
+        """[0, 1] (N, 3, H, W) -> ImageNet-normalised, in the weights' dtype (normalised in fp32)."""
         check_images_unit(images)
-        return (images - self.mean) / self.std  # (N, 3, H, W)
+        x = (images.float() - self.mean.float()) / self.std.float()
+        return x.to(self.stem[0].weight.dtype)  # (N, 3, H, W)
 
     def forward_inputs(
         self,
