@@ -172,6 +172,7 @@ def test_distill_trains_resumes_and_its_export_reloads(frames_file, tmp_path, ti
     straight = distill_latent_encoder(cfg(4, tmp_path / "b"), progress=False)
     assert resumed["held_out"] == pytest.approx(straight["held_out"], rel=1e-5)  # resume == uninterrupted
     assert set(resumed["map_cosine"]) >= {"us3", "us6", "us8"} and -1 <= resumed["map_cosine"]["us8"] <= 1
+    assert set(resumed["map_cosine"]["between_frames"]) == {"us3", "us6", "us8"}  # the scale to read it by
     assert set(resumed["encoder_cpu_ms_2_frames"]) == {"vae/fp32", "vae/bf16", "tiny/fp32", "tiny/bf16"}
     # the export reloads and gives identical latents to the job's own model
     from robot_dift.latent.distill import DistillJob

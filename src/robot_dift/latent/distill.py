@@ -383,7 +383,15 @@ class DistillJob:
         )
         z_vae = self.targets[torch.from_numpy(val[:n])]
         cos = map_cosines(components.unet, text, pred_val[:n], z_vae, self.config.compare_maps)
-        return {"frames": n, "timestep": STUDENT_TIMESTEP, "prompt": "each frame's caption", **cos}
+        # the scale to read it against: the same cosine between the VAE latents of two different frames
+        other = map_cosines(components.unet, text, z_vae.roll(n // 2, 0), z_vae, self.config.compare_maps)
+        return {
+            "frames": n,
+            "timestep": STUDENT_TIMESTEP,
+            "prompt": "each frame's caption",
+            **cos,
+            "between_frames": other,
+        }
 
     def export(self, report: dict[str, Any]) -> Path:
         model = self.accelerator.unwrap_model(self.model)
