@@ -92,10 +92,20 @@ def test_spec_errors_name_the_field_before_any_work():
             "budgets: unknown field 'stage2_step' \\(did you mean 'stage2_steps'\\?\\)",
         ),
         ({"tasks": {"target": ["handle-press-v3"], "pretrain": ["handle-press-v3"]}}, "disjoint"),
+        ({"budgets": {"stage1_budget_s": -5}}, "budgets: stage1_budget_s=-5 must be a positive number"),
+        ({"budgets": {"finetune_budget_s": "10 min"}}, "finetune_budget_s='10 min'.*\"none\""),
     ]
     for changes, match in cases:
         with pytest.raises(SpecError, match=match):
             parse_spec(_spec(**changes))
+
+
+def test_budgets_are_steps_only_unless_a_spec_sets_a_cap():
+    assert parse_spec(_spec()).budgets.stage1_budget_s is None
+    assert parse_spec(_spec(budgets={"stage1_budget_s": "none"})).budgets.stage1_budget_s is None
+    assert parse_spec(_spec(budgets={"stage1_budget_s": 90})).budgets.stage1_budget_s == 90
+    for name in ("table1", "table2", "table2b", "cpu-table1", "cpu-table2"):  # steps-matched Stage I
+        assert load_spec(name).budgets.stage1_budget_s is None, name
 
 
 def test_shipped_specs_parse_and_plan(tmp_path):

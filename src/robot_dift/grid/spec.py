@@ -11,7 +11,9 @@
     [standins]  teacher_budget_s, dino_budget_s, latent_budget_s, random_frames  (CPU scale: the project's own
                 teachers), sd_source, dino_source, latent_source (paper scale: weights the user has)
     [budgets]   stage1_steps, stage1_batch, stage1_budget_s, stage2_steps, stage2_batch, stage2_budget_s,
-                finetune_budget_s, policy_lr, noise_samples, ddim_steps
+                finetune_budget_s, policy_lr, noise_samples, ddim_steps. The *_budget_s fields are wall-clock
+                caps, off by default ("none" in TOML, which has no null): a cap makes the step count depend on
+                the machine and its load, so a comparison is steps-matched unless a spec says otherwise.
     [eval]      episodes, max_steps, seed, batch_episodes
     [[arms]]
     name = "robot-dift"                # the row label
@@ -62,7 +64,7 @@ def _build(cls, where: str, data: dict):
     _check_keys(where, data, [f.name for f in fields(cls)])
     try:
         return cls(**data)
-    except TypeError as err:
+    except (TypeError, ValueError) as err:
         raise SpecError(f"{where}: {err}") from None
 
 
@@ -160,14 +162,26 @@ class Standins:
 class Budgets:
     stage1_steps: int = 150
     stage1_batch: int = 16
-    stage1_budget_s: float | None = 240.0
+    stage1_budget_s: float | None = None  # None: the step count alone (the same for every arm)
     stage2_steps: int = 2000
     stage2_batch: int = 32
-    stage2_budget_s: float | None = None  # None: the step count alone (the same for every arm)
-    finetune_budget_s: float | None = None  # direct fine-tuning: None = Stage I + Stage II of the arm's time
+    stage2_budget_s: float | None = None
+    finetune_budget_s: float | None = (
+        None  # direct fine-tuning: None = stage2_steps steps of the Stage I recipe
+    )
     policy_lr: float = 1e-3
     noise_samples: int = 4
     ddim_steps: int = 8
+
+    def __post_init__(self):
+        for f in ("stage1_budget_s", "stage2_budget_s", "finetune_budget_s"):
+            value = getattr(self, f)
+            if isinstance(value, str) and value.lower() == "none":
+                object.__setattr__(self, f, None)  # TOML has no null
+            elif value is not None and (
+                isinstance(value, bool) or not isinstance(value, int | float) or value <= 0
+            ):
+                raise ValueError(f'{f}={value!r} must be a positive number of seconds or "none" (no cap)')
 
 
 @dataclass(frozen=True)
