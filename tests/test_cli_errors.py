@@ -176,6 +176,12 @@ CASES = [
     ("quickstart: unknown task", ["quickstart", "--target-tasks", "nope-v3", "--dry-run"], "nope-v3"),
     ("grid: unknown spec", ["grid", "--spec", "cpu-tabel1"], "cpu-tabel1"),
     ("grid: bad spec", ["grid", "--spec", "{root}/bad.toml", "--dry-run"], "dinov9"),
+    ("grid: bad seeds", ["grid", "--spec", "cpu-table1", "--seeds", "0,7", "--dry-run"], "--seeds"),
+    (
+        "grid: missing latency file",
+        ["grid", "--spec", "cpu-table1", "--out", "{root}/g", "--latency", "{root}/nope.json"],
+        "nope.json",
+    ),
     (
         "diagnose: unknown encoder",
         ["diagnose", "correspondence", "--encoders", "encoder:dinov9", "--out", "{root}/dg"],

@@ -168,7 +168,7 @@ def test_seeds_subset_plans_only_those_seeds_with_the_same_job_names(tmp_path):
     assert parse_seeds(None, spec.seeds) == spec.seeds
     assert parse_seeds("2,0", spec.seeds) == (2, 0)
     for bad in ("5", "0,0", "x", ""):
-        with pytest.raises(SystemExit, match="--seeds"):
+        with pytest.raises(ValueError, match="--seeds"):
             parse_seeds(bad, spec.seeds)
     full = GridPlan(spec, tmp_path)
     first = GridPlan(dataclasses.replace(spec, seeds=(0,)), tmp_path)

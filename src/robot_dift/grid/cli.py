@@ -24,7 +24,7 @@ from collections import Counter
 from pathlib import Path
 
 from robot_dift.grid.plan import GridPlan
-from robot_dift.grid.report import report_dir, write_report
+from robot_dift.grid.report import read_latency, report_dir, write_report
 from robot_dift.grid.runner import GridRunner, write_status
 from robot_dift.grid.spec import load_spec
 
@@ -55,10 +55,10 @@ def parse_seeds(text: str | None, spec_seeds: tuple[int, ...]) -> tuple[int, ...
     try:
         seeds = tuple(int(s) for s in text.split(",") if s.strip())
     except ValueError:
-        raise SystemExit(f"--seeds: {text!r} is not a comma-separated list of integers") from None
+        raise ValueError(f"--seeds: {text!r} is not a comma-separated list of integers") from None
     unknown = [s for s in seeds if s not in spec_seeds]
     if not seeds or unknown or len(set(seeds)) != len(seeds):
-        raise SystemExit(
+        raise ValueError(
             f"--seeds: {text!r} must name distinct seeds of the spec, which has {list(spec_seeds)}"
         )
     return seeds
@@ -75,10 +75,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.report:
         write_report(full, args.latency)
-        print(
-            (report_dir(full) / "results.md").read_text()
-        )  # incomplete cells are listed there, not an error
+        # incomplete cells are listed in the report, not an error
+        print((report_dir(full) / "results.md").read_text())
         return 0
+    read_latency(args.latency)  # a bad --latency file fails now, not at the first finished cell
     root.mkdir(parents=True, exist_ok=True)
     print_plan(plan, args.lanes)
     runner = GridRunner(plan, args.lanes, on_cell=lambda: write_report(full, args.latency))
