@@ -159,6 +159,24 @@ def test_latency_column_reads_each_arms_bench_row(tmp_path):
         read_latency(str(a))
 
 
+def test_several_specs_run_as_one_seed_major_plan(tmp_path):
+    from robot_dift.grid.plan import UnionPlan, _seed_rank
+
+    t1, t2 = (GridPlan(load_spec(n), tmp_path) for n in ("cpu-table1", "cpu-table2"))
+    union = UnionPlan([t1, t2])
+    assert set(union.jobs) == set(t1.jobs) | set(t2.jobs)  # the shared arm's jobs once
+    ranks = [_seed_rank(n, [0, 1, 2]) for n in union.jobs]
+    assert ranks == sorted(ranks)  # prerequisites, then every spec's seed 0, then seed 1, ...
+    first_seed1 = ranks.index(1)
+    assert {n for n in list(union.jobs)[:first_seed1] if n.startswith("eval/")} >= {
+        n for n in t2.jobs if n.startswith("eval/") and "/seed0/" in n
+    }
+    for name, job in union.jobs.items():  # every dependency is in the plan
+        assert all(d in union.jobs for d in job.deps), name
+    with pytest.raises(ValueError, match="share one root"):
+        UnionPlan([t1, GridPlan(load_spec("cpu-table2"), tmp_path / "other")])
+
+
 def test_seeds_subset_plans_only_those_seeds_with_the_same_job_names(tmp_path):
     import dataclasses
 

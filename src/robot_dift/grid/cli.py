@@ -4,6 +4,7 @@
     robot-dift grid --spec cpu-table1 --out runs/grid    # run (re-run the same command to resume)
     robot-dift grid --spec cpu-table1 --out runs/grid --report --latency docs/measured/latency_paper_cpu.json
     robot-dift grid --spec cpu-table2 --out runs/grid --seeds 0   # a first look: one seed of every arm
+    robot-dift grid --spec cpu-table1 --spec cpu-table2 --out runs/grid   # both, one runner, lanes shared
     robot-dift grid --spec my_grid.toml --lanes 8        # on a bigger machine
 
 `--spec` takes a TOML file or the name of a shipped spec (table1, table2 at paper scale;
@@ -14,6 +15,8 @@ whole arms) are built once. Finished jobs are never recomputed; deleting a cell'
 spec's training seeds (the plan is seed-major anyway; this lets one spec's first seed land before
 another spec's later seeds); the report always covers every seed of the spec found on disk. Each
 spec's report (results.json, results.md, forest.png) goes to `<out>/reports/<spec name>/`.
+Several `--spec` run together on one `--out` (one runner per root): their jobs once each, seed-major
+across the specs, so a lane one spec cannot use (its next job waits on another) runs the other's.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import dataclasses
 from collections import Counter
 from pathlib import Path
 
-from robot_dift.grid.plan import GridPlan
+from robot_dift.grid.plan import GridPlan, UnionPlan
 from robot_dift.grid.report import read_latency, report_dir, write_report
 from robot_dift.grid.runner import GridRunner, write_status
 from robot_dift.grid.spec import load_spec
@@ -65,27 +68,48 @@ def parse_seeds(text: str | None, spec_seeds: tuple[int, ...]) -> tuple[int, ...
 
 
 def run(args: argparse.Namespace) -> int:
-    spec = load_spec(args.spec)
-    root = Path(args.out or Path("runs/grid") / spec.name)
-    full = GridPlan(spec, root)  # the report always reads every seed on disk
-    seeds = parse_seeds(args.seeds, spec.seeds)
-    plan = full if seeds == spec.seeds else GridPlan(dataclasses.replace(spec, seeds=seeds), root)
+    specs = [load_spec(name) for name in args.spec]
+    names = [spec.name for spec in specs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--spec: {names} names a spec twice")
+    if len(specs) > 1 and not args.out:
+        raise ValueError(f"--spec {' --spec '.join(args.spec)}: several specs run on one root; give --out")
+    root = Path(args.out or Path("runs/grid") / specs[0].name)
+    fulls = [GridPlan(spec, root) for spec in specs]  # the reports always read every seed on disk
+    plans = []
+    for spec, full in zip(specs, fulls, strict=True):
+        seeds = parse_seeds(args.seeds, spec.seeds)
+        plans.append(full if seeds == spec.seeds else GridPlan(dataclasses.replace(spec, seeds=seeds), root))
+    plan = plans[0] if len(plans) == 1 else UnionPlan(plans)
+
+    def report() -> None:
+        for full in fulls:
+            write_report(full, args.latency)
+
     if args.dry_run:
-        print_plan(plan, args.lanes)
+        for p in plans:
+            print_plan(p, args.lanes)
+        if len(plans) > 1:
+            e = plan.estimate(args.lanes)
+            print(
+                f"together: {e['jobs']} jobs to run: ~{e['wall_seconds_estimate'] / 3600:.1f} h in {args.lanes} lane(s)"
+            )
         return 0
     if args.report:
-        write_report(full, args.latency)
-        # incomplete cells are listed in the report, not an error
-        print((report_dir(full) / "results.md").read_text())
+        report()
+        for full in fulls:  # incomplete cells are listed in the report, not an error
+            print((report_dir(full) / "results.md").read_text())
         return 0
     read_latency(args.latency)  # a bad --latency file fails now, not at the first finished cell
     root.mkdir(parents=True, exist_ok=True)
-    print_plan(plan, args.lanes)
-    runner = GridRunner(plan, args.lanes, on_cell=lambda: write_report(full, args.latency))
+    for p in plans:
+        print_plan(p, args.lanes)
+    runner = GridRunner(plan, args.lanes, on_cell=report)
     status = runner.run()
-    write_status(root, {"spec": spec.name, "seeds": list(seeds), **status})
-    write_report(full, args.latency)
-    print((report_dir(full) / "results.md").read_text())
+    write_status(root, {"specs": names, "seeds": args.seeds or "all", **status})
+    report()
+    for full in fulls:
+        print((report_dir(full) / "results.md").read_text())
     if status["failed"]:
         print(f"{len(status['failed'])} job(s) failed: {', '.join(status['failed'])}; see {root / 'logs'}")
         return 1
@@ -99,7 +123,12 @@ def register_cli(subparsers) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--spec", required=True, help="a grid TOML file or a shipped spec name (e.g. cpu-table1)")
+    p.add_argument(
+        "--spec",
+        required=True,
+        action="append",
+        help="a grid TOML file or a shipped spec name (e.g. cpu-table1); repeat to run several on one --out",
+    )
     p.add_argument("--out", help="grid root (default runs/grid/<spec name>); specs may share one")
     p.add_argument("--lanes", type=int, default=2, help="jobs run in parallel, one core each (default 2)")
     p.add_argument(

@@ -364,6 +364,47 @@ class GridPlan:
         return [j for j in self.jobs.values() if not j.done(self.root)]
 
     def estimate(self, lanes: int) -> dict[str, float]:
-        todo = self.pending()
-        lane_s = sum(j.estimate_s * j.lanes for j in todo)
-        return {"jobs": len(todo), "lane_seconds": lane_s, "wall_seconds_estimate": lane_s / max(1, lanes)}
+        return _estimate(self.pending(), lanes)
+
+
+def _estimate(todo: list[Job], lanes: int) -> dict[str, float]:
+    lane_s = sum(j.estimate_s * j.lanes for j in todo)
+    return {"jobs": len(todo), "lane_seconds": lane_s, "wall_seconds_estimate": lane_s / max(1, lanes)}
+
+
+def _seed_rank(name: str, seeds: list[int]) -> int:
+    """-1 for a job no seed owns (demos, stand-ins), else the seed's place in `seeds`."""
+    for part in name.split("/"):
+        if part.startswith("seed") and part[4:].isdigit():
+            return seeds.index(int(part[4:]))
+    return -1
+
+
+class UnionPlan:
+    """Several specs' plans on one root, run by one runner (one lock per root): their jobs, each once,
+    seed-major across the specs (every spec's seed k before any spec's seed k+1), so a lane that one
+    spec cannot use (its next job waits on a dependency) runs another spec's job."""
+
+    def __init__(self, plans: list[GridPlan]):
+        roots = {p.root for p in plans}
+        if len(roots) != 1:
+            raise ValueError(f"specs run together share one root; got {sorted(map(str, roots))}")
+        self.plans, self.root = plans, plans[0].root
+        seeds = list(dict.fromkeys(s for p in plans for s in p.spec.seeds))
+        order: list[tuple[int, int, int, Job]] = []
+        seen: dict[str, Job] = {}
+        for i, plan in enumerate(plans):
+            for j, job in enumerate(plan.jobs.values()):
+                if job.name in seen:
+                    if seen[job.name].params != job.params:  # names hash the params: cannot happen
+                        raise ValueError(f"job {job.name} differs between specs")
+                    continue
+                seen[job.name] = job
+                order.append((_seed_rank(job.name, seeds), i, j, job))
+        self.jobs: dict[str, Job] = {job.name: job for *_, job in sorted(order, key=lambda t: t[:3])}
+
+    def pending(self) -> list[Job]:
+        return [j for j in self.jobs.values() if not j.done(self.root)]
+
+    def estimate(self, lanes: int) -> dict[str, float]:
+        return _estimate(self.pending(), lanes)
