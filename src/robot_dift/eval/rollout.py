@@ -270,6 +270,48 @@ def _distributed():
 
 
 # ---------------------------------------------------------------------------- the API
+def _run_pending(
+    pending: list[tuple[str, int]],
+    config: EvalConfig,
+    policy_factory: PolicyFactory,
+    device: str | None,
+    finish: Callable[[list[tuple[dict, dict]]], None],
+) -> None:
+    """Run the (task, episode) jobs, in this process (workers=1) or a spawned pool, handing each
+    finished batch of (record, policy info) to `finish` as it lands."""
+    if not pending:
+        return
+    if config.workers == 1:
+        _WORKER.clear()
+        _WORKER["policy"] = load_policy_checked(policy_factory, device, config.dtype)
+        _WORKER["envs"] = {}
+        try:  # in this process: each record is written (and counted) as its episode ends
+            for result in iter_jobs(pending, config):
+                finish([result])
+        finally:
+            _close_worker()
+        return
+    chunk = chunk_size(len(pending), config.workers, config.batch_episodes)  # records stream back per chunk
+    ctx = _workers.mp_context("spawn")
+    with (
+        _workers.worker_environment(1),
+        ProcessPoolExecutor(
+            config.workers,
+            mp_context=ctx,
+            initializer=_worker_init,
+            initargs=(policy_factory, device, 1, config.dtype),
+        ) as pool,
+    ):
+        chunks = [pending[i : i + chunk] for i in range(0, len(pending), chunk)]
+        in_flight = set()
+        while chunks or in_flight:
+            while chunks and len(in_flight) < 2 * config.workers:  # bounded: results stream in
+                in_flight.add(pool.submit(run_jobs, chunks.pop(0), config))
+            finished, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                finish(fut.result())
+
+
 def evaluate(
     policy_factory: PolicyFactory,
     tasks: Sequence[str],
@@ -350,36 +392,8 @@ def evaluate(
             bar.update(1)
         bar.set_postfix(success=f"{successes}/{bar.n}")
 
-    chunk = chunk_size(len(pending), config.workers, config.batch_episodes)  # records stream back per chunk
     try:
-        if pending and config.workers == 1:
-            _WORKER.clear()
-            _WORKER["policy"] = load_policy_checked(policy_factory, device, config.dtype)
-            _WORKER["envs"] = {}
-            try:  # in this process: each record is written (and counted) as its episode ends
-                for result in iter_jobs(pending, config):
-                    finish([result])
-            finally:
-                _close_worker()
-        elif pending:
-            ctx = _workers.mp_context("spawn")
-            with (
-                _workers.worker_environment(1),
-                ProcessPoolExecutor(
-                    config.workers,
-                    mp_context=ctx,
-                    initializer=_worker_init,
-                    initargs=(policy_factory, device, 1, config.dtype),
-                ) as pool,
-            ):
-                chunks = [pending[i : i + chunk] for i in range(0, len(pending), chunk)]
-                in_flight = set()
-                while chunks or in_flight:
-                    while chunks and len(in_flight) < 2 * config.workers:  # bounded: results stream in
-                        in_flight.add(pool.submit(run_jobs, chunks.pop(0), config))
-                    finished, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        finish(fut.result())
+        _run_pending(pending, config, policy_factory, device, finish)
     finally:
         bar.close()
         writer.close()
