@@ -1,0 +1,37 @@
+"""Print the per-arm table docs/grid.md shows, from a grid report's results.json (no number by hand).
+
+    python docs/measured/grid/seed_table.py docs/measured/grid/cpu-table1/results.json
+"""
+
+import json
+import sys
+
+r = json.load(open(sys.argv[1]))
+tasks = list(dict.fromkeys(c["task"] for c in r["cells"]))
+cells = {}
+for c in r["cells"]:  # pooled over the seeds present
+    s, e = cells.get((c["arm"], c["task"]), (0, 0))
+    cells[(c["arm"], c["task"])] = (s + c["successes"], e + c["episodes"])
+
+
+def diff(a, key):
+    d = (a.get("vs_reference") or {}).get(key)
+    return "reference" if not d else f"{d['diff']:+.2f} [{d['ci95'][0]:+.2f}, {d['ci95'][1]:+.2f}]"
+
+
+def rate(arm, t):
+    if (arm, t) not in cells:
+        return "-"
+    s, e = cells[(arm, t)]
+    return f"{s}/{e} = {s / e:.2f}"
+
+
+print("| arm | " + " | ".join(tasks) + " | average | contact avg | average - reference [95%] | contact - reference [95%] |")
+print("|---|" + "---|" * (len(tasks) + 4))
+for arm, a in r["arms"].items():
+    if a.get("average") is None:
+        continue
+    row = [rate(arm, t) for t in tasks]
+    avg, con = a["average"], a["contact_sensitive_average"]
+    print(f"| {arm} | " + " | ".join(row) + f" | {avg:.2f} | {con:.2f} | {diff(a, 'average')} | "
+          f"{diff(a, 'contact_sensitive_average')} |")
