@@ -291,3 +291,39 @@ def test_the_grid_distils_a_latent_encoder_for_an_arm_without_one(frames_file, t
         assert not [j for j in plan.jobs.values() if j.kind == "latent"]
         (stage1,) = [j for j in plan.jobs.values() if j.name.startswith("stage1/")]
         assert stage1.params["encoder_fields"]["latent_encoder_source"] == source
+
+
+def test_swap_latent_encoder_into_a_trained_policy(tmp_path, taesd_folder, tiny_folder):
+    """`swap-latent-encoder`: the same Student, FPN, readout and head; z0 from the tiny encoder, which the
+    new policy carries in encoder/latent_encoder/; it reloads and plans; clear errors otherwise."""
+    from helpers import tiny_obs, tiny_policy
+
+    from robot_dift.cli import main
+    from robot_dift.latent.swap import swap_latent_encoder
+    from robot_dift.policy import load_policy
+
+    torch.manual_seed(0)
+    policy = tiny_policy(encoder_source=str(tiny_folder))
+    policy.save_pretrained(tmp_path / "p")
+    out = swap_latent_encoder(tmp_path / "p", taesd_folder, tmp_path / "p_tiny")
+    assert (out / "encoder" / LATENT_ENCODER_DIR / "config.json").is_file()
+    before, after = load_policy(tmp_path / "p"), load_policy(out)
+    assert after.config.encoder.latent_encoder == "tiny" and isinstance(
+        after.encoder.latents, TinyLatentEncoder
+    )
+    own = {k: v for k, v in before.state_dict().items() if not k.startswith("encoder.latents.")}
+    new = after.state_dict()
+    assert all(torch.equal(v, new[k]) for k, v in own.items())  # nothing trained changed
+    obs = tiny_obs(b=1)
+    actions = after.predict_action_chunk(obs, torch.Generator().manual_seed(0))
+    assert actions.shape == (1, after.n_action_steps, after.action_dim) and torch.isfinite(actions).all()
+    with pytest.raises(ValueError, match="already makes z0 with a tiny latent encoder"):
+        swap_latent_encoder(out, taesd_folder, tmp_path / "again")
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        swap_latent_encoder(tmp_path / "p", taesd_folder, out)
+    resnet = tiny_policy("resnet18-gn", "native")
+    resnet.save_pretrained(tmp_path / "r")
+    with pytest.raises(ValueError, match="'resnet18-gn' has no latent encoder to swap"):
+        swap_latent_encoder(tmp_path / "r", taesd_folder, tmp_path / "r_tiny")
+    assert main(["swap-latent-encoder", "--policy", str(tmp_path / "nope"), "--latent-encoder", "x", "--out",
+                 str(tmp_path / "o")]) == 2  # fmt: skip

@@ -40,6 +40,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "robot_dift.latent.cli",
         "distil a fast TAESD-style latent encoder from the VAE",
     ),
+    "swap-latent-encoder": (
+        "robot_dift.latent.cli",
+        "put a fast latent encoder into a trained Robot-DIFT policy (no retraining)",
+    ),
 }
 
 

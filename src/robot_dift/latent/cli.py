@@ -14,6 +14,7 @@ import argparse
 import json
 
 from robot_dift.latent import distill as D
+from robot_dift.latent import swap
 
 
 def _config(args: argparse.Namespace):
@@ -87,3 +88,25 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT's newest checkpoint")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
+
+    s = subparsers.add_parser(
+        "swap-latent-encoder",
+        help="put a fast latent encoder into a trained Robot-DIFT policy (no retraining)",
+        description=swap.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    s.add_argument("--policy", required=True, help="a saved Robot-DIFT policy folder (or hub id)")
+    s.add_argument(
+        "--latent-encoder",
+        required=True,
+        help="a `distill-latent-encoder` run folder, an AutoencoderTiny (TAESD) folder, or a hub id",
+    )
+    s.add_argument("--out", required=True, help="the new policy folder")
+    s.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    s.set_defaults(func=run_swap)
+
+
+def run_swap(args: argparse.Namespace) -> int:
+    out = swap.swap_latent_encoder(args.policy, args.latent_encoder, args.out, overwrite=args.overwrite)
+    print(f"wrote {out} (latent_encoder=tiny from {args.latent_encoder})")
+    return 0
