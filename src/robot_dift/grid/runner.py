@@ -112,7 +112,11 @@ class GridRunner:
                 if rc == 0 and job.done(self.root):
                     done.add(name)
                     self._record_timing(job, started, load_start)
-                    _log(f"done {name} in {time.perf_counter() - started:.0f} s ({len(done)}/{len(jobs)})")
+                    left = sum(jobs[n].estimate_s * jobs[n].lanes for n in (*todo, *running)) / self.lanes
+                    _log(
+                        f"done {name} in {time.perf_counter() - started:.0f} s ({len(done)}/{len(jobs)}; "
+                        f"~{left / 3600:.1f} h left by the plan's estimate)"
+                    )
                     if job.cells and self.on_cell is not None:
                         self.on_cell()
                 else:
