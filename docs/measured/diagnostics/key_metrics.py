@@ -1,6 +1,6 @@
 """The per-source metrics docs/diagnostics.md tabulates, from a `diagnose all` folder (no number by hand).
 
-    python docs/measured/diagnostics/key_metrics.py docs/measured/diagnostics/cpu-grid-seed0-steps [SOURCE ...]
+python docs/measured/diagnostics/key_metrics.py docs/measured/diagnostics/cpu-grid-seed0-steps [SOURCE ...]
 """
 
 import json
@@ -8,8 +8,10 @@ import sys
 from pathlib import Path
 
 folder = Path(sys.argv[1])
-kinds = {k: json.loads((folder / f"{k}.json").read_text())["encoders"] for k in
-         ("sensitivity", "correspondence", "perturbation", "cka", "entropy", "caption", "attention")}
+kinds = {
+    k: json.loads((folder / f"{k}.json").read_text())["encoders"]
+    for k in ("sensitivity", "correspondence", "perturbation", "cka", "entropy", "caption", "attention")
+}
 sources = sys.argv[2:] or list(kinds["sensitivity"])
 metrics = [
     ("sensitivity", "intra_similarity", "intra-object similarity"),

@@ -1,6 +1,6 @@
 """Print the per-arm table docs/grid.md shows, from a grid report's results.json (no number by hand).
 
-    python docs/measured/grid/seed_table.py docs/measured/grid/cpu-table1/results.json
+python docs/measured/grid/seed_table.py docs/measured/grid/cpu-table1/results.json
 """
 
 import json
@@ -26,12 +26,18 @@ def rate(arm, t):
     return f"{s}/{e} = {s / e:.2f}"
 
 
-print("| arm | " + " | ".join(tasks) + " | average | contact avg | average - reference [95%] | contact - reference [95%] |")
+print(
+    "| arm | "
+    + " | ".join(tasks)
+    + " | average | contact avg | average - reference [95%] | contact - reference [95%] |"
+)
 print("|---|" + "---|" * (len(tasks) + 4))
 for arm, a in r["arms"].items():
     if a.get("average") is None:
         continue
     row = [rate(arm, t) for t in tasks]
     avg, con = a["average"], a["contact_sensitive_average"]
-    print(f"| {arm} | " + " | ".join(row) + f" | {avg:.2f} | {con:.2f} | {diff(a, 'average')} | "
-          f"{diff(a, 'contact_sensitive_average')} |")
+    print(
+        f"| {arm} | " + " | ".join(row) + f" | {avg:.2f} | {con:.2f} | {diff(a, 'average')} | "
+        f"{diff(a, 'contact_sensitive_average')} |"
+    )

@@ -1,8 +1,16 @@
-import torch, numpy as np
+"""The scale for the distilled latent encoder's map cosine: the same cosine between two different frames'
+VAE latents, and for isotropic noise of the tiny encoder's energy (8.4 %). Run from the repository root:
+
+    python docs/measured/latent/calibrate_map_cosine.py      # needs the grid's teacher and latent jobs
+"""
+
+import torch
 from safetensors.torch import load_file
+
 from robot_dift.backbone.sd import load_sd_components
-from robot_dift.latent.distill import map_cosines
 from robot_dift.backbone.text import CachedTextEncoder
+from robot_dift.latent.distill import map_cosines
+
 torch.set_num_threads(1)
 z = load_file("runs/grid/standins/latent-796514b4/targets.safetensors")["z0"]
 print(z.shape)

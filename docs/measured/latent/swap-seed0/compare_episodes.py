@@ -1,6 +1,6 @@
 """Episode-by-episode comparison of the swapped policy's evaluation with the grid's cells of the policy it came from.
 
-    python docs/measured/latent/swap-seed0/compare_episodes.py runs/swap/eval-seed0 runs/grid/eval/robot-dift-21b2c00a/seed0
+python docs/measured/latent/swap-seed0/compare_episodes.py runs/swap/eval-seed0 runs/grid/eval/robot-dift-21b2c00a/seed0
 """
 
 import json
