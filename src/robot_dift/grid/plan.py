@@ -33,9 +33,8 @@ from robot_dift.encoders import get_spec
 from robot_dift.grid.spec import Arm, GridSpec
 from robot_dift.train.config import DataConfig
 
-_NOISE_DRAWS = {f.name: f.default for f in fields(DataConfig)}[
-    "noise_draws"
-]  # cached per frame (stochastic encoders)
+# noise draws cached per frame (stochastic encoders)
+_NOISE_DRAWS = {f.name: f.default for f in fields(DataConfig)}["noise_draws"]
 
 # Time estimates (`--dry-run`), per lane (one core), measured in the CPU pilot
 # (docs/measured/grid/pilot.md) at 64 px, two cameras, machine load about 4 on 2 cores:

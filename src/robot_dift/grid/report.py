@@ -50,7 +50,7 @@ def latency_row(encoder: str, options: dict) -> str | None:
     Robot-DIFT family with `latent_encoder = "tiny"` by the fast-latent row)."""
     if encoder == "dift":
         return f"dift_n{options.get('ensemble_size', 1)}"
-    if options.get("latent_encoder") == "tiny" and encoder in ("robot-dift", "dift-clean"):
+    if options.get("latent_encoder") == "tiny" and encoder == "robot-dift":
         return "robot_dift_tiny_latents"
     return LATENCY_ROWS.get(encoder)
 

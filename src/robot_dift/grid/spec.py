@@ -152,10 +152,10 @@ class Standins:
     random_frames: int = 600
     sd_source: str | None = None  # paper scale: SD2.1 (no teacher is trained)
     dino_source: str | None = None  # paper scale: DINOv2 weights (no stand-in is trained)
-    latent_budget_s: float = 600.0  # the fast latent encoder distilled from the teacher's VAE (arms with
-    latent_source: str | None = (
-        None  # latent_encoder = "tiny" and no latent_encoder_source); or a TAESD folder
-    )
+    # the fast latent encoder distilled from the teacher's VAE (arms with latent_encoder = "tiny" and no
+    # latent_encoder_source): its budget, or a TAESD folder to use instead
+    latent_budget_s: float = 600.0
+    latent_source: str | None = None
 
 
 @dataclass(frozen=True)
@@ -166,9 +166,8 @@ class Budgets:
     stage2_steps: int = 2000
     stage2_batch: int = 32
     stage2_budget_s: float | None = None
-    finetune_budget_s: float | None = (
-        None  # direct fine-tuning: None = stage2_steps steps of the Stage I recipe
-    )
+    # direct fine-tuning: None = stage2_steps steps of the Stage I recipe
+    finetune_budget_s: float | None = None
     policy_lr: float = 1e-3
     noise_samples: int = 4
     ddim_steps: int = 8

@@ -15,7 +15,7 @@ import json
 import os
 from pathlib import Path
 
-TINY_CAPABLE = ("robot-dift", "dift-clean")  # encoders whose z0 may come from the tiny latent encoder
+TINY_CAPABLE = ("robot-dift",)  # encoders with a `latent_encoder` option (RobotDiftConfig)
 
 
 def swap_latent_encoder(
