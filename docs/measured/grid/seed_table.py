@@ -8,10 +8,7 @@ import sys
 
 r = json.load(open(sys.argv[1]))
 tasks = list(dict.fromkeys(c["task"] for c in r["cells"]))
-cells = {}
-for c in r["cells"]:  # pooled over the seeds present
-    s, e = cells.get((c["arm"], c["task"]), (0, 0))
-    cells[(c["arm"], c["task"])] = (s + c["successes"], e + c["episodes"])
+pooled = {(row["arm"], row["task"]): row for row in r["arm_task"]}  # the report pools the seeds present
 
 
 def diff(a, key):
@@ -20,10 +17,8 @@ def diff(a, key):
 
 
 def rate(arm, t):
-    if (arm, t) not in cells:
-        return "-"
-    s, e = cells[(arm, t)]
-    return f"{s}/{e} = {s / e:.2f}"
+    row = pooled.get((arm, t))
+    return "-" if row is None else f"{row['successes']}/{row['episodes']} = {row['rate']:.2f}"
 
 
 print(

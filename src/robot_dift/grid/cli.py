@@ -45,10 +45,12 @@ def print_plan(plan: GridPlan, lanes: int) -> None:
         if kinds[kind]:
             est = sum(j.estimate_s for j in pending if j.kind == kind)
             print(f"  {kind:<8} {kinds[kind]:>4} jobs, {todo[kind]:>4} to run  ~{est / 60:7.1f} lane-min")
+    print(f"  total    {_to_run(plan, lanes)}")
+
+
+def _to_run(plan: GridPlan | UnionPlan, lanes: int) -> str:
     e = plan.estimate(lanes)
-    print(
-        f"  total    {e['jobs']} jobs to run: ~{e['wall_seconds_estimate'] / 3600:.1f} h in {lanes} lane(s)"
-    )
+    return f"{e['jobs']} jobs to run: ~{e['wall_seconds_estimate'] / 3600:.1f} h in {lanes} lane(s)"
 
 
 def parse_seeds(text: str | None, spec_seeds: tuple[int, ...]) -> tuple[int, ...]:
@@ -82,25 +84,23 @@ def run(args: argparse.Namespace) -> int:
         plans.append(full if seeds == spec.seeds else GridPlan(dataclasses.replace(spec, seeds=seeds), root))
     plan = plans[0] if len(plans) == 1 else UnionPlan(plans)
 
+    latency = None if args.dry_run else read_latency(args.latency)  # read once; a bad file fails now
+
     def report() -> None:
         for full in fulls:
-            write_report(full, args.latency)
+            write_report(full, latency)
 
     if args.dry_run:
         for p in plans:
             print_plan(p, args.lanes)
         if len(plans) > 1:
-            e = plan.estimate(args.lanes)
-            print(
-                f"together: {e['jobs']} jobs to run: ~{e['wall_seconds_estimate'] / 3600:.1f} h in {args.lanes} lane(s)"
-            )
+            print(f"together: {_to_run(plan, args.lanes)}")
         return 0
     if args.report:
         report()
         for full in fulls:  # incomplete cells are listed in the report, not an error
             print((report_dir(full) / "results.md").read_text())
         return 0
-    read_latency(args.latency)  # a bad --latency file fails now, not at the first finished cell
     root.mkdir(parents=True, exist_ok=True)
     for p in plans:
         print_plan(p, args.lanes)

@@ -89,7 +89,22 @@ def stage1_key(arm: Arm) -> str:
     return f"{arm.encoder}-{arm.stage1}{opts}"
 
 
-class GridPlan:
+class _PlanViews:
+    """What a runner and `--dry-run` read off a plan: its `jobs` under its `root`."""
+
+    root: Path
+    jobs: dict[str, Job]
+
+    def pending(self) -> list[Job]:
+        return [j for j in self.jobs.values() if not j.done(self.root)]
+
+    def estimate(self, lanes: int) -> dict[str, float]:
+        todo = self.pending()
+        lane_s = sum(j.estimate_s * j.lanes for j in todo)
+        return {"jobs": len(todo), "lane_seconds": lane_s, "wall_seconds_estimate": lane_s / max(1, lanes)}
+
+
+class GridPlan(_PlanViews):
     """The jobs of a spec, rooted at `root`."""
 
     def __init__(self, spec: GridSpec, root: str | Path):
@@ -358,18 +373,6 @@ class GridPlan:
                 )
             )
 
-    # -- views ------------------------------------------------------------------------------------
-    def pending(self) -> list[Job]:
-        return [j for j in self.jobs.values() if not j.done(self.root)]
-
-    def estimate(self, lanes: int) -> dict[str, float]:
-        return _estimate(self.pending(), lanes)
-
-
-def _estimate(todo: list[Job], lanes: int) -> dict[str, float]:
-    lane_s = sum(j.estimate_s * j.lanes for j in todo)
-    return {"jobs": len(todo), "lane_seconds": lane_s, "wall_seconds_estimate": lane_s / max(1, lanes)}
-
 
 def _seed_rank(name: str, seeds: list[int]) -> int:
     """-1 for a job no seed owns (demos, stand-ins), else the seed's place in `seeds`."""
@@ -379,7 +382,7 @@ def _seed_rank(name: str, seeds: list[int]) -> int:
     return -1
 
 
-class UnionPlan:
+class UnionPlan(_PlanViews):
     """Several specs' plans on one root, run by one runner (one lock per root): their jobs, each once,
     seed-major across the specs (every spec's seed k before any spec's seed k+1), so a lane that one
     spec cannot use (its next job waits on a dependency) runs another spec's job."""
@@ -401,9 +404,3 @@ class UnionPlan:
                 seen[job.name] = job
                 order.append((_seed_rank(job.name, seeds), i, j, job))
         self.jobs: dict[str, Job] = {job.name: job for *_, job in sorted(order, key=lambda t: t[:3])}
-
-    def pending(self) -> list[Job]:
-        return [j for j in self.jobs.values() if not j.done(self.root)]
-
-    def estimate(self, lanes: int) -> dict[str, float]:
-        return _estimate(self.pending(), lanes)

@@ -304,8 +304,9 @@ def read_latency(files: str | Sequence[str] | None) -> dict[str, float] | None:
     return latency
 
 
-def write_report(plan: GridPlan, latency_files: str | Sequence[str] | None = None) -> dict:
-    result = collect(plan, read_latency(latency_files))
+def write_report(plan: GridPlan, latency: dict[str, float] | None = None) -> dict:
+    """Rebuild the spec's report from the records; `latency`: `read_latency`'s rows (None: no column)."""
+    result = collect(plan, latency)
     out = report_dir(plan)
     write_json_atomic(out / "results.json", result)
     write_text_atomic(out / "results.md", markdown(result))
