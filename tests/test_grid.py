@@ -106,6 +106,25 @@ def test_budgets_are_steps_only_unless_a_spec_sets_a_cap():
     assert parse_spec(_spec(budgets={"stage1_budget_s": 90})).budgets.stage1_budget_s == 90
     for name in ("table1", "table2", "table2b", "cpu-table1", "cpu-table2"):  # steps-matched Stage I
         assert load_spec(name).budgets.stage1_budget_s is None, name
+    for name in ("cpu-table1", "cpu-table2"):  # stand-ins and fine-tuning by steps: a rebuilt one is the same
+        st, b = load_spec(name).standins, load_spec(name).budgets
+        assert None not in (st.teacher_vae_steps, st.teacher_unet_steps, st.dino_steps, st.latent_steps), name
+        assert st.teacher_budget_s is st.dino_budget_s is st.latent_budget_s is None, name  # no caps
+        assert b.finetune_steps is not None and b.finetune_budget_s is None, name
+    with pytest.raises(SpecError, match="teacher_vae_steps and teacher_unet_steps go together"):
+        parse_spec(_spec(standins={"teacher_vae_steps": 10}))
+    with pytest.raises(SpecError, match="the dino stand-in needs a step count or dino_budget_s"):
+        parse_spec(_spec(standins={"dino_budget_s": "none"}))
+    with pytest.raises(SpecError, match="latent_steps=-1 must be a positive integer"):
+        parse_spec(_spec(standins={"latent_steps": -1}))
+
+
+def test_job_names_do_not_depend_on_the_root(tmp_path):
+    spec = load_spec("cpu-table2")
+    a, b = GridPlan(spec, tmp_path / "a"), GridPlan(spec, "runs/grid")
+    assert list(a.jobs) == list(b.jobs)
+    job = next(j for j in a.jobs.values() if j.kind == "eval")
+    assert job.params["policy"].startswith(str(tmp_path / "a"))  # the job itself runs in its root
 
 
 def test_shipped_specs_parse_and_plan(tmp_path):
@@ -272,3 +291,101 @@ def test_a_partial_grid_reports_how_many_seeds_each_row_counts():
     assert "| seeds counted | 1 | 0 |" in text
     assert "| b | e | s2fpn | none | stage2 | 0 | - |" in text
     assert "3 cells not complete yet" in text
+
+
+def _fake_cell(root, job, successes, settings=None):
+    """A finished evaluation as `evaluate` leaves it: records, the settings they were made with, results."""
+    out = job.out(root)
+    out.mkdir(parents=True, exist_ok=True)
+    n, task = job.params["episodes"], job.params["task"]
+    lines = [json.dumps({"task": task, "episode": i, "success": i < successes}) for i in range(n)]
+    (out / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    keys = {k: job.params[k] for k in ("seed", "max_steps", "policy_name")}
+    (out / "eval_config.json").write_text(json.dumps({**keys, **(settings or {})}))
+    (out / "results.json").write_text(json.dumps({"complete": True, "episodes_found": n}))
+
+
+def _arm_cells(plan, arm, seed):
+    return [
+        j for j in plan.jobs.values() if j.kind == "eval" and j.cells[0][0] == arm and j.cells[0][2] == seed
+    ]
+
+
+def test_pending_skips_training_that_only_finished_cells_need(tmp_path):
+    plan = GridPlan(load_spec("cpu-table1"), tmp_path)
+    everything = {j.name for j in plan.pending()}
+    assert everything == set(plan.jobs)  # an empty root: every job
+    cells = _arm_cells(plan, "robot-dift", 0)
+    train = plan.jobs[cells[0].deps[0]]
+    stage1 = next(d for d in train.deps if d.startswith("stage1/"))
+    for job in cells:
+        _fake_cell(tmp_path, job, 10)
+    todo = {j.name for j in plan.pending()}
+    assert todo == everything - {j.name for j in cells} - {train.name, stage1}  # no checkpoint needed
+    assert any(n.startswith("demos/") for n in todo)  # other arms still need the demonstrations
+    shutil.rmtree(cells[0].out(tmp_path))
+    assert {cells[0].name, train.name, stage1} <= {j.name for j in plan.pending()}  # a lost cell retrains
+    assert {j.name for j in plan.pending(assume_done=frozenset({cells[0].name}))} == todo
+
+
+def test_archive_saves_restores_and_refuses_a_cell_that_does_not_match(tmp_path):
+    from robot_dift.grid.archive import ArchiveError, restorable, restore_cells, save_cells
+    from robot_dift.grid.report import collect
+
+    spec = load_spec("cpu-table1")
+    old, new, archive = (GridPlan(spec, tmp_path / n) for n in ("old", "new", "archive"))
+    cells = _arm_cells(old, "robot-dift", 0) + _arm_cells(old, "dino", 1)
+    for k, job in enumerate(cells):
+        _fake_cell(old.root, job, 5 + k)
+    (old.root / "timings.json").write_text(json.dumps({cells[0].name: {"wall_s": 3.0}, "not/a/job": {}}))
+    assert {j.name for j in save_cells(old, archive.root)} == {j.name for j in cells}
+    assert save_cells(old, archive.root) == []  # nothing changed: nothing rewritten
+    assert json.loads((archive.root / "timings.json").read_text()) == {cells[0].name: {"wall_s": 3.0}}
+    assert {j.name for j in restorable(new, archive.root)} == {j.name for j in cells}
+    assert {j.name for j in restore_cells(new, archive.root)} == {j.name for j in cells}
+    assert restorable(new, archive.root) == []  # the root has them now
+    assert all(j.done(new.root) for j in cells)
+    assert collect(new)["cells"] == collect(old)["cells"] and len(collect(new)["cells"]) == 6
+    assert json.loads((new.root / "timings.json").read_text()) == {cells[0].name: {"wall_s": 3.0}}
+    # the archived cell must match its job: settings and episode count, else it is refused by name
+    fresh = GridPlan(spec, tmp_path / "fresh")
+    _fake_cell(archive.root, cells[1], 5, settings={"max_steps": 7})
+    with pytest.raises(ArchiveError, match=r"max_steps: archived 7 vs spec 250"):
+        restorable(fresh, archive.root)
+    _fake_cell(archive.root, cells[1], 5)
+    results = cells[1].out(archive.root) / "results.json"
+    results.write_text(json.dumps({"complete": True, "episodes_found": 49}))
+    assert cells[1].name not in {j.name for j in restorable(fresh, archive.root)}  # incomplete: not a cell
+    (cells[1].out(archive.root) / "eval_config.json").unlink()
+    results.write_text(json.dumps({"complete": True, "episodes_found": 50}))
+    with pytest.raises(ArchiveError, match="lacks eval_config.json"):
+        restorable(fresh, archive.root)
+
+
+def test_grid_cli_restores_from_an_archive_and_reports(tmp_path, capsys):
+    from robot_dift.cli import main
+    from robot_dift.grid.archive import save_cells
+
+    spec = load_spec("cpu-table1")
+    old = GridPlan(spec, tmp_path / "old")
+    cells = _arm_cells(old, "dino", 0)
+    for job in cells:
+        _fake_cell(old.root, job, 25)
+    save_cells(old, tmp_path / "archive")
+    args = [
+        "grid",
+        "--spec",
+        "cpu-table1",
+        "--out",
+        str(tmp_path / "new"),
+        "--archive",
+        str(tmp_path / "archive"),
+    ]
+    assert main([*args, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "3 cell(s) would be restored" in out and "60 to run" in out  # 63 cells less the archived 3
+    assert not (tmp_path / "new").exists()  # a dry run writes nothing
+    assert main([*args, "--report"]) == 0
+    assert "restored 3 cell(s)" in capsys.readouterr().out
+    result = json.loads((tmp_path / "new" / "reports" / "cpu-table1" / "results.json").read_text())
+    assert {(c["arm"], c["successes"]) for c in result["cells"]} == {("dino", 25)}

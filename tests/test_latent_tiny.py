@@ -270,7 +270,12 @@ def test_the_grid_distils_a_latent_encoder_for_an_arm_without_one(frames_file, t
         "seeds": [0],
         "tasks": {"target": ["button-press-topdown-v3"], "pretrain": ["drawer-close-v3"]},
         "data": {"image_size": 32, "pretrain_dataset": frames_file, "target_dataset": frames_file},
-        "standins": {"sd_source": str(tiny_folder), "latent_budget_s": 0.0, "random_frames": 0},
+        "standins": {
+            "sd_source": str(tiny_folder),
+            "latent_steps": 1,
+            "latent_budget_s": "none",
+            "random_frames": 0,
+        },
         "arms": [arm],
     }
     plan = GridPlan(parse_spec(raw), tmp_path / "root")
@@ -280,7 +285,7 @@ def test_the_grid_distils_a_latent_encoder_for_an_arm_without_one(frames_file, t
     source = stage1.params["encoder_fields"]["latent_encoder_source"]
     assert source == str(latent.out(plan.root) / LATENT_ENCODER_DIR)
     assert not latent.done(plan.root)
-    run_latent(latent.params, latent.out(plan.root))  # a zero budget: one step, then the export
+    run_latent(latent.params, latent.out(plan.root))  # one step, then the export
     assert latent.done(plan.root)
     encoder = build_encoder(resolve_encoder("tiny", latent_encoder="tiny", latent_encoder_source=source))
     assert encoder.encode_inputs(torch.rand(1, 3, 32, 32)).shape[1] == 4

@@ -6,6 +6,7 @@
     robot-dift grid --spec cpu-table2 --out runs/grid --seeds 0   # a first look: one seed of every arm
     robot-dift grid --spec cpu-table1 --spec cpu-table2 --out runs/grid   # both, one runner, lanes shared
     robot-dift grid --spec my_grid.toml --lanes 8        # on a bigger machine
+    robot-dift grid --spec cpu-table1 --out runs/grid --archive docs/measured/grid/cells  # commit DIR
 
 `--spec` takes a TOML file or the name of a shipped spec (table1, table2 at paper scale;
 cpu-table1, cpu-table2, cpu-pilot at CPU scale; see robot_dift/grid/specs/). Several specs may
@@ -15,6 +16,9 @@ whole arms) are built once. Finished jobs are never recomputed; deleting a cell'
 spec's training seeds (the plan is seed-major anyway; this lets one spec's first seed land before
 another spec's later seeds); the report always covers every seed of the spec found on disk. Each
 spec's report (results.json, results.md, forest.png) goes to `<out>/reports/<spec name>/`.
+`--archive DIR` keeps the finished cells' episode records in DIR (kilobytes; the root's checkpoints
+are not copied) and restores from it the cells a root lacks, so a fresh checkout of a committed DIR
+resumes where the last run stopped; the training that only finished cells need is not run again.
 Several `--spec` run together on one `--out` (one runner per root): their jobs once each, seed-major
 across the specs, so a lane one spec cannot use (its next job waits on another) runs the other's.
 """
@@ -26,15 +30,16 @@ import dataclasses
 from collections import Counter
 from pathlib import Path
 
+from robot_dift.grid.archive import restorable, restore_cells, save_cells
 from robot_dift.grid.plan import GridPlan, UnionPlan
 from robot_dift.grid.report import read_latency, report_dir, write_report
-from robot_dift.grid.runner import GridRunner, write_status
+from robot_dift.grid.runner import GridRunner, root_lock, write_status
 from robot_dift.grid.spec import load_spec
 
 
-def print_plan(plan: GridPlan, lanes: int) -> None:
+def print_plan(plan: GridPlan, lanes: int, assume_done: frozenset[str] = frozenset()) -> None:
     spec = plan.spec
-    pending = plan.pending()
+    pending = plan.pending(assume_done)
     kinds = Counter(j.kind for j in plan.jobs.values())
     todo = Counter(j.kind for j in pending)
     print(f"grid {spec.name} -> {plan.root}  ({spec.preset} preset)")
@@ -45,11 +50,11 @@ def print_plan(plan: GridPlan, lanes: int) -> None:
         if kinds[kind]:
             est = sum(j.estimate_s for j in pending if j.kind == kind)
             print(f"  {kind:<8} {kinds[kind]:>4} jobs, {todo[kind]:>4} to run  ~{est / 60:7.1f} lane-min")
-    print(f"  total    {_to_run(plan, lanes)}")
+    print(f"  total    {_to_run(plan, lanes, assume_done)}")
 
 
-def _to_run(plan: GridPlan | UnionPlan, lanes: int) -> str:
-    e = plan.estimate(lanes)
+def _to_run(plan: GridPlan | UnionPlan, lanes: int, assume_done: frozenset[str] = frozenset()) -> str:
+    e = plan.estimate(lanes, assume_done)
     return f"{e['jobs']} jobs to run: ~{e['wall_seconds_estimate'] / 3600:.1f} h in {lanes} lane(s)"
 
 
@@ -85,17 +90,28 @@ def run(args: argparse.Namespace) -> int:
     plan = plans[0] if len(plans) == 1 else UnionPlan(plans)
 
     latency = None if args.dry_run else read_latency(args.latency)  # read once; a bad file fails now
+    archived: frozenset[str] = frozenset()
+    if args.archive:  # every spec's cells, all seeds: the archive is checked before any work
+        archived = frozenset(j.name for full in fulls for j in restorable(full, args.archive))
 
     def report() -> None:
         for full in fulls:
             write_report(full, latency)
+            if args.archive:
+                save_cells(full, args.archive)
 
     if args.dry_run:
+        if archived:
+            print(f"{len(archived)} cell(s) would be restored from {args.archive}, not run")
         for p in plans:
-            print_plan(p, args.lanes)
+            print_plan(p, args.lanes, archived)
         if len(plans) > 1:
-            print(f"together: {_to_run(plan, args.lanes)}")
+            print(f"together: {_to_run(plan, args.lanes, archived)}")
         return 0
+    if archived:
+        with root_lock(root):  # not under a runner's feet
+            n = sum(len(restore_cells(full, args.archive)) for full in fulls)
+        print(f"restored {n} cell(s) from {args.archive} into {root}")
     if args.report:
         report()
         for full in fulls:  # incomplete cells are listed in the report, not an error
@@ -139,6 +155,12 @@ def register_cli(subparsers) -> None:
     )
     p.add_argument(
         "--seeds", help="run only these of the spec's training seeds, comma-separated (default: all)"
+    )
+    p.add_argument(
+        "--archive",
+        metavar="DIR",
+        help="keep each finished cell's records in DIR (a folder to commit) and restore from it the "
+        "cells the root lacks, so a fresh root resumes (see robot_dift.grid.archive)",
     )
     p.add_argument(
         "--latency",

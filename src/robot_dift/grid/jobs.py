@@ -34,8 +34,9 @@ def run_teacher(params: dict[str, Any], out: Path) -> None:
         random_layout_frames=params["random_layout_frames"],
         time_budget_s=params["time_budget_s"],
         seed=params["seed"],
-        vae_steps=100_000,  # the time budget decides (the quickstart's recipe)
-        unet_steps=100_000,
+        # None: the time budget decides (the quickstart's recipe)
+        vae_steps=params.get("vae_steps") or 100_000,
+        unet_steps=params.get("unet_steps") or 100_000,
         vae_batch_size=8,
         vae_time_fraction=0.3,
         warmup_steps=5,
@@ -57,12 +58,11 @@ def run_dino(params: dict[str, Any], out: Path) -> None:
     ]
     for dataset in params["datasets"]:
         cmd += ["--data", dataset]
-    cmd += [
-        "--random-frames",
-        str(params["random_layout_frames"]),
-        "--time-budget",
-        str(params["time_budget_s"]),
-    ]
+    cmd += ["--random-frames", str(params["random_layout_frames"])]
+    if params.get("steps"):
+        cmd += ["--steps", str(params["steps"])]
+    if params["time_budget_s"]:
+        cmd += ["--time-budget", str(params["time_budget_s"])]
     cmd += [
         "--size",
         str(params["image_size"]),
@@ -82,7 +82,7 @@ def run_latent(params: dict[str, Any], out: Path) -> None:
 
     run = RunConfig(
         out=str(out),
-        steps=100_000,  # the time budget decides
+        steps=params.get("steps") or 100_000,  # None: the time budget decides
         seed=params["seed"],
         save_every=200,
         time_budget_s=params["time_budget_s"],

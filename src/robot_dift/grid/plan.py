@@ -18,7 +18,9 @@ Every training job is a complete `TrainConfig` (resolved here, once, from the sp
 preset); every arm trains on the same demonstrations, inputs and budget and is evaluated on the
 same held-out layouts (`eval.seed`), so a difference between arms comes from the arm. A job is
 done when its output is complete (`Job.done`), so a re-run recomputes nothing and deleting one
-cell's folder recomputes only that cell.
+cell's folder recomputes only that cell (and the training it needs, if its checkpoint is gone). A
+job that only finished cells need is not run: with the cells' records kept (`grid.archive`), a root
+may lose every checkpoint and still resume.
 """
 
 from __future__ import annotations
@@ -43,6 +45,14 @@ _EST_EPISODE_S = 3.0  # per evaluation episode at batch 8 (frozen encoder; x ens
 _EST_FRAMES_PER_EPISODE = 120  # MetaWorld expert demonstrations, frames per episode
 _EST_PASSES_PER_S = 50.0  # frozen encoder forward passes per second while building a cache
 _EST_STEP_S = {"frozen": 0.7, "train": 3.8}  # Stage II step (batch 32): cached maps | encoder trained
+# stand-ins, seconds per step on one idle lane (2026-12-21, their 420 s budgets' logs)
+_EST_STANDIN_STEP_S = {
+    "teacher.vae_steps": 0.93,  # 125 steps in 116 s
+    "teacher.unet_steps": 3.2,  # 67 in 218 s
+    "dino.steps": 0.55,  # 578 in 314 s
+    "latent.steps": 2.3,  # 264 in 600 s under load (2026-12-16)
+}
+_EST_STANDIN_SETUP_S = 60.0  # frames, evaluation, export
 
 
 @dataclass
@@ -79,6 +89,24 @@ class Job:
         raise ValueError(f"unknown job kind {self.kind!r}")
 
 
+def _relative_to(obj: Any, prefix: str) -> Any:
+    if isinstance(obj, str):
+        return "<root>/" + obj.removeprefix(prefix) if obj.startswith(prefix) else obj
+    if isinstance(obj, dict):
+        return {k: _relative_to(v, prefix) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_relative_to(v, prefix) for v in obj]
+    return obj
+
+
+def _standin_estimate(kind: str, steps: dict[str, int | None], budget_s: float | None) -> float:
+    """Seconds a stand-in trains: its step count at the measured speed, or its cap if that comes first."""
+    if any(v is None for v in steps.values()):
+        return float(budget_s)  # the time budget decides
+    est = sum(n * _EST_STANDIN_STEP_S[f"{kind}.{k}"] for k, n in steps.items()) + _EST_STANDIN_SETUP_S
+    return min(est, budget_s) if budget_s else est
+
+
 def _hash(obj: Any) -> str:
     return hashlib.blake2b(json.dumps(obj, sort_keys=True, default=str).encode(), digest_size=4).hexdigest()
 
@@ -95,11 +123,22 @@ class _PlanViews:
     root: Path
     jobs: dict[str, Job]
 
-    def pending(self) -> list[Job]:
-        return [j for j in self.jobs.values() if not j.done(self.root)]
+    def pending(self, assume_done: frozenset[str] = frozenset()) -> list[Job]:
+        """The jobs still to run: every unfinished cell and the unfinished jobs it needs. A job only
+        finished cells need is not run (a Stage II whose checkpoints were deleted, or never made in
+        this root because its cells came from an archive); `assume_done` names jobs to count as done."""
+        done = {name for name, job in self.jobs.items() if name in assume_done or job.done(self.root)}
+        stack = [name for name, job in self.jobs.items() if job.cells and name not in done]
+        needed = set(stack)
+        while stack:
+            for dep in self.jobs[stack.pop()].deps:
+                if dep not in done and dep not in needed:
+                    needed.add(dep)
+                    stack.append(dep)
+        return [job for name, job in self.jobs.items() if name in needed]
 
-    def estimate(self, lanes: int) -> dict[str, float]:
-        todo = self.pending()
+    def estimate(self, lanes: int, assume_done: frozenset[str] = frozenset()) -> dict[str, float]:
+        todo = self.pending(assume_done)
         lane_s = sum(j.estimate_s * j.lanes for j in todo)
         return {"jobs": len(todo), "lane_seconds": lane_s, "wall_seconds_estimate": lane_s / max(1, lanes)}
 
@@ -115,6 +154,11 @@ class GridPlan(_PlanViews):
     # -- paths ------------------------------------------------------------------------------------
     def path(self, name: str) -> Path:
         return self.root / name
+
+    def _hash(self, params: dict[str, Any]) -> str:
+        """A job's name hash: its parameters with paths inside the root written relative to it, so a
+        job has one name under any --out (an archive of cells restores into any root)."""
+        return _hash(_relative_to(params, f"{self.root}/"))
 
     def demos_job(self, split: str) -> tuple[str, ...]:
         """The job that makes a split's demonstrations (none for a dataset the spec names)."""
@@ -163,7 +207,7 @@ class GridPlan(_PlanViews):
                 "cameras": list(d.cameras),
                 "seed": seed,
             }
-            name = f"demos/{split}-{_hash(params)}"
+            name = f"demos/{split}-{self._hash(params)}"
             self._demo_names[split] = name
             self.demos[split] = self.path(name) / "demos.hdf5"
             params = {**params, "out": str(self.demos[split]), "workers": 2}
@@ -177,16 +221,24 @@ class GridPlan(_PlanViews):
                 continue
             if "pretrain" not in self.demos:
                 raise ValueError(f"the {kind} stand-in trains on the pretraining demos: give tasks.pretrain")
+            st = spec.standins
+            steps = (
+                {"vae_steps": st.teacher_vae_steps, "unet_steps": st.teacher_unet_steps}
+                if kind == "teacher"
+                else {"steps": st.dino_steps}
+            )
             params = {
                 "datasets": [str(self.demos["pretrain"])],
                 "image_size": d.image_size,
-                "random_layout_frames": spec.standins.random_frames,
+                "random_layout_frames": st.random_frames,
                 "time_budget_s": budget,
+                **steps,
                 "seed": 0,
             }
-            name = f"standins/{kind}-{_hash(params)}"
+            name = f"standins/{kind}-{self._hash(params)}"
             self._standins[kind] = name
-            self._add(Job(name, kind, params, deps=self.demos_job("pretrain"), estimate_s=budget))
+            est = _standin_estimate(kind, steps, budget)
+            self._add(Job(name, kind, params, deps=self.demos_job("pretrain"), estimate_s=est))
         if needs_latent and spec.standins.latent_source is None:
             sd, sd_deps = self.sd_source()
             params = {
@@ -195,12 +247,16 @@ class GridPlan(_PlanViews):
                 "image_size": d.image_size,
                 "random_frames": spec.standins.random_frames,
                 "time_budget_s": spec.standins.latent_budget_s,
+                "steps": spec.standins.latent_steps,
                 "seed": 0,
             }
-            name = f"standins/latent-{_hash(params)}"
+            name = f"standins/latent-{self._hash(params)}"
             self._standins["latent"] = name
             deps = (*self.demos_job("pretrain"), *sd_deps)
-            self._add(Job(name, "latent", params, deps=deps, estimate_s=spec.standins.latent_budget_s))
+            est = _standin_estimate(
+                "latent", {"steps": spec.standins.latent_steps}, spec.standins.latent_budget_s
+            )
+            self._add(Job(name, "latent", params, deps=deps, estimate_s=est))
         for seed in spec.seeds:  # seed-major: a complete seed lands before the next starts
             for arm in spec.arms:
                 self._arm_jobs(arm, seed)
@@ -272,7 +328,8 @@ class GridPlan(_PlanViews):
         overrides["run.seed"] = seed
         overrides["distill.lambda_mode"] = {"no-align": "none"}.get(arm.stage1, arm.stage1)
         b = self.spec.budgets
-        if finetune:  # the Stage I recipe on the target data, the Stage II step count and data
+        if finetune:  # the Stage I recipe on the target data, its own step count (default Stage II's)
+            overrides["run.steps"] = b.finetune_steps or b.stage2_steps
             overrides["run.time_budget_s"] = b.finetune_budget_s
             overrides["optim.lr"] = b.policy_lr
             overrides["policy.head.noise_samples_per_obs"] = b.noise_samples
@@ -291,7 +348,7 @@ class GridPlan(_PlanViews):
         steps = overrides["run.steps"]
         est = (overrides["run.time_budget_s"] or steps * 2.0) + 80.0
         head, _, seed_part = name.rpartition("/")
-        name = f"{head}-{_hash({k: v for k, v in params.items()} | {'seed': None})}/{seed_part}"
+        name = f"{head}-{self._hash({k: v for k, v in params.items()} | {'seed': None})}/{seed_part}"
         return self._add(Job(name, "train", params, deps=(*deps, *src_deps), estimate_s=est))
 
     def _passes(self, arm: Arm, draws: int) -> int:
@@ -351,7 +408,7 @@ class GridPlan(_PlanViews):
             )
             if get_spec(arm.encoder).stage2 == "frozen" and (arm.stage1 != "none" or seed == spec.seeds[0]):
                 est += self._cache_estimate(arm)  # a source-frozen encoder's cache is shared by its seeds
-            name = f"train/{arm.name}-{_hash(params | {'overrides': {**overrides, 'run.seed': None}})}/seed{seed}"
+            name = f"train/{arm.name}-{self._hash(params | {'overrides': {**overrides, 'run.seed': None}})}/seed{seed}"
             train = self._add(Job(name, "train", params, deps=(*deps, *src_deps), estimate_s=est))
         for task in spec.target_tasks:
             self._add(

@@ -16,7 +16,8 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from robot_dift.errors import UserFacingError
@@ -26,6 +27,25 @@ from robot_dift.io_utils import write_json_atomic
 
 class GridLockedError(UserFacingError, RuntimeError):
     """Another grid runner holds this root."""
+
+
+@contextmanager
+def root_lock(root: Path) -> Iterator[None]:
+    """One writer per grid root (a runner, or a restore from an archive) at a time."""
+    root.mkdir(parents=True, exist_ok=True)
+    lock = open(root / ".lock", "w")  # noqa: SIM115
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.close()
+        raise GridLockedError(
+            f"another grid runner is using {root}; wait for it or use another --out"
+        ) from None
+    try:
+        yield
+    finally:
+        fcntl.flock(lock, fcntl.LOCK_UN)
+        lock.close()
 
 
 def _log(msg: str) -> None:
@@ -78,25 +98,18 @@ class GridRunner:
         return proc
 
     def run(self) -> dict:
-        self.root.mkdir(parents=True, exist_ok=True)
-        lock = open(self.root / ".lock", "w")  # noqa: SIM115
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise GridLockedError(
-                f"another grid runner is using {self.root}; wait for it or use another --out"
-            ) from None
-        try:
+        with root_lock(self.root):
             return self._run()
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-            lock.close()
 
     def _run(self) -> dict:
         jobs = self.plan.jobs
         done = {name for name, job in jobs.items() if job.done(self.root)}
-        todo = [name for name in jobs if name not in done]
-        _log(f"{len(done)} of {len(jobs)} jobs already done, {len(todo)} to run in {self.lanes} lane(s)")
+        todo = [job.name for job in self.plan.pending()]  # unfinished cells and what they need
+        unneeded = len(jobs) - len(done) - len(todo)
+        _log(
+            f"{len(done)} of {len(jobs)} jobs already done, {len(todo)} to run in {self.lanes} lane(s)"
+            + (f" ({unneeded} not needed: only finished cells use them)" if unneeded else "")
+        )
         running: dict[str, tuple[subprocess.Popen, float, tuple[float, float, float]]] = {}
         blocked: set[str] = set()
         t0 = time.perf_counter()

@@ -8,12 +8,15 @@
     target = ["button-press-topdown-v3", "coffee-button-v3", ...]   # or suite = "mw-24-contact"
     pretrain = ["drawer-close-v3", ...]                             # Stage I's data (the DROID stand-in)
     [data]      image_size, cameras, use_state, pretrain_episodes, target_episodes
-    [standins]  teacher_budget_s, dino_budget_s, latent_budget_s, random_frames  (CPU scale: the project's own
-                teachers), sd_source, dino_source, latent_source (paper scale: weights the user has)
+    [standins]  teacher_vae_steps, teacher_unet_steps, teacher_budget_s, dino_steps, dino_budget_s,
+                latent_steps, latent_budget_s, random_frames (CPU scale: the project's own teachers),
+                sd_source, dino_source, latent_source (paper scale: weights the user has)
     [budgets]   stage1_steps, stage1_batch, stage1_budget_s, stage2_steps, stage2_batch, stage2_budget_s,
-                finetune_budget_s, policy_lr, noise_samples, ddim_steps. The *_budget_s fields are wall-clock
-                caps, off by default ("none" in TOML, which has no null): a cap makes the step count depend on
-                the machine and its load, so a comparison is steps-matched unless a spec says otherwise.
+                finetune_steps, finetune_budget_s, policy_lr, noise_samples, ddim_steps. The *_budget_s
+                fields are wall-clock caps, off by default in [budgets] ("none" in TOML, which has no null): a
+                cap makes the step count depend on the machine and its load, so a comparison is
+                steps-matched unless a spec says otherwise. The shipped CPU specs give every stand-in a
+                step count too, so a stand-in rebuilt later (a new root) is the same model.
     [eval]      episodes, max_steps, seed, batch_episodes
     [[arms]]
     name = "robot-dift"                # the row label
@@ -145,17 +148,55 @@ class Data:
     target_dataset: str | None = None
 
 
+def _none_or_positive(obj, names: tuple[str, ...], unit: str, integer: bool) -> None:
+    """Each field: None ("none" in TOML, which has no null) or a positive number."""
+    for f in names:
+        value = getattr(obj, f)
+        if isinstance(value, str) and value.lower() == "none":
+            object.__setattr__(obj, f, None)
+        elif value is not None and (
+            isinstance(value, bool) or not isinstance(value, int if integer else int | float) or value <= 0
+        ):
+            raise ValueError(f'{f}={value!r} must be a positive {unit} or "none"')
+
+
 @dataclass(frozen=True)
 class Standins:
-    teacher_budget_s: float = 420.0
-    dino_budget_s: float = 420.0
+    """The CPU stand-ins (trained once, shared by every arm). Each trains for its step count; a
+    *_budget_s is a wall-clock cap on top (off with "none"). With a step count, a stand-in retrained
+    on another day or machine is the same model (bitwise on one machine), so cells made from it before
+    and after pair; with only a time budget, its step count depends on the machine's load."""
+
+    teacher_vae_steps: int | None = None  # None: the time budget decides (30% of it for the VAE)
+    teacher_unet_steps: int | None = None
+    teacher_budget_s: float | None = 420.0
+    dino_steps: int | None = None  # None: as many as dino_budget_s allows at the measured speed
+    dino_budget_s: float | None = 420.0
     random_frames: int = 600
     sd_source: str | None = None  # paper scale: SD2.1 (no teacher is trained)
     dino_source: str | None = None  # paper scale: DINOv2 weights (no stand-in is trained)
     # the fast latent encoder distilled from the teacher's VAE (arms with latent_encoder = "tiny" and no
-    # latent_encoder_source): its budget, or a TAESD folder to use instead
-    latent_budget_s: float = 600.0
+    # latent_encoder_source): its steps and cap, or a TAESD folder to use instead
+    latent_steps: int | None = None
+    latent_budget_s: float | None = 600.0
     latent_source: str | None = None
+
+    def __post_init__(self):
+        _none_or_positive(
+            self, ("teacher_vae_steps", "teacher_unet_steps", "dino_steps", "latent_steps"), "integer", True
+        )
+        _none_or_positive(
+            self, ("teacher_budget_s", "dino_budget_s", "latent_budget_s"), "number of seconds", False
+        )
+        if (self.teacher_vae_steps is None) != (self.teacher_unet_steps is None):
+            raise ValueError("teacher_vae_steps and teacher_unet_steps go together: give both or neither")
+        for what, steps, budget in (
+            ("teacher", self.teacher_vae_steps, self.teacher_budget_s),
+            ("dino", self.dino_steps, self.dino_budget_s),
+            ("latent", self.latent_steps, self.latent_budget_s),
+        ):
+            if steps is None and budget is None:
+                raise ValueError(f"the {what} stand-in needs a step count or {what}_budget_s")
 
 
 @dataclass(frozen=True)
@@ -166,21 +207,21 @@ class Budgets:
     stage2_steps: int = 2000
     stage2_batch: int = 32
     stage2_budget_s: float | None = None
-    # direct fine-tuning: None = stage2_steps steps of the Stage I recipe
+    # direct fine-tuning: finetune_steps of the Stage I recipe on the target data (None: stage2_steps)
+    finetune_steps: int | None = None
     finetune_budget_s: float | None = None
     policy_lr: float = 1e-3
     noise_samples: int = 4
     ddim_steps: int = 8
 
     def __post_init__(self):
-        for f in ("stage1_budget_s", "stage2_budget_s", "finetune_budget_s"):
-            value = getattr(self, f)
-            if isinstance(value, str) and value.lower() == "none":
-                object.__setattr__(self, f, None)  # TOML has no null
-            elif value is not None and (
-                isinstance(value, bool) or not isinstance(value, int | float) or value <= 0
-            ):
-                raise ValueError(f'{f}={value!r} must be a positive number of seconds or "none" (no cap)')
+        _none_or_positive(self, ("finetune_steps",), "integer", True)
+        _none_or_positive(
+            self,
+            ("stage1_budget_s", "stage2_budget_s", "finetune_budget_s"),
+            "number of seconds (no cap)",
+            False,
+        )
 
 
 @dataclass(frozen=True)
