@@ -267,6 +267,19 @@ def test_tiny_grid_end_to_end_resumes_and_recomputes_only_a_deleted_cell(tmp_pat
     out = capsys.readouterr().out
     assert "1 to run" in out and f"start eval/{cell.relative_to(root / 'eval').as_posix()}" in out
     assert main(["grid", "--spec", str(spec_file), "--out", str(root), "--report"]) == 0
+    # an archive of the cells: a new root restores them and runs nothing, not even the training
+    archive = tmp_path / "cells"
+    assert (
+        main(["grid", "--spec", str(spec_file), "--out", str(root), "--report", "--archive", str(archive)])
+        == 0
+    )
+    capsys.readouterr()
+    fresh = tmp_path / "fresh"
+    assert main(["grid", "--spec", str(spec_file), "--out", str(fresh), "--archive", str(archive)]) == 0
+    out = capsys.readouterr().out
+    assert "restored 4 cell(s)" in out and "0 to run" in out and "start " not in out
+    again = json.loads((fresh / "reports" / spec["name"] / "results.json").read_text())
+    assert again["cells"] == json.loads((reports / "results.json").read_text())["cells"]
 
 
 def test_a_partial_grid_reports_how_many_seeds_each_row_counts():
