@@ -402,3 +402,15 @@ def test_grid_cli_restores_from_an_archive_and_reports(tmp_path, capsys):
     assert "restored 3 cell(s)" in capsys.readouterr().out
     result = json.loads((tmp_path / "new" / "reports" / "cpu-table1" / "results.json").read_text())
     assert {(c["arm"], c["successes"]) for c in result["cells"]} == {("dino", 25)}
+
+
+def test_time_left_follows_this_runs_pace():
+    from robot_dift.grid.plan import Job
+    from robot_dift.grid.runner import remaining_s
+
+    jobs = [Job("t", "train", {}, estimate_s=100.0), Job("e", "eval", {}, estimate_s=50.0, lanes=2)]
+    assert remaining_s(jobs, {}, lanes=2) == (100 + 2 * 50) / 2  # nothing finished yet: the plan's estimate
+    pace = {"train": [(200.0, 100.0)]}  # train jobs run at half their estimate; eval unseen: the overall pace
+    assert remaining_s(jobs, pace, lanes=2) == (50 + 2 * 25) / 2
+    pace["eval"] = [(10.0, 30.0), (30.0, 90.0)]  # eval jobs take three times theirs
+    assert remaining_s(jobs, pace, lanes=1) == 50 + 2 * 150

@@ -112,6 +112,7 @@ class GridRunner:
         )
         running: dict[str, tuple[subprocess.Popen, float, tuple[float, float, float]]] = {}
         blocked: set[str] = set()
+        pace: dict[str, list[tuple[float, float]]] = {}  # per kind: (estimate, wall) of this run's jobs
         t0 = time.perf_counter()
         while todo or running:
             for name, (proc, started, load_start) in list(running.items()):
@@ -125,10 +126,12 @@ class GridRunner:
                 if rc == 0 and job.done(self.root):
                     done.add(name)
                     self._record_timing(job, started, load_start)
-                    left = sum(jobs[n].estimate_s * jobs[n].lanes for n in (*todo, *running)) / self.lanes
+                    wall = time.perf_counter() - started
+                    pace.setdefault(job.kind, []).append((job.estimate_s, wall))
+                    left = remaining_s([jobs[n] for n in (*todo, *running)], pace, self.lanes)
                     _log(
-                        f"done {name} in {time.perf_counter() - started:.0f} s ({len(done)}/{len(jobs)}; "
-                        f"~{left / 3600:.1f} h left by the plan's estimate)"
+                        f"done {name} in {wall:.0f} s ({len(done)}/{len(jobs)}; ~{left / 3600:.1f} h left "
+                        f"at this run's pace)"
                     )
                     if job.cells and self.on_cell is not None:
                         self.on_cell()
@@ -158,6 +161,19 @@ class GridRunner:
             "skipped": sorted(blocked),
             "wall_seconds": time.perf_counter() - t0,
         }
+
+
+def remaining_s(jobs: list[Job], pace: dict[str, list[tuple[float, float]]], lanes: int) -> float:
+    """Wall seconds left: each job's plan estimate, scaled by how long this run's finished jobs of its
+    kind took against theirs (the estimates are calibrated at one machine load; a run sees its own)."""
+
+    def scale(pairs: list[tuple[float, float]]) -> float | None:
+        est = sum(e for e, _ in pairs)
+        return sum(w for _, w in pairs) / est if est > 0 else None
+
+    overall = scale([p for pairs in pace.values() for p in pairs]) or 1.0
+    factor = {kind: scale(pairs) or overall for kind, pairs in pace.items()}
+    return sum(j.estimate_s * j.lanes * factor.get(j.kind, overall) for j in jobs) / max(1, lanes)
 
 
 def write_status(root: Path, status: dict) -> None:
