@@ -296,6 +296,31 @@ def calibrate_step_s(
     return float(sorted(times[1:])[len(times[1:]) // 2])
 
 
+def _horizon(
+    config: EncoderPretrainConfig, objective_class, normalize, horizon_path: Path, end: float | None,
+    train_frames, n_val: int, n_eval_images: int,
+) -> tuple[int, float | None, float]:  # fmt: skip
+    """The run's length in steps (given, kept from the run being resumed, or what the budget allows at
+    the measured speed), the calibrated seconds per step (None unless measured), and the final
+    evaluation's cost in steps (reserved at the end of a budget)."""
+    probe = build_objective(objective_class, config, 1, normalize)
+    per_step = probe.image_forwards_per_step(config.batch_size)
+    n_eval = n_eval_images / (3 * config.batch_size)  # a held-out loss in steps (forward only, ~1/3)
+    n_final = (2 * (min(len(train_frames), config.knn_train_frames) + n_val)) / per_step + n_eval
+    del probe
+    if config.steps is not None:
+        return config.steps, None, n_final
+    if horizon_path.is_file():
+        return int(json.loads(horizon_path.read_text())["steps"]), None, n_final
+    step_s = calibrate_step_s(objective_class, config, train_frames, normalize)
+    affordable = TimeBudget.left(end) / step_s - n_final
+    # 0.75: a margin for the machine's load changing (a short calibration read 0.33 s/step where
+    # the 420 s run then averaged 0.47); a budget stop leaves the schedules unfinished
+    steps = max(1, int(HORIZON_MARGIN * affordable / (1 + n_eval / config.eval_every)))
+    write_json_atomic(horizon_path, {"steps": steps, "calibrated_step_s": step_s})
+    return steps, step_s, n_final
+
+
 def pretrain_encoder(
     datasets: Sequence[str | os.PathLike],
     out_dir: str | os.PathLike,
@@ -338,24 +363,16 @@ def pretrain_encoder(
     # the horizon: given, kept from the run being resumed, or what the budget allows at the measured speed
     t = time.monotonic()
     end = budget.deadline(reserve_s=max(5.0, 0.02 * config.time_budget_s) if config.time_budget_s else 0.0)
-    probe = build_objective(objective_class, config, 1, normalize)
-    per_step = probe.image_forwards_per_step(config.batch_size)
-    n_eval = len(eval_images) / (3 * config.batch_size)  # a held-out loss in steps (forward only, ~1/3)
-    n_final = (2 * (min(len(train_frames), config.knn_train_frames) + len(val_frames))) / per_step + n_eval
-    del probe
-    horizon_path = work / HORIZON_FILE
-    step_s = None
-    if config.steps is not None:
-        steps = config.steps
-    elif horizon_path.is_file():
-        steps = int(json.loads(horizon_path.read_text())["steps"])
-    else:
-        step_s = calibrate_step_s(objective_class, config, train_frames, normalize)
-        affordable = TimeBudget.left(end) / step_s - n_final
-        # 0.75: a margin for the machine's load changing (a short calibration read 0.33 s/step where
-        # the 420 s run then averaged 0.47); a budget stop leaves the schedules unfinished
-        steps = max(1, int(HORIZON_MARGIN * affordable / (1 + n_eval / config.eval_every)))
-        write_json_atomic(horizon_path, {"steps": steps, "calibrated_step_s": step_s})
+    steps, step_s, n_final = _horizon(
+        config,
+        objective_class,
+        normalize,
+        work / HORIZON_FILE,
+        end,
+        train_frames,
+        len(val_frames),
+        len(eval_images),
+    )
     wall["calibrate"] = time.monotonic() - t
 
     t = time.monotonic()

@@ -78,6 +78,83 @@ def teacher_manifest(config: TeacherConfig, datasets: Sequence[str | os.PathLike
     }
 
 
+def _raw_latents(path: Path, vae, frames, vae_steps: int, config: TeacherConfig, progress: bool):
+    """The frames' unscaled VAE latents, cached beside the run for the VAE step that made them."""
+    cached = torch.load(path, weights_only=True) if path.is_file() else None
+    if cached is not None and int(cached["vae_step"]) == vae_steps:
+        return cached["latents"]
+    raw_latents = encode_latents(vae, frames, config.vae_precision, progress=progress)  # unscaled
+    save_torch_atomic({"latents": raw_latents, "vae_step": torch.tensor(vae_steps)}, path)
+    return raw_latents
+
+
+def _source_and_report(
+    config: TeacherConfig, out_dir: Path, frame_set, train_mask, latents, raw_latents, scaling_factor: float,
+    vae, unet, vae_result, unet_result, ev,
+) -> tuple[dict, dict]:  # fmt: skip
+    """The folder's `robot_dift_source.json` (what loading needs) and its report (what the run did)."""
+    n_params = lambda m: int(sum(p.numel() for p in m.parameters()))  # noqa: E731
+    latent_shape = list(latents.shape[1:])
+    sample_captions = [frame_set.captions[c] for c in ev.sample_captions]
+    source = {
+        "kind": SOURCE_KIND,
+        "seed": config.seed,
+        "image_size": config.image_size,
+        "latent_shape": latent_shape,
+        "scaling_factor": scaling_factor,
+        "steps": {"vae": vae_result.steps, "unet": unet_result.steps},
+        "unet_weights": ev.shipped,
+        "data": frame_set.sources,
+        "captions": frame_set.captions,
+        "config": config.to_dict(),
+    }
+    report = {
+        "kind": SOURCE_KIND,
+        "out_dir": str(out_dir.resolve()),
+        "data": {
+            "train_frames": int(train_mask.sum()),
+            "held_out_frames": int(frame_set.is_val.sum()),
+            "image_size": config.image_size,
+            "latent_shape": latent_shape,
+            "captions": len(frame_set.captions),
+            "sources": frame_set.sources,
+        },
+        "vae": {
+            **vae_result.summary({"mse": "mse", "kl": "kl"}),
+            "params": n_params(vae),
+            "batch_size": config.vae_batch_size,
+            "precision": config.vae_precision,
+        },
+        "latents": {
+            "scaling_factor": scaling_factor,
+            "unscaled_std": 1.0 / scaling_factor,
+            "unscaled_mean": float(raw_latents[train_mask].mean()),
+        },
+        "unet": {
+            **unet_result.summary({"loss": "loss/total"}),
+            "params": n_params(unet),
+            "batch_size": config.unet_batch_size,
+            "precision": config.unet_precision,
+            "shipped_weights": ev.shipped,
+        },
+        "held_out": {
+            "frames": ev.frames,
+            "recon_mse": ev.recon_mse,
+            "mean_frame_mse": ev.mean_frame_mse,
+            "denoise_loss": ev.denoise,
+        },
+        "samples": {
+            "file": SAMPLES_FILE,
+            "captions": sample_captions,
+            "ddim_steps": config.sample_steps,
+            "guidance_scale": config.guidance_scale,
+        },
+        "torch_threads": torch.get_num_threads(),
+        "wall_time_s": {},
+    }
+    return source, report
+
+
 def pretrain_teacher(
     datasets: Sequence[str | os.PathLike],
     out_dir: str | os.PathLike,
@@ -140,15 +217,7 @@ def pretrain_teacher(
 
     # 2. latents -------------------------------------------------------------------------------
     t = time.monotonic()
-    latents_path = work / "latents.pt"
-    cached = torch.load(latents_path, weights_only=True) if latents_path.is_file() else None
-    if cached is not None and int(cached["vae_step"]) == vae_result.steps:
-        raw_latents = cached["latents"]
-    else:
-        raw_latents = encode_latents(
-            vae, frame_set.frames, config.vae_precision, progress=progress
-        )  # unscaled
-        save_torch_atomic({"latents": raw_latents, "vae_step": torch.tensor(vae_result.steps)}, latents_path)
+    raw_latents = _raw_latents(work / "latents.pt", vae, frame_set.frames, vae_result.steps, config, progress)
     scaling_factor = latent_scaling_factor(raw_latents[train_mask])
     vae.register_to_config(scaling_factor=scaling_factor)
     latents = raw_latents * scaling_factor  # z0 = mode(q(z|x)) * scaling_factor, (N, 4, s, s)
@@ -199,65 +268,11 @@ def pretrain_teacher(
 
     # 5. the folder ----------------------------------------------------------------------------
     t = time.monotonic()
-    n_params = lambda m: int(sum(p.numel() for p in m.parameters()))  # noqa: E731
-    latent_shape = list(latents.shape[1:])
-    sample_captions = [frame_set.captions[c] for c in ev.sample_captions]
-    source = {
-        "kind": SOURCE_KIND,
-        "seed": config.seed,
-        "image_size": config.image_size,
-        "latent_shape": latent_shape,
-        "scaling_factor": scaling_factor,
-        "steps": {"vae": vae_result.steps, "unet": unet_result.steps},
-        "unet_weights": ev.shipped,
-        "data": frame_set.sources,
-        "captions": frame_set.captions,
-        "config": config.to_dict(),
-    }
-    report = {
-        "kind": SOURCE_KIND,
-        "out_dir": str(out_dir.resolve()),
-        "data": {
-            "train_frames": int(train_mask.sum()),
-            "held_out_frames": int(frame_set.is_val.sum()),
-            "image_size": config.image_size,
-            "latent_shape": latent_shape,
-            "captions": len(frame_set.captions),
-            "sources": frame_set.sources,
-        },
-        "vae": {
-            **vae_result.summary({"mse": "mse", "kl": "kl"}),
-            "params": n_params(vae),
-            "batch_size": config.vae_batch_size,
-            "precision": config.vae_precision,
-        },
-        "latents": {
-            "scaling_factor": scaling_factor,
-            "unscaled_std": 1.0 / scaling_factor,
-            "unscaled_mean": float(raw_latents[train_mask].mean()),
-        },
-        "unet": {
-            **unet_result.summary({"loss": "loss/total"}),
-            "params": n_params(unet),
-            "batch_size": config.unet_batch_size,
-            "precision": config.unet_precision,
-            "shipped_weights": ev.shipped,
-        },
-        "held_out": {
-            "frames": ev.frames,
-            "recon_mse": ev.recon_mse,
-            "mean_frame_mse": ev.mean_frame_mse,
-            "denoise_loss": ev.denoise,
-        },
-        "samples": {
-            "file": SAMPLES_FILE,
-            "captions": sample_captions,
-            "ddim_steps": config.sample_steps,
-            "guidance_scale": config.guidance_scale,
-        },
-        "torch_threads": torch.get_num_threads(),
-        "wall_time_s": {},
-    }
+    source, report = _source_and_report(
+        config, out_dir, frame_set, train_mask, latents, raw_latents, scaling_factor,
+        vae, unet, vae_result, unet_result, ev,
+    )  # fmt: skip
+    sample_captions = report["samples"]["captions"]
     with atomic_dir(out_dir) as tmp:
         SDComponents(
             shipped_unet, vae, components.text_encoder, components.tokenizer, scheduler
