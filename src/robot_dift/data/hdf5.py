@@ -164,32 +164,7 @@ class RobomimicHDF5Reader(EpisodeReader):
         self._env_args = _json_attr(data.attrs, "env_args", self._where("data"))
         self._problem_info = _json_attr(data.attrs, "problem_info", self._where("data"))
 
-        numbered = []
-        for name in data.keys():
-            m = _DEMO_RE.match(name)
-            if m:
-                numbered.append((int(m.group(1)), name))
-        numbered.sort()
-        names = [name for _, name in numbered]
-        if self._filter_key is not None:
-            if "mask" not in f or self._filter_key not in f["mask"]:
-                available = sorted(f["mask"].keys()) if "mask" in f else []
-                raise DatasetFormatError(
-                    f"{self._where('mask/' + self._filter_key)}: filter key {self._filter_key!r} not found; "
-                    f"available filter keys: {available}"
-                )
-            selected = {_attr_str(v) for v in f["mask"][self._filter_key][()]}
-            unknown = sorted(selected - set(names))
-            if unknown:
-                raise DatasetFormatError(
-                    f"{self._where('mask/' + self._filter_key)}: lists demos not under data/: {unknown[:5]}"
-                )
-            names = [n for n in names if n in selected]
-        if not names:
-            raise DatasetFormatError(
-                f"{self._where('data')}: no demo_<i> groups"
-                + (f" selected by filter key {self._filter_key!r}" if self._filter_key else "")
-            )
+        names = self._select_demos(f, data)
         self._demos = names
         first_obs = self._group(data, f"{names[0]}/obs")
 
@@ -219,36 +194,9 @@ class RobomimicHDF5Reader(EpisodeReader):
                     f"but {self._action_key} has {T} rows"
                 )
             obs = self._group(data, f"{name}/obs")
-            for cam, key in self._camera_obs.items():
-                where = f"data/{name}/obs/{key}"
-                if key not in obs:
-                    raise DatasetFormatError(
-                        f"{self._where(where)}: missing camera {cam!r}; obs keys are {sorted(obs.keys())}"
-                    )
-                ds = obs[key]
-                if ds.ndim != 4 or ds.shape[0] != T or ds.shape[3] != 3 or ds.dtype != np.uint8:
-                    raise DatasetFormatError(
-                        f"{self._where(where)}: expected ({T}, h, w, 3) uint8 frames, got {ds.shape} {ds.dtype}"
-                    )
-                hw = (int(ds.shape[1]), int(ds.shape[2]))
-                if image_shapes.setdefault(cam, hw) != hw:
-                    raise DatasetFormatError(
-                        f"{self._where(where)}: frames are {hw}, expected {image_shapes[cam]} (as in the first demo)"
-                    )
+            self._check_cameras(name, obs, T, image_shapes)
             if self._state_keys is not None:
-                dims = []
-                for key in self._state_keys:
-                    where = f"data/{name}/obs/{key}"
-                    if key not in obs:
-                        raise DatasetFormatError(
-                            f"{self._where(where)}: missing state key; obs keys are {sorted(obs.keys())}"
-                        )
-                    ds = obs[key]
-                    if ds.ndim not in (1, 2) or ds.shape[0] != T:
-                        raise DatasetFormatError(
-                            f"{self._where(where)}: expected ({T}, d) state, got {ds.shape}"
-                        )
-                    dims.append(1 if ds.ndim == 1 else int(ds.shape[1]))
+                dims = self._state_key_dims(name, obs, T)
                 if state_dims is None:
                     state_dims = dims
                 elif dims != state_dims:
@@ -278,6 +226,70 @@ class RobomimicHDF5Reader(EpisodeReader):
                 }
             )
         )
+
+    def _select_demos(self, f, data) -> list[str]:
+        """The demo_<i> groups in numeric order, narrowed by the filter key if one is given."""
+        numbered = []
+        for name in data.keys():
+            m = _DEMO_RE.match(name)
+            if m:
+                numbered.append((int(m.group(1)), name))
+        numbered.sort()
+        names = [name for _, name in numbered]
+        if self._filter_key is not None:
+            if "mask" not in f or self._filter_key not in f["mask"]:
+                available = sorted(f["mask"].keys()) if "mask" in f else []
+                raise DatasetFormatError(
+                    f"{self._where('mask/' + self._filter_key)}: filter key {self._filter_key!r} not found; "
+                    f"available filter keys: {available}"
+                )
+            selected = {_attr_str(v) for v in f["mask"][self._filter_key][()]}
+            unknown = sorted(selected - set(names))
+            if unknown:
+                raise DatasetFormatError(
+                    f"{self._where('mask/' + self._filter_key)}: lists demos not under data/: {unknown[:5]}"
+                )
+            names = [n for n in names if n in selected]
+        if not names:
+            raise DatasetFormatError(
+                f"{self._where('data')}: no demo_<i> groups"
+                + (f" selected by filter key {self._filter_key!r}" if self._filter_key else "")
+            )
+        return names
+
+    def _check_cameras(self, name: str, obs, T: int, image_shapes: dict) -> None:
+        """Each camera's frames in demo `name`: (T, h, w, 3) uint8, one size across demos."""
+        for cam, key in self._camera_obs.items():
+            where = f"data/{name}/obs/{key}"
+            if key not in obs:
+                raise DatasetFormatError(
+                    f"{self._where(where)}: missing camera {cam!r}; obs keys are {sorted(obs.keys())}"
+                )
+            ds = obs[key]
+            if ds.ndim != 4 or ds.shape[0] != T or ds.shape[3] != 3 or ds.dtype != np.uint8:
+                raise DatasetFormatError(
+                    f"{self._where(where)}: expected ({T}, h, w, 3) uint8 frames, got {ds.shape} {ds.dtype}"
+                )
+            hw = (int(ds.shape[1]), int(ds.shape[2]))
+            if image_shapes.setdefault(cam, hw) != hw:
+                raise DatasetFormatError(
+                    f"{self._where(where)}: frames are {hw}, expected {image_shapes[cam]} (as in the first demo)"
+                )
+
+    def _state_key_dims(self, name: str, obs, T: int) -> list[int]:
+        """The width of each state key in demo `name` ((T,) or (T, d) arrays)."""
+        dims = []
+        for key in self._state_keys:
+            where = f"data/{name}/obs/{key}"
+            if key not in obs:
+                raise DatasetFormatError(
+                    f"{self._where(where)}: missing state key; obs keys are {sorted(obs.keys())}"
+                )
+            ds = obs[key]
+            if ds.ndim not in (1, 2) or ds.shape[0] != T:
+                raise DatasetFormatError(f"{self._where(where)}: expected ({T}, d) state, got {ds.shape}")
+            dims.append(1 if ds.ndim == 1 else int(ds.shape[1]))
+        return dims
 
     def _group(self, parent, key: str):
         import h5py  # lazy: heavy dependency (h5py)
