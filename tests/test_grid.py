@@ -341,7 +341,7 @@ def test_pending_skips_training_that_only_finished_cells_need(tmp_path):
     assert {j.name for j in plan.pending(assume_done=frozenset({cells[0].name}))} == todo
 
 
-def test_archive_saves_restores_and_refuses_a_cell_that_does_not_match(tmp_path):
+def test_archive_saves_restores_and_refuses_a_cell_that_does_not_match(tmp_path, capsys):
     from robot_dift.grid.archive import ArchiveError, restorable, restore_cells, save_cells
     from robot_dift.grid.report import collect
 
@@ -352,7 +352,7 @@ def test_archive_saves_restores_and_refuses_a_cell_that_does_not_match(tmp_path)
         _fake_cell(old.root, job, 5 + k)
     (old.root / "timings.json").write_text(json.dumps({cells[0].name: {"wall_s": 3.0}, "not/a/job": {}}))
     assert {j.name for j in save_cells(old, archive.root)} == {j.name for j in cells}
-    assert save_cells(old, archive.root) == []  # nothing changed: nothing rewritten
+    assert save_cells(old, archive.root) == []  # the archive has them: nothing rewritten
     assert json.loads((archive.root / "timings.json").read_text()) == {cells[0].name: {"wall_s": 3.0}}
     assert {j.name for j in restorable(new, archive.root)} == {j.name for j in cells}
     assert {j.name for j in restore_cells(new, archive.root)} == {j.name for j in cells}
@@ -360,6 +360,11 @@ def test_archive_saves_restores_and_refuses_a_cell_that_does_not_match(tmp_path)
     assert all(j.done(new.root) for j in cells)
     assert collect(new)["cells"] == collect(old)["cells"] and len(collect(new)["cells"]) == 6
     assert json.loads((new.root / "timings.json").read_text()) == {cells[0].name: {"wall_s": 3.0}}
+    # a root's cell that came out otherwise never replaces the archived copy; it is reported
+    _fake_cell(old.root, cells[0], 1)
+    assert save_cells(old, archive.root) == []
+    assert f"{cells[0].name} in {old.root} differs" in capsys.readouterr().err
+    assert collect(new)["cells"][0]["successes"] == 5
     # the archived cell must match its job: settings and episode count, else it is refused by name
     fresh = GridPlan(spec, tmp_path / "fresh")
     _fake_cell(archive.root, cells[1], 5, settings={"max_steps": 7})

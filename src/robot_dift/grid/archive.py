@@ -11,15 +11,17 @@ records (kilobytes). `--archive DIR` keeps the records apart, under the same nam
 Before a run, every cell of the plan that the root lacks is restored from DIR, so a cell computed
 on another machine, or in a root since deleted, is not computed again; the training jobs that only
 those cells needed are not run either (`GridPlan.pending`). While the grid runs, each finished cell
-is saved to DIR. A restored cell must match its job: the same name (which hashes the arm's training),
+is saved to DIR (never over a cell DIR already holds). A restored cell must match its job: the same name (which hashes the arm's training),
 the episode count, and the evaluation settings its records were made with, or it is refused by name.
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
+from robot_dift.eval.records import read_records
 from robot_dift.grid.plan import GridPlan, Job, UnionPlan
 from robot_dift.io_utils import write_bytes_atomic, write_json_atomic
 
@@ -54,15 +56,9 @@ def _check(job: Job, folder: Path) -> None:
         raise ArchiveError(f"archived cell {folder} was evaluated with other settings ({changes})")
 
 
-def _copy(src: Path, dst: Path) -> bool:
-    """Copy the cell's files; True when something changed."""
-    changed = False
-    for name in CELL_FILES:
-        data = (src / name).read_bytes()
-        if not (dst / name).is_file() or (dst / name).read_bytes() != data:
-            write_bytes_atomic(dst / name, data)
-            changed = True
-    return changed
+def _copy(src: Path, dst: Path) -> None:
+    for name in CELL_FILES:  # results.json last: a copy cut short is not a finished cell
+        write_bytes_atomic(dst / name, (src / name).read_bytes())
 
 
 def _merge_timings(src: Path, dst: Path, names: set[str], overwrite: bool) -> None:
@@ -100,11 +96,30 @@ def restore_cells(plan: GridPlan | UnionPlan, archive: str | Path) -> list[Job]:
     return jobs
 
 
+def outcomes(folder: Path) -> list[tuple]:
+    """A cell's episodes as (task, episode, layout, success, steps): its records less their timing."""
+    keys = ("task", "episode", "layout_seed", "success", "first_success_step", "steps")
+    return sorted(tuple(r.get(k) for k in keys) for r in read_records(folder))
+
+
 def save_cells(plan: GridPlan | UnionPlan, archive: str | Path) -> list[Job]:
-    """Copy every finished cell of the root into the archive; returns the jobs whose files changed."""
+    """Copy into the archive every finished cell of the root it lacks; returns those jobs. An archived
+    cell is never overwritten: a root's cell whose episodes came out otherwise (the same job run on
+    another machine, say) is reported on stderr, and the archived copy kept."""
     archive = Path(archive)
-    saved = [
-        job for job in _evals(plan) if job.done(plan.root) and _copy(job.out(plan.root), job.out(archive))
-    ]
-    _merge_timings(plan.root / TIMINGS, archive / TIMINGS, set(plan.jobs), True)
+    saved, conflicts = [], set()
+    for job in _evals(plan):
+        if not job.done(plan.root):
+            continue
+        if not job.done(archive):
+            _copy(job.out(plan.root), job.out(archive))
+            saved.append(job)
+        elif outcomes(job.out(plan.root)) != outcomes(job.out(archive)):
+            conflicts.add(job.name)
+            print(
+                f"grid archive: {job.name} in {plan.root} differs from its copy in {archive} (episodes "
+                f"with another outcome); the archived copy is kept: move one aside to keep the other",
+                file=sys.stderr,
+            )
+    _merge_timings(plan.root / TIMINGS, archive / TIMINGS, set(plan.jobs) - conflicts, True)
     return saved
