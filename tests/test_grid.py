@@ -380,6 +380,57 @@ def test_archive_saves_restores_and_refuses_a_cell_that_does_not_match(tmp_path,
         restorable(fresh, archive.root)
 
 
+def test_archive_keeps_a_jobs_first_record_and_reports_a_rerun_with_other_weights(tmp_path, capsys):
+    from robot_dift.grid.archive import restore_cells, save_cells
+
+    spec = load_spec("cpu-table1")
+    old, new, archive = (GridPlan(spec, tmp_path / n) for n in ("old", "new", "archive"))
+    cells = _arm_cells(old, "dino", 0)
+    for job in cells:
+        _fake_cell(old.root, job, 20)
+    teacher = next(n for n in old.jobs if n.startswith("standins/teacher"))
+    first = {"wall_s": 900.0, "finished_at": "2026-12-21 13:07:08", "weights_sha256": "a" * 64}
+    (old.root / "timings.json").write_text(json.dumps({teacher: first}))
+    save_cells(old, archive.root)
+    restore_cells(new, archive.root)  # a fresh root: the archived record comes along
+    assert json.loads((new.root / "timings.json").read_text())[teacher] == first
+    again = {"wall_s": 800.0, "finished_at": "2026-12-22 09:00:00", "weights_sha256": "a" * 64}
+    (new.root / "timings.json").write_text(json.dumps({teacher: again}))  # the teacher run again
+    save_cells(new, archive.root)
+    save_cells(new, archive.root)  # the same rerun is recorded once
+    assert json.loads((archive.root / "timings.json").read_text())[teacher] == {**first, "reruns": [again]}
+    assert "other weights" not in capsys.readouterr().err  # the same digest: the same weights
+    other = {**again, "finished_at": "2026-12-23 09:00:00", "weights_sha256": "b" * 64}
+    (new.root / "timings.json").write_text(json.dumps({teacher: other}))
+    save_cells(new, archive.root)
+    assert f"{teacher} was run again (2026-12-23 09:00:00) and made other weights" in capsys.readouterr().err
+    assert json.loads((archive.root / "timings.json").read_text())[teacher]["reruns"] == [again, other]
+
+
+def test_runner_records_the_weights_digest_of_finished_jobs(tmp_path):
+    from robot_dift.grid.runner import GridRunner, weights_sha256
+
+    plan = GridPlan(load_spec("cpu-table1"), tmp_path)
+    teacher = plan.jobs[next(n for n in plan.jobs if n.startswith("standins/teacher"))]
+    train = next(j for j in plan.jobs.values() if j.kind == "train")
+    assert teacher.weights(tmp_path) == teacher.out(tmp_path)
+    assert train.weights(tmp_path).parent == train.out(tmp_path)
+    assert next(j for j in plan.jobs.values() if j.kind == "eval").weights(tmp_path) is None
+    folder = teacher.out(tmp_path)
+    (folder / "unet").mkdir(parents=True)
+    (folder / "unet" / "model.safetensors").write_bytes(b"weights")
+    (folder / "teacher_report.json").write_text("{}")
+    digest = weights_sha256(folder)
+    (folder / "teacher_report.json").write_text('{"another": "report"}')  # not weights: same digest
+    assert weights_sha256(folder) == digest
+    (folder / "unet" / "model.safetensors").write_bytes(b"weightz")
+    assert weights_sha256(folder) != digest
+    (tmp_path / "timings.json").write_text(json.dumps({teacher.name: {"wall_s": 1.0}}))
+    GridRunner(plan)._backfill_digests({teacher.name})  # a record from before digests gets one
+    recorded = json.loads((tmp_path / "timings.json").read_text())[teacher.name]
+    assert recorded == {"wall_s": 1.0, "weights_sha256": weights_sha256(folder)}
+
+
 def test_grid_cli_restores_from_an_archive_and_reports(tmp_path, capsys):
     from robot_dift.cli import main
     from robot_dift.grid.archive import save_cells

@@ -6,7 +6,8 @@ A grid root holds checkpoints and caches (gigabytes, never committed) beside the
 records (kilobytes). `--archive DIR` keeps the records apart, under the same names as in the root:
 
     DIR/eval/<arm>-<h>/seed<k>/<task>/{results.json, episodes.jsonl, eval_config.json}
-    DIR/timings.json        wall time and machine load of every job that made them
+    DIR/timings.json        wall time, machine load and weights' digest of every job that made them
+                            (a job run again in a later root: its record's `reruns`)
 
 Before a run, every cell of the plan that the root lacks is restored from DIR, so a cell computed
 on another machine, or in a root since deleted, is not computed again; the training jobs that only
@@ -61,15 +62,52 @@ def _copy(src: Path, dst: Path) -> None:
         write_bytes_atomic(dst / name, (src / name).read_bytes())
 
 
-def _merge_timings(src: Path, dst: Path, names: set[str], overwrite: bool) -> None:
+def _restore_timings(src: Path, dst: Path, names: set[str]) -> None:
+    """Archive -> root: the archived record of every job the root has no record of."""
     if not src.is_file():
         return
     have = json.loads(dst.read_text()) if dst.is_file() else {}
-    add = {
-        k: v for k, v in json.loads(src.read_text()).items() if k in names and (overwrite or k not in have)
-    }
+    add = {k: v for k, v in json.loads(src.read_text()).items() if k in names and k not in have}
     if add:
         write_json_atomic(dst, {**have, **add})
+
+
+def _same_run(a: dict, b: dict) -> bool:
+    return (a.get("finished_at"), a.get("wall_s")) == (b.get("finished_at"), b.get("wall_s"))
+
+
+def _save_timings(src: Path, dst: Path, names: set[str]) -> None:
+    """Root -> archive. A job's first record stays; a later run of the same job (its root was lost, say)
+    is added to that record's `reruns`, and where the two runs' weights differ (`weights_sha256`) it
+    is said on stderr: the cells archived from each come from different weights."""
+    if not src.is_file():
+        return
+    have = json.loads(dst.read_text()) if dst.is_file() else {}
+    changed = False
+    for name, entry in json.loads(src.read_text()).items():
+        first = have.get(name)
+        if name not in names or (
+            first is not None and any(_same_run(r, entry) for r in first.get("reruns", []))
+        ):
+            continue
+        if first is None:
+            have[name], changed = entry, True
+        elif _same_run(first, entry):
+            if "weights_sha256" in entry and "weights_sha256" not in first:  # digested after the fact
+                first["weights_sha256"], changed = entry["weights_sha256"], True
+        else:
+            first.setdefault("reruns", []).append({k: v for k, v in entry.items() if k != "reruns"})
+            changed = True
+            a, b = first.get("weights_sha256"), entry.get("weights_sha256")
+            if a and b and a != b:
+                print(
+                    f"grid archive: {name} was run again ({entry.get('finished_at')}) and made other weights "
+                    f"than its archived run ({first.get('finished_at')}): sha256 {b[:12]} vs {a[:12]}; "
+                    f"cells archived from each come from different weights",
+                    file=sys.stderr,
+                )
+    if changed:
+        write_json_atomic(dst, have)
 
 
 def restorable(plan: GridPlan | UnionPlan, archive: str | Path) -> list[Job]:
@@ -92,7 +130,7 @@ def restore_cells(plan: GridPlan | UnionPlan, archive: str | Path) -> list[Job]:
         _copy(job.out(archive), job.out(plan.root))
         if not job.done(plan.root):  # _check passed, so this is a bug, not bad input
             raise RuntimeError(f"restored cell {job.name} is not complete in {plan.root}")
-    _merge_timings(archive / TIMINGS, plan.root / TIMINGS, {j.name for j in plan.jobs.values()}, False)
+    _restore_timings(archive / TIMINGS, plan.root / TIMINGS, set(plan.jobs))
     return jobs
 
 
@@ -121,5 +159,5 @@ def save_cells(plan: GridPlan | UnionPlan, archive: str | Path) -> list[Job]:
                 f"with another outcome); the archived copy is kept: move one aside to keep the other",
                 file=sys.stderr,
             )
-    _merge_timings(plan.root / TIMINGS, archive / TIMINGS, set(plan.jobs) - conflicts, True)
+    _save_timings(plan.root / TIMINGS, archive / TIMINGS, set(plan.jobs) - conflicts)
     return saved

@@ -68,6 +68,14 @@ class Job:
     def out(self, root: Path) -> Path:
         return root / self.name
 
+    def weights(self, root: Path) -> Path | None:
+        """The folder of weights this job leaves for the jobs that need it (None: records, not weights)."""
+        if self.kind in ("teacher", "dino", "latent"):
+            return self.out(root)  # the export alone: their work folders are `<out>.partial/`
+        if self.kind == "train":
+            return self.out(root) / ("backbone_ema" if self.params["export"] == "backbone" else "policy")
+        return None
+
     def done(self, root: Path) -> bool:
         out = self.out(root)
         if self.kind == "demos":

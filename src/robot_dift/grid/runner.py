@@ -11,6 +11,7 @@ land. One runner per root at a time (a lock file).
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import os
 import subprocess
@@ -73,8 +74,21 @@ class GridRunner:
             "load_1min_at_end": round(os.getloadavg()[0], 2),
             "lanes": self.lanes,
             "cpu_count": os.cpu_count(),
+            **_digest(job, self.root),
         }
         write_json_atomic(self.timings_file, timings)
+
+    def _backfill_digests(self, done: set[str]) -> None:
+        """Record the weights' digest of finished jobs whose timing predates digests (or was restored)."""
+        timings = load_json(self.timings_file) if self.timings_file.is_file() else {}
+        add = {}
+        for name in done:
+            if name in timings and "weights_sha256" not in timings[name]:
+                digest = _digest(self.plan.jobs[name], self.root)
+                if digest:
+                    add[name] = {**timings[name], **digest}
+        if add:
+            write_json_atomic(self.timings_file, {**timings, **add})
 
     def _launch(self, job: Job) -> subprocess.Popen:
         spec_file = self.root / "jobs" / f"{job.name.replace('/', '__')}.json"
@@ -105,6 +119,7 @@ class GridRunner:
         jobs = self.plan.jobs
         done = {name for name, job in jobs.items() if job.done(self.root)}
         todo = [job.name for job in self.plan.pending()]  # unfinished cells and what they need
+        self._backfill_digests(done)
         unneeded = len(jobs) - len(done) - len(todo)
         _log(
             f"{len(done)} of {len(jobs)} jobs already done, {len(todo)} to run in {self.lanes} lane(s)"
@@ -174,6 +189,26 @@ def remaining_s(jobs: list[Job], pace: dict[str, list[tuple[float, float]]], lan
     overall = scale([p for pairs in pace.values() for p in pairs]) or 1.0
     factor = {kind: scale(pairs) or overall for kind, pairs in pace.items()}
     return sum(j.estimate_s * j.lanes * factor.get(j.kind, overall) for j in jobs) / max(1, lanes)
+
+
+def weights_sha256(folder: Path) -> str:
+    """One SHA-256 over a folder's weight files (their relative paths and bytes, sorted by path): two
+    runs of a job made the same weights exactly when their digests agree."""
+    digest = hashlib.sha256()
+    for path in sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix in _WEIGHT_SUFFIXES):
+        digest.update(path.relative_to(folder).as_posix().encode() + b"\0")
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                digest.update(chunk)
+    return digest.hexdigest()
+
+
+_WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt")
+
+
+def _digest(job: Job, root: Path) -> dict[str, str]:
+    folder = job.weights(root)
+    return {"weights_sha256": weights_sha256(folder)} if folder is not None and folder.is_dir() else {}
 
 
 def write_status(root: Path, status: dict) -> None:
