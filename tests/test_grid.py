@@ -464,9 +464,13 @@ def test_time_left_follows_this_runs_pace():
     from robot_dift.grid.plan import Job
     from robot_dift.grid.runner import remaining_s
 
-    jobs = [Job("t", "train", {}, estimate_s=100.0), Job("e", "eval", {}, estimate_s=50.0, lanes=2)]
+    stage2 = {"stage": "stage2"}
+    jobs = [Job("t", "train", stage2, estimate_s=100.0), Job("e", "eval", {}, estimate_s=50.0, lanes=2)]
     assert remaining_s(jobs, {}, lanes=2) == (100 + 2 * 50) / 2  # nothing finished yet: the plan's estimate
-    pace = {"train": [(200.0, 100.0)]}  # train jobs run at half their estimate; eval unseen: the overall pace
+    pace = {"train/stage2": [(200.0, 100.0)]}  # Stage II at half its estimate; eval unseen: the overall pace
     assert remaining_s(jobs, pace, lanes=2) == (50 + 2 * 25) / 2
     pace["eval"] = [(10.0, 30.0), (30.0, 90.0)]  # eval jobs take three times theirs
     assert remaining_s(jobs, pace, lanes=1) == 50 + 2 * 150
+    pace["train/stage1"] = [(100.0, 400.0)]  # a Stage I's pace does not carry over to Stage II jobs
+    assert remaining_s(jobs, pace, lanes=1) == 50 + 2 * 150
+    assert remaining_s([Job("s", "train", {"stage": "stage1"}, estimate_s=10.0)], pace, lanes=1) == 40

@@ -127,7 +127,7 @@ class GridRunner:
         )
         running: dict[str, tuple[subprocess.Popen, float, tuple[float, float, float]]] = {}
         blocked: set[str] = set()
-        pace: dict[str, list[tuple[float, float]]] = {}  # per kind: (estimate, wall) of this run's jobs
+        pace: dict[str, list[tuple[float, float]]] = {}  # per pace_key: (estimate, wall) of this run's jobs
         t0 = time.perf_counter()
         while todo or running:
             for name, (proc, started, load_start) in list(running.items()):
@@ -142,7 +142,7 @@ class GridRunner:
                     done.add(name)
                     self._record_timing(job, started, load_start)
                     wall = time.perf_counter() - started
-                    pace.setdefault(job.kind, []).append((job.estimate_s, wall))
+                    pace.setdefault(pace_key(job), []).append((job.estimate_s, wall))
                     left = remaining_s([jobs[n] for n in (*todo, *running)], pace, self.lanes)
                     _log(
                         f"done {name} in {wall:.0f} s ({len(done)}/{len(jobs)}; ~{left / 3600:.1f} h left "
@@ -178,9 +178,15 @@ class GridRunner:
         }
 
 
+def pace_key(job: Job) -> str:
+    """Jobs whose estimates err alike: one kind, and for training one stage (a Stage I step runs the
+    Teacher, a frozen Stage II step reads cached maps: their estimates are off by different factors)."""
+    return f"train/{job.params.get('stage')}" if job.kind == "train" else job.kind
+
+
 def remaining_s(jobs: list[Job], pace: dict[str, list[tuple[float, float]]], lanes: int) -> float:
     """Wall seconds left: each job's plan estimate, scaled by how long this run's finished jobs of its
-    kind took against theirs (the estimates are calibrated at one machine load; a run sees its own)."""
+    pace_key took against theirs (the estimates are calibrated at one machine load; a run sees its own)."""
 
     def scale(pairs: list[tuple[float, float]]) -> float | None:
         est = sum(e for e, _ in pairs)
@@ -188,7 +194,7 @@ def remaining_s(jobs: list[Job], pace: dict[str, list[tuple[float, float]]], lan
 
     overall = scale([p for pairs in pace.values() for p in pairs]) or 1.0
     factor = {kind: scale(pairs) or overall for kind, pairs in pace.items()}
-    return sum(j.estimate_s * j.lanes * factor.get(j.kind, overall) for j in jobs) / max(1, lanes)
+    return sum(j.estimate_s * j.lanes * factor.get(pace_key(j), overall) for j in jobs) / max(1, lanes)
 
 
 def weights_sha256(folder: Path) -> str:
