@@ -359,7 +359,8 @@ def test_archive_saves_restores_and_refuses_a_cell_that_does_not_match(tmp_path,
     assert restorable(new, archive.root) == []  # the root has them now
     assert all(j.done(new.root) for j in cells)
     assert collect(new)["cells"] == collect(old)["cells"] and len(collect(new)["cells"]) == 6
-    assert json.loads((new.root / "timings.json").read_text()) == {cells[0].name: {"wall_s": 3.0}}
+    restored = {cells[0].name: {"wall_s": 3.0, "restored": True}}
+    assert json.loads((new.root / "timings.json").read_text()) == restored
     # a root's cell that came out otherwise never replaces the archived copy; it is reported
     _fake_cell(old.root, cells[0], 1)
     assert save_cells(old, archive.root) == []
@@ -389,22 +390,34 @@ def test_archive_keeps_a_jobs_first_record_and_reports_a_rerun_with_other_weight
     for job in cells:
         _fake_cell(old.root, job, 20)
     teacher = next(n for n in old.jobs if n.startswith("standins/teacher"))
-    first = {"wall_s": 900.0, "finished_at": "2026-12-21 13:07:08", "weights_sha256": "a" * 64}
+    first = {"wall_s": 900.0, "finished_at": "2026-12-21 13:07:08"}  # from before digests
     (old.root / "timings.json").write_text(json.dumps({teacher: first}))
     save_cells(old, archive.root)
-    restore_cells(new, archive.root)  # a fresh root: the archived record comes along
-    assert json.loads((new.root / "timings.json").read_text())[teacher] == first
-    again = {"wall_s": 800.0, "finished_at": "2026-12-22 09:00:00", "weights_sha256": "a" * 64}
-    (new.root / "timings.json").write_text(json.dumps({teacher: again}))  # the teacher run again
+    archived = lambda: json.loads((archive.root / "timings.json").read_text())[teacher]  # noqa: E731
+    restore_cells(new, archive.root)  # a fresh root: the archived record comes along, marked as such
+    assert json.loads((new.root / "timings.json").read_text())[teacher] == {**first, "restored": True}
+    save_cells(new, archive.root)
+    assert archived() == first  # a restored record is the archive's own: not a rerun
+    again = {"wall_s": 800.0, "finished_at": "2026-12-22 09:00:00"}  # the teacher run again in the new root
+    (new.root / "timings.json").write_text(json.dumps({teacher: again}))
     save_cells(new, archive.root)
     save_cells(new, archive.root)  # the same rerun is recorded once
-    assert json.loads((archive.root / "timings.json").read_text())[teacher] == {**first, "reruns": [again]}
+    assert archived() == {**first, "reruns": [again]}
+    digested = {**again, "weights_sha256": "a" * 64}  # the runner's start digests it after the fact
+    (new.root / "timings.json").write_text(json.dumps({teacher: digested}))
+    save_cells(new, archive.root)
+    assert archived() == {**first, "reruns": [digested]}
+    assert "other weights" not in capsys.readouterr().err  # nothing to compare with yet
+    same = {"wall_s": 700.0, "finished_at": "2026-12-23 09:00:00", "weights_sha256": "a" * 64}
+    (new.root / "timings.json").write_text(json.dumps({teacher: same}))
+    save_cells(new, archive.root)
     assert "other weights" not in capsys.readouterr().err  # the same digest: the same weights
-    other = {**again, "finished_at": "2026-12-23 09:00:00", "weights_sha256": "b" * 64}
+    other = {"wall_s": 600.0, "finished_at": "2026-12-24 09:00:00", "weights_sha256": "b" * 64}
     (new.root / "timings.json").write_text(json.dumps({teacher: other}))
     save_cells(new, archive.root)
-    assert f"{teacher} was run again (2026-12-23 09:00:00) and made other weights" in capsys.readouterr().err
-    assert json.loads((archive.root / "timings.json").read_text())[teacher]["reruns"] == [again, other]
+    err = capsys.readouterr().err  # compared with the runs that have digests, not only the first
+    assert f"{teacher} run at 2026-12-24 09:00:00 made other weights than its run at 2026-12-22" in err
+    assert archived() == {**first, "reruns": [digested, same, other]}
 
 
 def test_runner_records_the_weights_digest_of_finished_jobs(tmp_path):
@@ -429,6 +442,11 @@ def test_runner_records_the_weights_digest_of_finished_jobs(tmp_path):
     GridRunner(plan)._backfill_digests({teacher.name})  # a record from before digests gets one
     recorded = json.loads((tmp_path / "timings.json").read_text())[teacher.name]
     assert recorded == {"wall_s": 1.0, "weights_sha256": weights_sha256(folder)}
+    (tmp_path / "timings.json").write_text(json.dumps({teacher.name: {"wall_s": 1.0, "restored": True}}))
+    GridRunner(plan)._backfill_digests({teacher.name})  # another root's run: these weights are not its
+    assert "weights_sha256" not in json.loads((tmp_path / "timings.json").read_text())[teacher.name]
+    latent = next(j for j in GridPlan(load_spec("cpu-table2"), tmp_path).jobs.values() if j.kind == "latent")
+    assert latent.weights(tmp_path) == latent.out(tmp_path) / "latent_encoder"  # not its checkpoints
 
 
 def test_grid_cli_restores_from_an_archive_and_reports(tmp_path, capsys):
@@ -462,15 +480,25 @@ def test_grid_cli_restores_from_an_archive_and_reports(tmp_path, capsys):
 
 def test_time_left_follows_this_runs_pace():
     from robot_dift.grid.plan import Job
-    from robot_dift.grid.runner import remaining_s
+    from robot_dift.grid.runner import pace_key, remaining_s
 
-    stage2 = {"stage": "stage2"}
+    stage2 = {"stage": "stage2", "encoder": "dinov2", "export": "policy"}
     jobs = [Job("t", "train", stage2, estimate_s=100.0), Job("e", "eval", {}, estimate_s=50.0, lanes=2)]
     assert remaining_s(jobs, {}, lanes=2) == (100 + 2 * 50) / 2  # nothing finished yet: the plan's estimate
-    pace = {"train/stage2": [(200.0, 100.0)]}  # Stage II at half its estimate; eval unseen: the overall pace
+    pace = {
+        pace_key(jobs[0]): [(200.0, 100.0)]
+    }  # Stage II at half its estimate; eval unseen: the overall pace
     assert remaining_s(jobs, pace, lanes=2) == (50 + 2 * 25) / 2
     pace["eval"] = [(10.0, 30.0), (30.0, 90.0)]  # eval jobs take three times theirs
     assert remaining_s(jobs, pace, lanes=1) == 50 + 2 * 150
-    pace["train/stage1"] = [(100.0, 400.0)]  # a Stage I's pace does not carry over to Stage II jobs
+    stage1 = Job(
+        "s", "train", {"stage": "stage1", "encoder": "robot-dift", "export": "backbone"}, estimate_s=10.0
+    )
+    pace[pace_key(stage1)] = [(100.0, 400.0)]  # a Stage I's pace does not carry over to Stage II jobs
     assert remaining_s(jobs, pace, lanes=1) == 50 + 2 * 150
-    assert remaining_s([Job("s", "train", {"stage": "stage1"}, estimate_s=10.0)], pace, lanes=1) == 40
+    assert remaining_s([stage1], pace, lanes=1) == 40
+    keys = {
+        pace_key(Job("x", "train", {**stage2, "encoder": e}, estimate_s=1.0))
+        for e in ("dinov2", "resnet18-gn")
+    }
+    assert len(keys) == 2  # an encoder trained in Stage II is paced apart from a frozen one

@@ -63,11 +63,16 @@ def _copy(src: Path, dst: Path) -> None:
 
 
 def _restore_timings(src: Path, dst: Path, names: set[str]) -> None:
-    """Archive -> root: the archived record of every job the root has no record of."""
+    """Archive -> root: the archived record of every job the root has no record of, marked `restored`
+    (another root's run; the runner replaces it when it runs the job here)."""
     if not src.is_file():
         return
     have = json.loads(dst.read_text()) if dst.is_file() else {}
-    add = {k: v for k, v in json.loads(src.read_text()).items() if k in names and k not in have}
+    add = {
+        k: {**v, "restored": True}
+        for k, v in json.loads(src.read_text()).items()
+        if k in names and k not in have
+    }
     if add:
         write_json_atomic(dst, {**have, **add})
 
@@ -78,34 +83,39 @@ def _same_run(a: dict, b: dict) -> bool:
 
 def _save_timings(src: Path, dst: Path, names: set[str]) -> None:
     """Root -> archive. A job's first record stays; a later run of the same job (its root was lost, say)
-    is added to that record's `reruns`, and where the two runs' weights differ (`weights_sha256`) it
-    is said on stderr: the cells archived from each come from different weights."""
+    is added to that record's `reruns`, and where two of its runs' weights differ (`weights_sha256`) it
+    is said on stderr: the cells archived from each come from different weights. A digest recorded
+    after the fact (a runner's start fills in those its records lack) joins the record it belongs to."""
     if not src.is_file():
         return
     have = json.loads(dst.read_text()) if dst.is_file() else {}
     changed = False
     for name, entry in json.loads(src.read_text()).items():
-        first = have.get(name)
-        if name not in names or (
-            first is not None and any(_same_run(r, entry) for r in first.get("reruns", []))
-        ):
+        if name not in names or entry.get("restored"):  # restored: the archive's own record
             continue
+        entry = {k: v for k, v in entry.items() if k != "reruns"}
+        first = have.get(name)
         if first is None:
             have[name], changed = entry, True
-        elif _same_run(first, entry):
-            if "weights_sha256" in entry and "weights_sha256" not in first:  # digested after the fact
-                first["weights_sha256"], changed = entry["weights_sha256"], True
-        else:
-            first.setdefault("reruns", []).append({k: v for k, v in entry.items() if k != "reruns"})
+            continue
+        runs = [first, *first.get("reruns", [])]
+        same = next((r for r in runs if _same_run(r, entry)), None)
+        if same is None:
+            first.setdefault("reruns", []).append(entry)
             changed = True
-            a, b = first.get("weights_sha256"), entry.get("weights_sha256")
-            if a and b and a != b:
-                print(
-                    f"grid archive: {name} was run again ({entry.get('finished_at')}) and made other weights "
-                    f"than its archived run ({first.get('finished_at')}): sha256 {b[:12]} vs {a[:12]}; "
-                    f"cells archived from each come from different weights",
-                    file=sys.stderr,
-                )
+        elif "weights_sha256" in entry and "weights_sha256" not in same:
+            same["weights_sha256"], changed = entry["weights_sha256"], True
+        else:
+            continue
+        digest = entry.get("weights_sha256")
+        other = next((r for r in runs if r.get("weights_sha256") not in (None, digest)), None)
+        if digest and other is not None:
+            print(
+                f"grid archive: {name} run at {entry.get('finished_at')} made other weights than its run "
+                f"at {other.get('finished_at')} (sha256 {digest[:12]} vs {other['weights_sha256'][:12]}): "
+                f"cells archived from each come from different weights",
+                file=sys.stderr,
+            )
     if changed:
         write_json_atomic(dst, have)
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from robot_dift.backbone.latents import LATENT_ENCODER_DIR
 from robot_dift.encoders import get_spec
 from robot_dift.grid.spec import Arm, GridSpec
 from robot_dift.train.config import DataConfig
@@ -70,8 +71,10 @@ class Job:
 
     def weights(self, root: Path) -> Path | None:
         """The folder of weights this job leaves for the jobs that need it (None: records, not weights)."""
-        if self.kind in ("teacher", "dino", "latent"):
+        if self.kind in ("teacher", "dino"):
             return self.out(root)  # the export alone: their work folders are `<out>.partial/`
+        if self.kind == "latent":  # trains in its out folder (checkpoints, VAE targets): the export only
+            return self.out(root) / LATENT_ENCODER_DIR
         if self.kind == "train":
             return self.out(root) / ("backbone_ema" if self.params["export"] == "backbone" else "policy")
         return None

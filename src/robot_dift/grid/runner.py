@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from robot_dift.encoders import get_spec
 from robot_dift.errors import UserFacingError
 from robot_dift.grid.plan import GridPlan, Job
 from robot_dift.io_utils import write_json_atomic
@@ -79,11 +80,13 @@ class GridRunner:
         write_json_atomic(self.timings_file, timings)
 
     def _backfill_digests(self, done: set[str]) -> None:
-        """Record the weights' digest of finished jobs whose timing predates digests (or was restored)."""
+        """Record the weights' digest of finished jobs whose timing predates digests. A record restored
+        from an archive is another root's run: this root's weights say nothing about it."""
         timings = load_json(self.timings_file) if self.timings_file.is_file() else {}
         add = {}
         for name in done:
-            if name in timings and "weights_sha256" not in timings[name]:
+            entry = timings.get(name)
+            if entry is not None and "weights_sha256" not in entry and not entry.get("restored"):
                 digest = _digest(self.plan.jobs[name], self.root)
                 if digest:
                     add[name] = {**timings[name], **digest}
@@ -179,9 +182,13 @@ class GridRunner:
 
 
 def pace_key(job: Job) -> str:
-    """Jobs whose estimates err alike: one kind, and for training one stage (a Stage I step runs the
-    Teacher, a frozen Stage II step reads cached maps: their estimates are off by different factors)."""
-    return f"train/{job.params.get('stage')}" if job.kind == "train" else job.kind
+    """Jobs whose estimates err alike: one kind, and for training one stage and what it exports (a
+    Stage I step runs the Teacher, a frozen Stage II step reads cached maps, direct fine-tuning and a
+    trained encoder's Stage II train the encoder: their estimates are off by different factors)."""
+    if job.kind != "train":
+        return job.kind
+    trains = job.params.get("stage") == "stage1" or get_spec(job.params["encoder"]).stage2 == "train"
+    return f"train/{job.params.get('stage')}/{job.params.get('export')}/{'train' if trains else 'frozen'}"
 
 
 def remaining_s(jobs: list[Job], pace: dict[str, list[tuple[float, float]]], lanes: int) -> float:
@@ -214,7 +221,13 @@ _WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt")
 
 def _digest(job: Job, root: Path) -> dict[str, str]:
     folder = job.weights(root)
-    return {"weights_sha256": weights_sha256(folder)} if folder is not None and folder.is_dir() else {}
+    if folder is None or not folder.is_dir():
+        return {}
+    try:
+        return {"weights_sha256": weights_sha256(folder)}
+    except OSError as e:  # a record without its digest, not a runner stopped with lanes running
+        _log(f"could not digest {folder} for {job.name}: {e}")
+        return {}
 
 
 def write_status(root: Path, status: dict) -> None:
