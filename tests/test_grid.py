@@ -502,3 +502,29 @@ def test_time_left_follows_this_runs_pace():
         for e in ("dinov2", "resnet18-gn")
     }
     assert len(keys) == 2  # an encoder trained in Stage II is paced apart from a frozen one
+
+
+def test_report_gives_each_seeds_average_and_difference(tmp_path):
+    from robot_dift.grid.report import collect, markdown
+
+    spec = load_spec("cpu-table1")
+    plan = GridPlan(spec, tmp_path)
+    made = {("robot-dift", 0): 20, ("robot-dift", 1): 30, ("dino", 0): 25, ("dino", 1): 20, ("dino", 2): 40}
+    for (arm, seed), k in made.items():
+        for job in _arm_cells(plan, arm, seed):
+            _fake_cell(tmp_path, job, k)
+    result = collect(plan, resamples=200)
+    n = spec.eval.episodes
+    ref, dino = result["arms"]["robot-dift"], result["arms"]["dino"]
+    assert ref["seed_averages"] == pytest.approx({"0": 20 / n, "1": 30 / n})
+    assert ref["seed_average_std"] == pytest.approx(np.std([20 / n, 30 / n], ddof=1))
+    assert dino["seed_averages"] == pytest.approx({"0": 25 / n, "1": 20 / n, "2": 40 / n})
+    per_seed = dino["vs_reference"]["average"]["per_seed"]
+    assert per_seed == pytest.approx({"0": 5 / n, "1": -10 / n})  # only the seeds both arms have
+    assert dino["vs_reference"]["average"]["diff"] == pytest.approx(np.mean(list(per_seed.values())))
+    assert result["arms"]["resnet18-gn"]["seed_averages"] == {}
+    text = markdown(result)
+    assert "## Per training seed" in text
+    assert n == 50
+    assert f"| dino | 0.50 (+0.10) | 0.40 (-0.20) | 0.80 | {np.std([0.5, 0.4, 0.8], ddof=1):.2f} |" in text
+    assert "| resnet18-gn | - | - | - | - |" in text

@@ -10,10 +10,13 @@ results.json:
     arms      per arm: the task-weighted average and the contact-sensitive average (buttons +
               insertion, as Table 1 / Table S3 define it), and the paired difference from the
               reference arm with a bootstrap 95% interval over seeds and layouts (stratified by
-              task) - on the average and on the contact-sensitive average
-results.md: the Table 1 layout (arms as columns, tasks / categories as rows) and the Table 2
+              task) - on the average and on the contact-sensitive average; `seed_averages` (the
+              average of each seed whose cells are all complete) and their standard deviation, and
+              under `vs_reference` each paired seed's own difference (`per_seed`)
+results.md: the Table 1 layout (arms as columns, tasks / categories as rows), the Table 2
 layout (arms as rows, the difference from the reference with its interval; ** marks a difference
-whose interval excludes 0). forest.png: each arm's difference with its interval.
+whose interval excludes 0) and a per-seed table (each seed's average and its difference from the
+reference on that seed). forest.png: each arm's difference with its interval.
 Only complete cells count; incomplete ones are listed. No number here is written by hand.
 """
 
@@ -119,6 +122,11 @@ def collect(plan: GridPlan, latency: dict | None = None, resamples: int = 10_000
                 }
             )
         complete = len(rates) == len(tasks)
+        seed_avg = {
+            str(s): float(np.mean([success[(arm.name, t, s)].mean() for t in tasks]))
+            for s in spec.seeds
+            if all((arm.name, t, s) in success for t in tasks)
+        }
         arms[arm.name] = {
             "encoder": arm.encoder,
             "readout": arm.readout,
@@ -129,6 +137,8 @@ def collect(plan: GridPlan, latency: dict | None = None, resamples: int = 10_000
             "contact_sensitive_average": float(np.mean([rates[t] for t in contact_tasks]))
             if complete and contact_tasks
             else None,
+            "seed_averages": seed_avg,
+            "seed_average_std": float(np.std(list(seed_avg.values()), ddof=1)) if len(seed_avg) > 1 else None,
         }
         if latency is not None:
             row = latency_row(arm.encoder, arm.encoder_options)
@@ -167,6 +177,11 @@ def _paired(success, a: str, b: str, seeds, tasks, contact_tasks, resamples: int
         xb = np.stack([np.concatenate([success[(b, t, s)] for t in subset]) for s in both])
         strata = np.concatenate([[t] * len(success[(a, t, both[0])]) for t in subset])
         out[key] = paired_bootstrap(xa, xb, resamples=resamples, strata=strata)
+        # each seed's own difference (task-weighted, as the pooled one): does its sign hold across seeds?
+        out[key]["per_seed"] = {
+            str(s): float(np.mean([success[(a, t, s)].mean() - success[(b, t, s)].mean() for t in subset]))
+            for s in both
+        }
     return out
 
 
@@ -240,9 +255,33 @@ def markdown(result: dict) -> str:
             f"{a.get('vs_reference', {}).get('seeds', '-')} | {_fmt(a['average'])} | "
             f"{cols[0]} | {_fmt(a['contact_sensitive_average'])} | {cols[1]} |"
         )
+    lines += _per_seed_table(result)
     if result["missing_cells"]:
         lines += ["", f"{len(result['missing_cells'])} cells not complete yet (not counted)."]
     return "\n".join(lines) + "\n"
+
+
+def _per_seed_table(result: dict) -> list[str]:
+    """Each arm's average per training seed and its difference from the reference on that seed: the
+    seed spread a pooled difference has to stand out from."""
+    arms, seeds = result["arms"], [str(s) for s in result["seeds"]]
+    if not any(a.get("seed_averages") for a in arms.values()):
+        return []
+    lines = [
+        "",
+        "## Per training seed (average; in brackets its difference from the reference on that seed)",
+        "",
+        "| arm | " + " | ".join(f"seed {s}" for s in seeds) + " | std across seeds |",
+        "|---|" + "---|" * (len(seeds) + 1),
+    ]
+    for n, a in arms.items():
+        per = a.get("seed_averages") or {}
+        d = ((a.get("vs_reference") or {}).get("average") or {}).get("per_seed", {})
+        cols = [
+            "-" if s not in per else f"{per[s]:.2f}" + (f" ({d[s]:+.2f})" if s in d else "") for s in seeds
+        ]
+        lines.append(f"| {n} | " + " | ".join(cols) + f" | {_fmt(a.get('seed_average_std'))} |")
+    return lines
 
 
 def forest_plot(result: dict, path: Path) -> None:
