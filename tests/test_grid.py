@@ -505,26 +505,41 @@ def test_time_left_follows_this_runs_pace():
 
 
 def test_report_gives_each_seeds_average_and_difference(tmp_path):
-    from robot_dift.grid.report import collect, markdown
+    from robot_dift.grid.report import _signed, collect, markdown
 
     spec = load_spec("cpu-table1")
     plan = GridPlan(spec, tmp_path)
-    made = {("robot-dift", 0): 20, ("robot-dift", 1): 30, ("dino", 0): 25, ("dino", 1): 20, ("dino", 2): 40}
-    for (arm, seed), k in made.items():
+    assert spec.eval.episodes == 50
+    # successes per (arm, seed) for button-press-topdown, coffee-button (contact) and faucet-open (lever)
+    made = {
+        ("robot-dift", 0): (10, 20, 30),
+        ("robot-dift", 1): (20, 30, 40),
+        ("dino", 0): (15, 20, 40),
+        ("dino", 1): (10, 35, 30),
+        ("dino", 2): (40, 40, 40),
+        ("resnet18-gn", 0): (25, 25, None),  # a seed with one cell still missing
+    }
+    order = ["button-press-topdown-v3", "coffee-button-v3", "faucet-open-v3"]
+    for (arm, seed), ks in made.items():
         for job in _arm_cells(plan, arm, seed):
-            _fake_cell(tmp_path, job, k)
+            k = ks[order.index(job.params["task"])]
+            if k is not None:
+                _fake_cell(tmp_path, job, k)
     result = collect(plan, resamples=200)
-    n = spec.eval.episodes
     ref, dino = result["arms"]["robot-dift"], result["arms"]["dino"]
-    assert ref["seed_averages"] == pytest.approx({"0": 20 / n, "1": 30 / n})
-    assert ref["seed_average_std"] == pytest.approx(np.std([20 / n, 30 / n], ddof=1))
-    assert dino["seed_averages"] == pytest.approx({"0": 25 / n, "1": 20 / n, "2": 40 / n})
-    per_seed = dino["vs_reference"]["average"]["per_seed"]
-    assert per_seed == pytest.approx({"0": 5 / n, "1": -10 / n})  # only the seeds both arms have
-    assert dino["vs_reference"]["average"]["diff"] == pytest.approx(np.mean(list(per_seed.values())))
-    assert result["arms"]["resnet18-gn"]["seed_averages"] == {}
+    assert ref["seed_averages"] == pytest.approx({"0": 60 / 150, "1": 90 / 150})
+    assert ref["seed_average_std"] == pytest.approx(np.std([0.4, 0.6], ddof=1))
+    assert dino["seed_averages"] == pytest.approx({"0": 0.5, "1": 0.5, "2": 0.8})
+    average, contact = dino["vs_reference"]["average"], dino["vs_reference"]["contact_sensitive_average"]
+    assert average["per_seed"] == pytest.approx({"0": 0.1, "1": -0.1})  # only seeds both arms have
+    assert average["per_seed_std"] == pytest.approx(np.std([0.1, -0.1], ddof=1))
+    assert average["diff"] == pytest.approx(0.0, abs=1e-12)  # the mean of the per-seed differences
+    assert contact["per_seed"] == pytest.approx({"0": 0.05, "1": -0.05})  # the two button tasks only
+    assert result["arms"]["resnet18-gn"]["seed_averages"] == {}  # an incomplete seed has no average
+    assert result["arms"]["resnet18-gn"]["seed_average_std"] is None
     text = markdown(result)
     assert "## Per training seed" in text
-    assert n == 50
-    assert f"| dino | 0.50 (+0.10) | 0.40 (-0.20) | 0.80 | {np.std([0.5, 0.4, 0.8], ddof=1):.2f} |" in text
-    assert "| resnet18-gn | - | - | - | - |" in text
+    assert "| dino | 0.50 (+0.10) | 0.50 (-0.10) | 0.80 | 0.17 | 0.14 |" in text
+    assert "| robot-dift | 0.40 | 0.60 | - | 0.14 | - |" in text
+    assert "| resnet18-gn | - | - | - | - | - |" in text
+    assert _signed(-1e-17) == "+0.00" and _signed(-0.051) == "-0.05"

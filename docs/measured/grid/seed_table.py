@@ -1,5 +1,5 @@
-"""Print the per-arm table docs/grid.md shows (and, once two seeds are in, the per-seed table), from a
-grid report's results.json (no number by hand).
+"""Print the per-arm table docs/grid.md shows (and, once an arm has two seeds, the report's per-seed
+table), from a grid report's results.json (no number by hand).
 
 python docs/measured/grid/seed_table.py docs/measured/grid/cpu-table1/results.json
 """
@@ -7,14 +7,20 @@ python docs/measured/grid/seed_table.py docs/measured/grid/cpu-table1/results.js
 import json
 import sys
 
+from robot_dift.grid.report import per_seed_table
+
 r = json.load(open(sys.argv[1]))
 tasks = list(dict.fromkeys(c["task"] for c in r["cells"]))
 pooled = {(row["arm"], row["task"]): row for row in r["arm_task"]}  # the report pools the seeds present
 
 
+def signed(x):
+    return f"{round(x, 12) + 0.0:+.2f}"
+
+
 def diff(a, key):
     d = (a.get("vs_reference") or {}).get(key)
-    return "reference" if not d else f"{d['diff']:+.2f} [{d['ci95'][0]:+.2f}, {d['ci95'][1]:+.2f}]"
+    return "reference" if not d else f"{signed(d['diff'])} [{signed(d['ci95'][0])}, {signed(d['ci95'][1])}]"
 
 
 def rate(arm, t):
@@ -38,17 +44,8 @@ for arm, a in r["arms"].items():
         f"{diff(a, 'contact_sensitive_average')} |"
     )
 
-# each seed's average, and its difference from the reference on that seed (once the report has them)
-seeds = [str(s) for s in r["seeds"]]
-if any(len(a.get("seed_averages") or {}) > 1 for a in r["arms"].values()):
+# each seed's average, and its difference from the reference on that seed (once an arm has two seeds)
+rows = per_seed_table(r, min_seeds=2)
+if rows:
     print()
-    print("| arm | " + " | ".join(f"seed {s}" for s in seeds) + " | std across seeds |")
-    print("|---|" + "---|" * (len(seeds) + 1))
-    for arm, a in r["arms"].items():
-        per = a.get("seed_averages") or {}
-        d = ((a.get("vs_reference") or {}).get("average") or {}).get("per_seed", {})
-        cols = [
-            "-" if s not in per else f"{per[s]:.2f}" + (f" ({d[s]:+.2f})" if s in d else "") for s in seeds
-        ]
-        std = a.get("seed_average_std")
-        print(f"| {arm} | " + " | ".join(cols) + f" | {'-' if std is None else f'{std:.2f}'} |")
+    print("\n".join(rows[3:]))  # the table without the report's heading

@@ -12,7 +12,8 @@ results.json:
               reference arm with a bootstrap 95% interval over seeds and layouts (stratified by
               task) - on the average and on the contact-sensitive average; `seed_averages` (the
               average of each seed whose cells are all complete) and their standard deviation, and
-              under `vs_reference` each paired seed's own difference (`per_seed`)
+              under `vs_reference` each paired seed's own difference (`per_seed`) and their
+              standard deviation (`per_seed_std`; both deviations ddof 1, null below 2 seeds)
 results.md: the Table 1 layout (arms as columns, tasks / categories as rows), the Table 2
 layout (arms as rows, the difference from the reference with its interval; ** marks a difference
 whose interval excludes 0) and a per-seed table (each seed's average and its difference from the
@@ -178,10 +179,12 @@ def _paired(success, a: str, b: str, seeds, tasks, contact_tasks, resamples: int
         strata = np.concatenate([[t] * len(success[(a, t, both[0])]) for t in subset])
         out[key] = paired_bootstrap(xa, xb, resamples=resamples, strata=strata)
         # each seed's own difference (task-weighted, as the pooled one): does its sign hold across seeds?
-        out[key]["per_seed"] = {
+        per_seed = {
             str(s): float(np.mean([success[(a, t, s)].mean() - success[(b, t, s)].mean() for t in subset]))
             for s in both
         }
+        out[key]["per_seed"] = per_seed
+        out[key]["per_seed_std"] = float(np.std(list(per_seed.values()), ddof=1)) if len(both) > 1 else None
     return out
 
 
@@ -249,39 +252,56 @@ def markdown(result: dict) -> str:
                 cols.append("-")
             else:
                 mark = "**" if d["excludes_zero"] else ""
-                cols.append(f"{mark}{d['diff']:+.2f} [{d['ci95'][0]:+.2f}, {d['ci95'][1]:+.2f}]{mark}")
+                cols.append(
+                    f"{mark}{_signed(d['diff'])} [{_signed(d['ci95'][0])}, {_signed(d['ci95'][1])}]{mark}"
+                )
         lines.append(
             f"| {n} | {a['encoder']} | {a['readout']} | {a['stage1']} | {a['training']} | "
             f"{a.get('vs_reference', {}).get('seeds', '-')} | {_fmt(a['average'])} | "
             f"{cols[0]} | {_fmt(a['contact_sensitive_average'])} | {cols[1]} |"
         )
-    lines += _per_seed_table(result)
+    lines += per_seed_table(result)
     if result["missing_cells"]:
         lines += ["", f"{len(result['missing_cells'])} cells not complete yet (not counted)."]
     return "\n".join(lines) + "\n"
 
 
-def _per_seed_table(result: dict) -> list[str]:
-    """Each arm's average per training seed and its difference from the reference on that seed: the
-    seed spread a pooled difference has to stand out from."""
+def per_seed_table(result: dict, min_seeds: int = 1) -> list[str]:
+    """Markdown rows: each arm's average per training seed, with its difference from the reference on that
+    seed in brackets; the standard deviation (ddof 1) of the arm's seed averages, and of its paired
+    per-seed differences - the seed spread a pooled difference has to stand out from. Empty until some arm
+    has `min_seeds` complete seeds."""
     arms, seeds = result["arms"], [str(s) for s in result["seeds"]]
-    if not any(a.get("seed_averages") for a in arms.values()):
+    if not any(len(a.get("seed_averages") or {}) >= min_seeds for a in arms.values()):
         return []
     lines = [
         "",
         "## Per training seed (average; in brackets its difference from the reference on that seed)",
         "",
-        "| arm | " + " | ".join(f"seed {s}" for s in seeds) + " | std across seeds |",
-        "|---|" + "---|" * (len(seeds) + 1),
+        "| arm | "
+        + " | ".join(f"seed {s}" for s in seeds)
+        + " | std of the average | std of the difference |",
+        "|---|" + "---|" * (len(seeds) + 2),
     ]
     for n, a in arms.items():
         per = a.get("seed_averages") or {}
-        d = ((a.get("vs_reference") or {}).get("average") or {}).get("per_seed", {})
+        d = (a.get("vs_reference") or {}).get("average") or {}
+        diffs = d.get("per_seed", {})
         cols = [
-            "-" if s not in per else f"{per[s]:.2f}" + (f" ({d[s]:+.2f})" if s in d else "") for s in seeds
+            "-" if s not in per else f"{per[s]:.2f}" + (f" ({_signed(diffs[s])})" if s in diffs else "")
+            for s in seeds
         ]
-        lines.append(f"| {n} | " + " | ".join(cols) + f" | {_fmt(a.get('seed_average_std'))} |")
+        lines.append(
+            f"| {n} | "
+            + " | ".join(cols)
+            + f" | {_fmt(a.get('seed_average_std'))} | {_fmt(d.get('per_seed_std'))} |"
+        )
     return lines
+
+
+def _signed(x: float) -> str:
+    """+0.05 / -0.05; a difference that is 0 up to float residue prints as +0.00, not -0.00."""
+    return f"{round(x, 12) + 0.0:+.2f}"
 
 
 def forest_plot(result: dict, path: Path) -> None:
