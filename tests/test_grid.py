@@ -517,7 +517,8 @@ def test_report_gives_each_seeds_average_and_difference(tmp_path):
         ("dino", 0): (15, 20, 40),
         ("dino", 1): (10, 35, 30),
         ("dino", 2): (40, 40, 40),
-        ("resnet18-gn", 0): (25, 25, None),  # a seed with one cell still missing
+        ("robot-dift", 2): (50, None, None),  # a seed with cells still missing: not pooled
+        ("resnet18-gn", 0): (25, 25, None),  # no seed complete yet
     }
     order = ["button-press-topdown-v3", "coffee-button-v3", "faucet-open-v3"]
     for (arm, seed), ks in made.items():
@@ -537,6 +538,12 @@ def test_report_gives_each_seeds_average_and_difference(tmp_path):
     assert contact["per_seed"] == pytest.approx({"0": 0.05, "1": -0.05})  # the two button tasks only
     assert result["arms"]["resnet18-gn"]["seed_averages"] == {}  # an incomplete seed has no average
     assert result["arms"]["resnet18-gn"]["seed_average_std"] is None
+    assert result["arms"]["resnet18-gn"]["average"] is None
+    rows = {(r["arm"], r["task"]): r for r in result["arm_task"]}
+    assert (rows[("robot-dift", order[0])]["successes"], rows[("robot-dift", order[0])]["seeds"]) == (30, 2)
+    assert ref["average"] == pytest.approx(np.mean([30 / 100, 50 / 100, 70 / 100]))  # seeds 0 and 1 only
+    assert rows[("resnet18-gn", order[0])]["successes"] == 25  # before any seed is complete: its cells
+    assert ("resnet18-gn", order[2]) not in rows
     text = markdown(result)
     assert "## Per training seed" in text
     assert "| dino | 0.50 (+0.10) | 0.50 (-0.10) | 0.80 | 0.17 | 0.14 |" in text

@@ -5,8 +5,9 @@ They go to `<root>/reports/<spec name>/` (`report_dir`), so specs sharing one ro
 results.json:
     cells     one row per (arm, task, seed): {"arm", "task", "seed", "successes", "episodes",
               "rate", "ci95": [lo, hi]} (Wilson)
-    arm_task  per (arm, task): the pooled rate over seeds and its Wilson interval, and the mean and
-              standard deviation of the per-seed rates
+    arm_task  per (arm, task): the pooled rate over the arm's complete seeds (those with every task's
+              cell complete; before any is, the task's own cells) and its Wilson interval, and the mean
+              and standard deviation of the per-seed rates
     arms      per arm: the task-weighted average and the contact-sensitive average (buttons +
               insertion, as Table 1 / Table S3 define it), and the paired difference from the
               reference arm with a bootstrap 95% interval over seeds and layouts (stratified by
@@ -102,8 +103,12 @@ def collect(plan: GridPlan, latency: dict | None = None, resamples: int = 10_000
     contact_tasks = [t for t in tasks if task_category(t) in CONTACT_SENSITIVE_CATEGORIES]
     for arm in spec.arms:
         rates = {}
+        # pool the seeds whose cells are all complete, so that every task's rate (and the average) counts
+        # the same seeds; before any seed is complete, each task's rows show the cells it has, no average
+        complete_seeds = [s for s in spec.seeds if all((arm.name, t, s) in success for t in tasks)]
         for task in tasks:
-            per_seed = [success[(arm.name, task, s)] for s in spec.seeds if (arm.name, task, s) in success]
+            pooled = complete_seeds or [s for s in spec.seeds if (arm.name, task, s) in success]
+            per_seed = [success[(arm.name, task, s)] for s in pooled]
             if not per_seed:
                 continue
             k, n = int(sum(x.sum() for x in per_seed)), int(sum(len(x) for x in per_seed))
@@ -122,11 +127,9 @@ def collect(plan: GridPlan, latency: dict | None = None, resamples: int = 10_000
                     "seed_std": float(np.std(seed_rates, ddof=1)) if len(seed_rates) > 1 else None,
                 }
             )
-        complete = len(rates) == len(tasks)
+        complete = bool(complete_seeds)
         seed_avg = {
-            str(s): float(np.mean([success[(arm.name, t, s)].mean() for t in tasks]))
-            for s in spec.seeds
-            if all((arm.name, t, s) in success for t in tasks)
+            str(s): float(np.mean([success[(arm.name, t, s)].mean() for t in tasks])) for s in complete_seeds
         }
         arms[arm.name] = {
             "encoder": arm.encoder,
