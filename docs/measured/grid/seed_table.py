@@ -7,15 +7,12 @@ python docs/measured/grid/seed_table.py docs/measured/grid/cpu-table1/results.js
 import json
 import sys
 
+from robot_dift.grid.report import _signed as signed  # the report's own formatting of a difference
 from robot_dift.grid.report import per_seed_table
 
 r = json.load(open(sys.argv[1]))
 tasks = list(dict.fromkeys(c["task"] for c in r["cells"]))
-pooled = {(row["arm"], row["task"]): row for row in r["arm_task"]}  # the report pools the seeds present
-
-
-def signed(x):
-    return f"{round(x, 12) + 0.0:+.2f}"
+pooled = {(row["arm"], row["task"]): row for row in r["arm_task"]}  # pooled over each arm's complete seeds
 
 
 def diff(a, key):
