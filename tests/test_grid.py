@@ -476,6 +476,23 @@ def test_grid_cli_restores_from_an_archive_and_reports(tmp_path, capsys):
     assert "restored 3 cell(s)" in capsys.readouterr().out
     result = json.loads((tmp_path / "new" / "reports" / "cpu-table1" / "results.json").read_text())
     assert {(c["arm"], c["successes"]) for c in result["cells"]} == {("dino", 25)}
+    # --report-to: the report goes to DIR/<spec>/, and the root's own report (a running grid's) is untouched
+    runner_report = tmp_path / "new" / "reports" / "cpu-table1" / "results.md"
+    runner_report.write_text("the runner's")
+    assert main([*args, "--report", "--report-to", str(tmp_path / "snap")]) == 0
+    assert runner_report.read_text() == "the runner's"
+    snap = json.loads((tmp_path / "snap" / "cpu-table1" / "results.json").read_text())
+    assert snap["cells"] == result["cells"]
+    assert {p.name for p in (tmp_path / "snap" / "cpu-table1").iterdir()} == {
+        "results.json",
+        "results.md",
+        "forest.png",
+    }
+    capsys.readouterr()
+    assert main([*args, "--report-to", str(tmp_path / "other")]) == 2  # a run, not a report: refused
+    err = capsys.readouterr().err
+    assert "--report-to" in err and "only with --report" in err
+    assert not (tmp_path / "other").exists()
 
 
 def test_time_left_follows_this_runs_pace():

@@ -7,8 +7,7 @@ python docs/measured/grid/seed_table.py docs/measured/grid/cpu-table1/results.js
 import json
 import sys
 
-from robot_dift.grid.report import _signed as signed  # the report's own formatting of a difference
-from robot_dift.grid.report import per_seed_table
+from robot_dift.grid.report import format_diff, per_seed_table  # the report's own formatting
 
 r = json.load(open(sys.argv[1]))
 tasks = list(dict.fromkeys(c["task"] for c in r["cells"]))
@@ -17,7 +16,7 @@ pooled = {(row["arm"], row["task"]): row for row in r["arm_task"]}  # pooled ove
 
 def diff(a, key):
     d = (a.get("vs_reference") or {}).get(key)
-    return "reference" if not d else f"{signed(d['diff'])} [{signed(d['ci95'][0])}, {signed(d['ci95'][1])}]"
+    return "reference" if not d else format_diff(d)
 
 
 def rate(arm, t):

@@ -1,30 +1,19 @@
 #!/usr/bin/env bash
 # Snapshot the 2026-12-21 grid run into docs/measured/grid/run-2026-12-21/<spec>/ while it runs (or after):
 # rebuild each spec's report from the records in runs/grid (with the latency column), save every finished
-# cell to the archive (docs/measured/grid/cells), and copy the report, the spec and its jobs' timings.
+# cell to the archive (docs/measured/grid/cells), and copy the spec and its jobs' timings beside the report.
 #   bash docs/measured/grid/snapshot.sh              # both specs
 # A fresh checkout rebuilds the same reports from the committed archive alone:
 #   robot-dift grid --spec cpu-table1 --spec cpu-table2 --out runs/grid --archive docs/measured/grid/cells --report
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 out=docs/measured/grid/run-2026-12-21
-# The running grid rewrites runs/grid/reports/<spec>/ (without the latency column) after every cell, so a
-# report copied here is checked for that column and rebuilt if the runner got in between.
-for attempt in 1 2 3; do
-    .venv/bin/robot-dift grid --spec cpu-table1 --spec cpu-table2 --out runs/grid --report \
-        --archive docs/measured/grid/cells \
-        --latency docs/measured/latency_paper_cpu.json --latency docs/measured/latency_paper_cpu_grid_rows.json \
-        > /dev/null
-    ok=1
-    for spec in cpu-table1 cpu-table2; do
-        mkdir -p "$out/$spec"
-        cp runs/grid/reports/$spec/{results.json,results.md,forest.png} "$out/$spec/"
-        grep -q "backbone latency" "$out/$spec/results.md" && grep -q latency_ms "$out/$spec/results.json" || ok=0
-    done
-    [ "$ok" = 1 ] && break
-    echo "attempt $attempt: the running grid rewrote a report while it was copied; rebuilding" >&2
-done
-[ "$ok" = 1 ] || { echo "could not copy a report with the latency column in 3 attempts" >&2; exit 1; }
+# The running grid rewrites runs/grid/reports/<spec>/ (without the latency column) after every cell, so
+# the report is written straight into $out/<spec>/ (--report-to), never copied from there.
+.venv/bin/robot-dift grid --spec cpu-table1 --spec cpu-table2 --out runs/grid --report --report-to "$out" \
+    --archive docs/measured/grid/cells \
+    --latency docs/measured/latency_paper_cpu.json --latency docs/measured/latency_paper_cpu_grid_rows.json \
+    > /dev/null
 for spec in cpu-table1 cpu-table2; do
     cp src/robot_dift/grid/specs/$spec.toml "$out/$spec/spec.toml"
     .venv/bin/python - "$spec" "$out/$spec/timings.json" <<'PY'

@@ -3,6 +3,7 @@
     robot-dift grid --spec cpu-table1 --dry-run          # the plan and its estimated time
     robot-dift grid --spec cpu-table1 --out runs/grid    # run (re-run the same command to resume)
     robot-dift grid --spec cpu-table1 --out runs/grid --report --latency docs/measured/latency_paper_cpu.json
+    robot-dift grid --spec cpu-table1 --out runs/grid --report --report-to docs/measured/my_run  # elsewhere
     robot-dift grid --spec cpu-table2 --out runs/grid --seeds 0   # a first look: one seed of every arm
     robot-dift grid --spec cpu-table1 --spec cpu-table2 --out runs/grid   # both, one runner, lanes shared
     robot-dift grid --spec my_grid.toml --lanes 8        # on a bigger machine
@@ -15,7 +16,9 @@ whole arms) are built once. Finished jobs are never recomputed; deleting a cell'
 (`<out>/eval/<arm>/seed<k>/<task>`) recomputes only that cell. `--seeds` runs a subset of the
 spec's training seeds (the plan is seed-major anyway; this lets one spec's first seed land before
 another spec's later seeds); the report always covers every seed of the spec found on disk. Each
-spec's report (results.json, results.md, forest.png) goes to `<out>/reports/<spec name>/`.
+spec's report (results.json, results.md, forest.png) goes to `<out>/reports/<spec name>/`, which a
+running grid rewrites after every cell; `--report --report-to DIR` writes it to `DIR/<spec name>/`
+instead, so a snapshot taken while the grid runs is never overwritten under it.
 `--archive DIR` keeps the finished cells' episode records in DIR (kilobytes; the root's checkpoints
 are not copied) and restores from it the cells a root lacks, so a fresh checkout of a committed DIR
 resumes where the last run stopped; the training that only finished cells need is not run again.
@@ -81,6 +84,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--spec: {names} names a spec twice")
     if len(specs) > 1 and not args.out:
         raise ValueError(f"--spec {' --spec '.join(args.spec)}: several specs run on one root; give --out")
+    if args.report_to and not args.report:
+        raise ValueError(f"--report-to {args.report_to}: only with --report (a run writes to <out>/reports/)")
     root = Path(args.out or Path("runs/grid") / specs[0].name)
     fulls = [GridPlan(spec, root) for spec in specs]  # the reports always read every seed on disk
     plans = []
@@ -94,9 +99,12 @@ def run(args: argparse.Namespace) -> int:
     if args.archive:  # every spec's cells, all seeds: the archive is checked before any work
         archived = frozenset(j.name for full in fulls for j in restorable(full, args.archive))
 
+    def out_dir(full: GridPlan) -> Path:
+        return Path(args.report_to) / full.spec.name if args.report_to else report_dir(full)
+
     def report() -> None:
         for full in fulls:
-            write_report(full, latency)
+            write_report(full, latency, out_dir(full))
             if args.archive:
                 save_cells(full, args.archive)
 
@@ -115,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     if args.report:
         report()
         for full in fulls:  # incomplete cells are listed in the report, not an error
-            print((report_dir(full) / "results.md").read_text())
+            print((out_dir(full) / "results.md").read_text())
         return 0
     root.mkdir(parents=True, exist_ok=True)
     for p in plans:
@@ -152,6 +160,11 @@ def register_cli(subparsers) -> None:
     )
     p.add_argument(
         "--report", action="store_true", help="rebuild the tables from the records on disk, run nothing"
+    )
+    p.add_argument(
+        "--report-to",
+        metavar="DIR",
+        help="with --report: write each spec's report to DIR/<spec name>/ instead of <out>/reports/",
     )
     p.add_argument(
         "--seeds", help="run only these of the spec's training seeds, comma-separated (default: all)"

@@ -255,9 +255,7 @@ def markdown(result: dict) -> str:
                 cols.append("-")
             else:
                 mark = "**" if d["excludes_zero"] else ""
-                cols.append(
-                    f"{mark}{_signed(d['diff'])} [{_signed(d['ci95'][0])}, {_signed(d['ci95'][1])}]{mark}"
-                )
+                cols.append(f"{mark}{format_diff(d)}{mark}")
         lines.append(
             f"| {n} | {a['encoder']} | {a['readout']} | {a['stage1']} | {a['training']} | "
             f"{a.get('vs_reference', {}).get('seeds', '-')} | {_fmt(a['average'])} | "
@@ -300,6 +298,11 @@ def per_seed_table(result: dict, min_seeds: int = 1) -> list[str]:
             + f" | {_fmt(a.get('seed_average_std'))} | {_fmt(d.get('per_seed_std'))} |"
         )
     return lines
+
+
+def format_diff(d: dict) -> str:
+    """A `vs_reference` entry as the tables print it: "+0.05 [-0.01, +0.11]"."""
+    return f"{_signed(d['diff'])} [{_signed(d['ci95'][0])}, {_signed(d['ci95'][1])}]"
 
 
 def _signed(x: float) -> str:
@@ -366,10 +369,14 @@ def read_latency(files: str | Sequence[str] | None) -> dict[str, float] | None:
     return latency
 
 
-def write_report(plan: GridPlan, latency: dict[str, float] | None = None) -> dict:
-    """Rebuild the spec's report from the records; `latency`: `read_latency`'s rows (None: no column)."""
+def write_report(
+    plan: GridPlan, latency: dict[str, float] | None = None, out: str | Path | None = None
+) -> dict:
+    """Rebuild the spec's report from the records; `latency`: `read_latency`'s rows (None: no column);
+    `out`: the folder to write it to (default `report_dir(plan)`, which a running grid rewrites after
+    every cell)."""
     result = collect(plan, latency)
-    out = report_dir(plan)
+    out = report_dir(plan) if out is None else Path(out)
     write_json_atomic(out / "results.json", result)
     write_text_atomic(out / "results.md", markdown(result))
     forest_plot(result, out / "forest.png")
