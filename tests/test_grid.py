@@ -4,6 +4,7 @@ grid run end to end (slow) that resumes without recomputing and recomputes only 
 import json
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -519,6 +520,45 @@ def test_time_left_follows_this_runs_pace():
         for e in ("dinov2", "resnet18-gn")
     }
     assert len(keys) == 2  # an encoder trained in Stage II is paced apart from a frozen one
+
+
+def test_a_resumed_job_is_not_counted_in_the_pace(tmp_path, monkeypatch, capsys):
+    """A job resumed from its episodes or checkpoints runs only its rest: its wall time would make the
+    run's pace (and the time left) look several times faster than it is."""
+    from robot_dift.grid.plan import Job
+    from robot_dift.grid.runner import GridRunner, has_partial_work
+
+    plan = GridPlan(load_spec("cpu-table1"), tmp_path)
+    teacher = plan.jobs[next(n for n in plan.jobs if n.startswith("standins/teacher"))]
+    cell = next(j for j in plan.jobs.values() if j.kind == "eval")
+    assert not has_partial_work(cell, tmp_path)
+    cell.out(tmp_path).mkdir(parents=True)  # a stopped run's episodes
+    assert has_partial_work(cell, tmp_path)
+    assert not has_partial_work(teacher, tmp_path)
+    Path(f"{teacher.out(tmp_path)}.partial").mkdir(parents=True)  # the teacher's checkpoints
+    assert has_partial_work(teacher, tmp_path)
+
+    finished: set[str] = set()
+    monkeypatch.setattr(Job, "done", lambda self, root: self.name in finished)
+
+    class Finished:  # a job process that has already exited 0
+        def __init__(self, log):
+            self._log = (open(log, "w"), log)
+
+        def poll(self):
+            return 0
+
+    def launch(runner, job):
+        finished.add(job.name)
+        return Finished(tmp_path / "job.log")
+
+    monkeypatch.setattr(GridRunner, "_launch", launch)
+    status = GridRunner(plan, lanes=2, poll_s=0.0).run()
+    assert status["done"] == len(plan.jobs) and not status["failed"]
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if " done " in ln]
+    assert len(lines) == len(plan.jobs)
+    resumed = {ln.split(" done ")[1].split()[0] for ln in lines if "resumed; not counted in the pace" in ln}
+    assert resumed == {teacher.name, cell.name}
 
 
 def test_report_gives_each_seeds_average_and_difference(tmp_path):

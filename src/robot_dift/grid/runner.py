@@ -128,12 +128,13 @@ class GridRunner:
             f"{len(done)} of {len(jobs)} jobs already done, {len(todo)} to run in {self.lanes} lane(s)"
             + (f" ({unneeded} not needed: only finished cells use them)" if unneeded else "")
         )
-        running: dict[str, tuple[subprocess.Popen, float, tuple[float, float, float]]] = {}
+        # per running job: its process, start time, load at start, and whether it resumes earlier work
+        running: dict[str, tuple[subprocess.Popen, float, tuple[float, float, float], bool]] = {}
         blocked: set[str] = set()
         pace: dict[str, list[tuple[float, float]]] = {}  # per pace_key: (estimate, wall) of this run's jobs
         t0 = time.perf_counter()
         while todo or running:
-            for name, (proc, started, load_start) in list(running.items()):
+            for name, (proc, started, load_start, resumed) in list(running.items()):
                 rc = proc.poll()
                 if rc is None:
                     continue
@@ -145,11 +146,12 @@ class GridRunner:
                     done.add(name)
                     self._record_timing(job, started, load_start)
                     wall = time.perf_counter() - started
-                    pace.setdefault(pace_key(job), []).append((job.estimate_s, wall))
+                    if not resumed:  # a resumed job ran only its rest: its wall time says nothing of the pace
+                        pace.setdefault(pace_key(job), []).append((job.estimate_s, wall))
                     left = remaining_s([jobs[n] for n in (*todo, *running)], pace, self.lanes)
                     _log(
-                        f"done {name} in {wall:.0f} s ({len(done)}/{len(jobs)}; ~{left / 3600:.1f} h left "
-                        f"at this run's pace)"
+                        f"done {name} in {wall:.0f} s{' (resumed; not counted in the pace)' if resumed else ''}"
+                        f" ({len(done)}/{len(jobs)}; ~{left / 3600:.1f} h left at this run's pace)"
                     )
                     if job.cells and self.on_cell is not None:
                         self.on_cell()
@@ -166,7 +168,8 @@ class GridRunner:
                 job = jobs[name]
                 if all(dep in done for dep in job.deps) and busy + min(job.lanes, self.lanes) <= self.lanes:
                     todo.remove(name)
-                    running[name] = (self._launch(job), time.perf_counter(), os.getloadavg())
+                    resumed = has_partial_work(job, self.root)  # before the launch makes its folder
+                    running[name] = (self._launch(job), time.perf_counter(), os.getloadavg(), resumed)
                     busy += min(job.lanes, self.lanes)
                     _log(f"start {name}")
             if todo and not running and not any(all(d in done for d in jobs[n].deps) for n in todo):
@@ -189,6 +192,12 @@ def pace_key(job: Job) -> str:
         return job.kind
     trains = job.params.get("stage") == "stage1" or get_spec(job.params["encoder"]).stage2 == "train"
     return f"train/{job.params.get('stage')}/{job.params.get('export')}/{'train' if trains else 'frozen'}"
+
+
+def has_partial_work(job: Job, root: Path) -> bool:
+    """Whether an unfinished job left work to resume (episodes, checkpoints, a `.partial/` folder)."""
+    out = job.out(root)
+    return out.exists() or out.with_name(out.name + ".partial").exists()
 
 
 def remaining_s(jobs: list[Job], pace: dict[str, list[tuple[float, float]]], lanes: int) -> float:
