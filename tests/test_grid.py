@@ -480,8 +480,11 @@ def test_grid_cli_restores_from_an_archive_and_reports(tmp_path, capsys):
     # --report-to: the report goes to DIR/<spec>/, and the root's own report (a running grid's) is untouched
     runner_report = tmp_path / "new" / "reports" / "cpu-table1" / "results.md"
     runner_report.write_text("the runner's")
+    capsys.readouterr()
     assert main([*args, "--report", "--report-to", str(tmp_path / "snap")]) == 0
     assert runner_report.read_text() == "the runner's"
+    printed = capsys.readouterr().out
+    assert "# Grid cpu-table1" in printed and "the runner's" not in printed  # the report it wrote
     snap = json.loads((tmp_path / "snap" / "cpu-table1" / "results.json").read_text())
     assert snap["cells"] == result["cells"]
     assert {p.name for p in (tmp_path / "snap" / "cpu-table1").iterdir()} == {
@@ -525,18 +528,27 @@ def test_time_left_follows_this_runs_pace():
 def test_a_resumed_job_is_not_counted_in_the_pace(tmp_path, monkeypatch, capsys):
     """A job resumed from its episodes or checkpoints runs only its rest: its wall time would make the
     run's pace (and the time left) look several times faster than it is."""
+    import robot_dift.grid.runner as R
     from robot_dift.grid.plan import Job
-    from robot_dift.grid.runner import GridRunner, has_partial_work
 
     plan = GridPlan(load_spec("cpu-table1"), tmp_path)
-    teacher = plan.jobs[next(n for n in plan.jobs if n.startswith("standins/teacher"))]
-    cell = next(j for j in plan.jobs.values() if j.kind == "eval")
-    assert not has_partial_work(cell, tmp_path)
-    cell.out(tmp_path).mkdir(parents=True)  # a stopped run's episodes
-    assert has_partial_work(cell, tmp_path)
-    assert not has_partial_work(teacher, tmp_path)
-    Path(f"{teacher.out(tmp_path)}.partial").mkdir(parents=True)  # the teacher's checkpoints
-    assert has_partial_work(teacher, tmp_path)
+    jobs = list(plan.jobs.values())
+    kind = lambda k: [j for j in jobs if j.kind == k]  # noqa: E731
+    cell, fresh_cell = kind("eval")[:2]
+    train, teacher, demos = kind("train")[0], kind("teacher")[0], kind("demos")[0]
+    assert not any(R.has_partial_work(j, tmp_path) for j in jobs)
+    fresh_cell.out(tmp_path).mkdir(parents=True)  # a folder alone: a job stopped before its first episode
+    (fresh_cell.out(tmp_path) / "episodes.jsonl").touch()
+    cell.out(tmp_path).mkdir(parents=True)
+    (cell.out(tmp_path) / "episodes.jsonl").write_text('{"episode": 0}\n')  # a stopped run's episode
+    state = Path("checkpoints") / "step_10" / "train_state.json"
+    for folder in (train.out(tmp_path), Path(f"{teacher.out(tmp_path)}.partial") / "vae"):
+        (folder / state).parent.mkdir(parents=True)
+        (folder / state).write_text("{}")
+    (Path(f"{teacher.out(tmp_path)}.partial") / "frames.npz").touch()  # not a checkpoint: no difference
+    Path(demos.params["out"] + ".partial").mkdir(parents=True)  # no shard yet: nothing to resume
+    resumed = {cell.name, train.name, teacher.name}
+    assert {j.name for j in jobs if R.has_partial_work(j, tmp_path)} == resumed
 
     finished: set[str] = set()
     monkeypatch.setattr(Job, "done", lambda self, root: self.name in finished)
@@ -549,16 +561,24 @@ def test_a_resumed_job_is_not_counted_in_the_pace(tmp_path, monkeypatch, capsys)
             return 0
 
     def launch(runner, job):
+        job.out(tmp_path).mkdir(parents=True, exist_ok=True)  # as a real job does first
         finished.add(job.name)
         return Finished(tmp_path / "job.log")
 
-    monkeypatch.setattr(GridRunner, "_launch", launch)
-    status = GridRunner(plan, lanes=2, poll_s=0.0).run()
-    assert status["done"] == len(plan.jobs) and not status["failed"]
+    paced: list[int] = []  # how many finished jobs' wall times each time-left estimate used
+    remaining_s = R.remaining_s
+    monkeypatch.setattr(
+        R,
+        "remaining_s",
+        lambda js, pace, lanes: paced.append(sum(map(len, pace.values()))) or remaining_s(js, pace, lanes),
+    )
+    monkeypatch.setattr(R.GridRunner, "_launch", launch)
+    status = R.GridRunner(plan, lanes=2, poll_s=0.0).run()
+    assert status["done"] == len(jobs) and not status["failed"]
+    assert len(paced) == len(jobs) and paced[-1] == len(jobs) - len(resumed)
     lines = [ln for ln in capsys.readouterr().out.splitlines() if " done " in ln]
-    assert len(lines) == len(plan.jobs)
-    resumed = {ln.split(" done ")[1].split()[0] for ln in lines if "resumed; not counted in the pace" in ln}
-    assert resumed == {teacher.name, cell.name}
+    marked = {ln.split(" done ")[1].split()[0] for ln in lines if "resumed; not counted in the pace" in ln}
+    assert marked == resumed
 
 
 def test_report_gives_each_seeds_average_and_difference(tmp_path):

@@ -146,7 +146,7 @@ class GridRunner:
                     done.add(name)
                     self._record_timing(job, started, load_start)
                     wall = time.perf_counter() - started
-                    if not resumed:  # a resumed job ran only its rest: its wall time says nothing of the pace
+                    if not resumed:  # a resumed job ran only its rest: its wall time would skew the pace
                         pace.setdefault(pace_key(job), []).append((job.estimate_s, wall))
                     left = remaining_s([jobs[n] for n in (*todo, *running)], pace, self.lanes)
                     _log(
@@ -195,9 +195,24 @@ def pace_key(job: Job) -> str:
 
 
 def has_partial_work(job: Job, root: Path) -> bool:
-    """Whether an unfinished job left work to resume (episodes, checkpoints, a `.partial/` folder)."""
+    """Whether an unfinished job left work on disk that its next run resumes from: finished episodes
+    (eval), complete checkpoints (train, latent; teacher and dino in the phases of their `<out>.partial/`),
+    or demonstration shards (demos). An empty start (a folder, a frame cache) is not."""
+    from robot_dift.train.runner import checkpoint_dirs  # lazy: the trainer's module, for one helper
+
     out = job.out(root)
-    return out.exists() or out.with_name(out.name + ".partial").exists()
+    if job.kind == "eval":
+        episodes = out / "episodes.jsonl"
+        return episodes.is_file() and episodes.stat().st_size > 0
+    if job.kind in ("train", "latent"):
+        return bool(checkpoint_dirs(out))
+    if job.kind in ("teacher", "dino"):
+        work = out.with_name(out.name + ".partial")
+        return work.is_dir() and any(p.is_dir() and checkpoint_dirs(p) for p in work.iterdir())
+    if job.kind == "demos":
+        shards = Path(str(job.params["out"]) + ".partial")
+        return shards.is_dir() and any(shards.iterdir())
+    raise ValueError(f"unknown job kind {job.kind!r}")
 
 
 def remaining_s(jobs: list[Job], pace: dict[str, list[tuple[float, float]]], lanes: int) -> float:
