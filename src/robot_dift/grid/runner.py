@@ -23,6 +23,7 @@ from pathlib import Path
 
 from robot_dift.encoders import get_spec
 from robot_dift.errors import UserFacingError
+from robot_dift.eval.records import RECORDS
 from robot_dift.grid.plan import GridPlan, Job
 from robot_dift.io_utils import write_json_atomic
 
@@ -198,16 +199,18 @@ def has_partial_work(job: Job, root: Path) -> bool:
     """Whether an unfinished job left work on disk that its next run resumes from: finished episodes
     (eval), complete checkpoints (train, latent; teacher and dino in the phases of their `<out>.partial/`),
     or demonstration shards (demos). An empty start (a folder, a frame cache) is not."""
-    from robot_dift.train.runner import checkpoint_dirs  # lazy: the trainer's module, for one helper
+    # lazy: the modules that own these layouts (the trainer's, the pretraining commands') import torch
+    from robot_dift.teacher.workdir import work_dir_of
+    from robot_dift.train.runner import checkpoint_dirs
 
     out = job.out(root)
     if job.kind == "eval":
-        episodes = out / "episodes.jsonl"
+        episodes = out / RECORDS
         return episodes.is_file() and episodes.stat().st_size > 0
     if job.kind in ("train", "latent"):
         return bool(checkpoint_dirs(out))
     if job.kind in ("teacher", "dino"):
-        work = out.with_name(out.name + ".partial")
+        work = work_dir_of(out)
         return work.is_dir() and any(p.is_dir() and checkpoint_dirs(p) for p in work.iterdir())
     if job.kind == "demos":
         shards = Path(str(job.params["out"]) + ".partial")
