@@ -382,6 +382,33 @@ def test_archive_saves_restores_and_refuses_a_cell_that_does_not_match(tmp_path,
         restorable(fresh, archive.root)
 
 
+def test_a_save_waits_for_another_save_into_the_same_archive(tmp_path):
+    """A running grid and a `--report --archive` beside it both rewrite the archive's timings.json:
+    the second save waits for the first instead of overwriting its records."""
+    import threading
+
+    from robot_dift.grid.archive import archive_lock, save_cells
+
+    spec = load_spec("cpu-table1")
+    root, archive = GridPlan(spec, tmp_path / "root"), tmp_path / "archive"
+    cells = _arm_cells(root, "robot-dift", 0)
+    for job in cells:
+        _fake_cell(root.root, job, 10)
+    (root.root / "timings.json").write_text(json.dumps({cells[0].name: {"wall_s": 3.0}}))
+    saved = []
+    with archive_lock(archive):  # another process's save, half done
+        (archive / "timings.json").write_text(json.dumps({"other/job": {"wall_s": 1.0}}))
+        saver = threading.Thread(target=lambda: saved.extend(save_cells(root, archive)))
+        saver.start()
+        saver.join(timeout=0.5)
+        assert saver.is_alive() and saved == []  # waiting on the lock, nothing written yet
+        timings = json.loads((archive / "timings.json").read_text())
+        (archive / "timings.json").write_text(json.dumps({**timings, "late/job": {"wall_s": 2.0}}))
+    saver.join(timeout=30)
+    assert not saver.is_alive() and {j.name for j in saved} == {j.name for j in cells}
+    assert set(json.loads((archive / "timings.json").read_text())) == {"other/job", "late/job", cells[0].name}
+
+
 def test_archive_keeps_a_jobs_first_record_and_reports_a_rerun_with_other_weights(tmp_path, capsys):
     from robot_dift.grid.archive import restore_cells, save_cells
 

@@ -14,12 +14,18 @@ on another machine, or in a root since deleted, is not computed again; the train
 those cells needed are not run either (`GridPlan.pending`). While the grid runs, each finished cell
 is saved to DIR (never over a cell DIR already holds). A restored cell must match its job: the same name (which hashes the arm's training),
 the episode count, and the evaluation settings its records were made with, or it is refused by name.
+Saves into DIR take a lock on the folder (`archive_lock`): a running grid and a `--report --archive`
+beside it both save, and both rewrite DIR/timings.json.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from robot_dift.eval.records import read_records
@@ -30,6 +36,20 @@ CELL_FILES = ("episodes.jsonl", "eval_config.json", "results.json")  # results.j
 # the eval job's parameters its records' eval_config.json must show
 _SETTINGS = ("seed", "max_steps", "policy_name")
 TIMINGS = "timings.json"
+
+
+@contextlib.contextmanager
+def archive_lock(archive: Path) -> Iterator[None]:
+    """Hold an exclusive lock on the archive folder itself (flock on its descriptor: no lock file to
+    commit by mistake), waiting for another process's save to end. Saving reads and rewrites
+    timings.json; two savers at once would lose each other's records."""
+    archive.mkdir(parents=True, exist_ok=True)
+    fd = os.open(archive, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing the descriptor releases the lock
 
 
 class ArchiveError(ValueError):
@@ -155,6 +175,11 @@ def save_cells(plan: GridPlan | UnionPlan, archive: str | Path) -> list[Job]:
     cell is never overwritten: a root's cell whose episodes came out otherwise (the same job run on
     another machine, say) is reported on stderr, and the archived copy kept."""
     archive = Path(archive)
+    with archive_lock(archive):
+        return _save_cells(plan, archive)
+
+
+def _save_cells(plan: GridPlan | UnionPlan, archive: Path) -> list[Job]:
     saved, conflicts = [], set()
     for job in _evals(plan):
         if not job.done(plan.root):
