@@ -200,6 +200,7 @@ def has_partial_work(job: Job, root: Path) -> bool:
     (eval), complete checkpoints (train, latent; teacher and dino in the phases of their `<out>.partial/`),
     or demonstration shards (demos). An empty start (a folder, a frame cache) is not."""
     # lazy: the modules that own these layouts (the trainer's, the pretraining commands') import torch
+    from robot_dift.sim.demos import shard_dir_of
     from robot_dift.teacher.workdir import work_dir_of
     from robot_dift.train.runner import checkpoint_dirs
 
@@ -213,7 +214,7 @@ def has_partial_work(job: Job, root: Path) -> bool:
         work = work_dir_of(out)
         return work.is_dir() and any(p.is_dir() and checkpoint_dirs(p) for p in work.iterdir())
     if job.kind == "demos":
-        shards = Path(str(job.params["out"]) + ".partial")
+        shards = shard_dir_of(job.params["out"])
         return shards.is_dir() and any(shards.iterdir())
     raise ValueError(f"unknown job kind {job.kind!r}")
 

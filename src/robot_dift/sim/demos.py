@@ -59,6 +59,11 @@ MANIFEST = "manifest.json"
 COMPRESSIONS = ("none", "lzf", "gzip")
 
 
+def shard_dir_of(out: str | Path) -> Path:
+    """Where a collection into `out` keeps its finished attempts until the dataset is written."""
+    return Path(str(out) + ".partial")
+
+
 @dataclass(frozen=True)
 class DemoConfig:
     """What to generate. Fields in `EPISODE_FIELDS` fix the content of each episode."""
@@ -106,7 +111,7 @@ class DemoConfig:
 
     @property
     def shard_dir(self) -> Path:
-        return Path(str(self.out) + ".partial")
+        return shard_dir_of(self.out)
 
 
 # Fields that change what an attempt's episode contains: a resume must match them exactly.
