@@ -194,7 +194,9 @@ def test_config_errors(demo_file, tmp_path):
 
 def test_paper_preset_alone_is_the_papers_stage1_run(tmp_path):
     cfg = resolve_train("stage1", "paper", data=("droid/",), out=str(tmp_path), encoder_source=str(tmp_path))
-    assert (cfg.optim.batch_size, cfg.run.steps, cfg.optim.mixed_precision) == (256, 300_000, "bf16")
+    assert (cfg.optim.batch_size, cfg.run.steps) == (256, 300_000)
+    # bf16 autocast where the device computes it natively (tests/test_precision.py resolves it)
+    assert (cfg.optim.mixed_precision, cfg.optim.preferred_precision) == ("auto", "bf16")
     assert (cfg.optim.lr, cfg.optim.lr_end_factor, cfg.optim.ema_power) == (1e-4, 0.1, 0.75)
     assert (
         cfg.data.cameras == ("exterior_1_left", "exterior_2_left", "wrist_left") and not cfg.policy.use_state

@@ -20,5 +20,11 @@ FRAME_INDEX = "frame_index"  # (B, To) int64, the observed frames (edge-clamped)
 # Decoder taps of the SD U-Net, numbered as in CleanDIFT / the paper (FACTS.md section 1).
 UNET_MAP_NAMES = ("mid", "us1", "us2", "us3", "us4", "us5", "us6", "us7", "us8", "us9", "us10")
 DEFAULT_FPN_MAPS = ("us3", "us6", "us8")
-# precisions of the deployed path (`policy.inference.DTYPES` maps them to torch dtypes; fp16 needs CUDA)
-PRECISIONS = ("fp32", "bf16", "fp16")
+# precisions of the deployed path (`policy.inference.DTYPES` maps them to torch dtypes; fp16 needs CUDA);
+# "auto" is resolved by robot_dift.precision (bf16 only where the device computes it natively)
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+# closed-loop evaluation measures the policy as trained: its "auto" prefers fp32 on every device, so a
+# grid cell means the same on every machine (`--dtype bf16` evaluates the bf16 deployed path)
+EVAL_PREFERS = "fp32"
+# serving prefers the fastest exact-enough path: bf16 where the device computes it natively
+SERVE_PREFERS = "bf16"

@@ -64,7 +64,7 @@ PRESETS: dict[str, Preset] = {
             "optim.batch_size": 256,
             "optim.lr": 1e-4,
             "optim.lr_end_factor": 0.1,
-            "optim.mixed_precision": "bf16",
+            "optim.preferred_precision": "bf16",  # bf16 autocast where native ("auto")
             "run.steps": 300_000,
             "run.save_every": 5_000,
             "run.log_every": 50,
@@ -75,7 +75,7 @@ PRESETS: dict[str, Preset] = {
         stage2={
             "optim.batch_size": 256,
             "optim.lr": 1e-4,
-            "optim.mixed_precision": "bf16",
+            "optim.preferred_precision": "bf16",
             "run.steps": 50_000,
             "run.save_every": 5_000,
             "run.log_every": 50,

@@ -25,11 +25,12 @@ import functools
 from pathlib import Path
 
 from robot_dift.bench.harness import describe_machine, load_1min, timed_evaluate
-from robot_dift.constants import PRECISIONS
+from robot_dift.constants import EVAL_PREFERS, PRECISIONS
 from robot_dift.eval.expert_policy import ScriptedExpertPolicy
 from robot_dift.hub import resolve_source
 from robot_dift.io_utils import write_json_atomic, write_text_atomic
 from robot_dift.policy import load_policy
+from robot_dift.precision import resolve_precision
 from robot_dift.sim.suites import resolve_tasks
 
 DEFAULT_TASKS = "button-press-topdown-v3,peg-insert-side-v3"
@@ -63,6 +64,8 @@ def measure(
         "batch_episodes": batch,
         "render": render,
         "dtype": dtype,
+        # what eval's dtype resolved to here, and whether a bf16 row ran emulated (no AVX512-BF16/AMX)
+        "precision": resolve_precision(dtype, "cpu", prefer=EVAL_PREFERS, what="dtype").as_dict(),
         "episodes": len(records),
         "seconds": round(seconds, 2),
         "episodes_per_minute": round(60.0 * len(records) / seconds, 2),
@@ -96,7 +99,7 @@ def run_bench(args: argparse.Namespace) -> dict:
         raise ValueError("nothing to measure: give --policy DIR and/or leave the scripted expert on")
     out = {
         "machine": {
-            **describe_machine(cpus="cpu_count", platform="platform"),
+            **describe_machine("cpu_capability", "native_bf16", cpus="cpu_count", platform="platform"),
             "loadavg_at_start": load_1min(2),
         },
         "tasks": list(tasks),

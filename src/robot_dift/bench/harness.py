@@ -115,8 +115,22 @@ def _torch_threads() -> int:
     return torch.get_num_threads()
 
 
+def _cpu_capability() -> str:
+    import torch  # heavy: see _torch_version
+
+    return torch.backends.cpu.get_cpu_capability()
+
+
+def _native_bf16() -> bool:
+    from robot_dift.precision import native_bf16  # lazy: imports torch
+
+    return native_bf16("cpu")
+
+
 MACHINE_FACTS: dict[str, Callable[[], Any]] = {
     "platform": platform.platform,
+    "cpu_capability": _cpu_capability,  # torch's kernel level: "AVX2", "AVX512", "AMX", ...
+    "native_bf16": _native_bf16,  # AVX512-BF16 or AMX: bf16 rows run natively, else emulated
     "python": platform.python_version,
     "cpu_count": os.cpu_count,
     "cpu": cpu_model,

@@ -73,6 +73,7 @@ from robot_dift.io_utils import write_json_atomic
 from robot_dift.policy.inference import (
     resolve_dtype,
 )
+from robot_dift.precision import resolve_precision
 
 DEFAULT_REPEATS = {"tiny": 30, "paper": 5}
 DEFAULT_WARMUP = {"tiny": 3, "paper": 1}
@@ -246,7 +247,8 @@ def _worker(config_dict: dict, family: str, dtype_name: str, conn) -> None:
         if config.threads:
             torch.set_num_threads(config.threads)
         device = torch.device("cuda" if config.device == "cuda" else "cpu")
-        dtype = resolve_dtype(dtype_name, device)
+        resolved = resolve_precision(dtype_name, device, prefer="bf16", what="dtype")
+        dtype_name, dtype = resolved.resolved, resolve_dtype(resolved.resolved, device)
         memory = _Memory(device)
         notes: list[str] = []
         build_start = time.perf_counter()
@@ -266,6 +268,12 @@ def _worker(config_dict: dict, family: str, dtype_name: str, conn) -> None:
                         "model": m.model,
                         "views": m.views,
                         "dtype": dtype_name,
+                        # bf16 on a CPU without AVX512-BF16/AMX is emulated: such rows do not say what
+                        # the model costs where bf16 is native
+                        "emulated_bf16": resolved.emulated,
+                        "cpu_capability": torch.backends.cpu.get_cpu_capability()
+                        if device.type == "cpu"
+                        else None,
                         **{k: round(v, 3) if isinstance(v, float) else v for k, v in stats.items()},
                         "weights_mb": round(_module_mb(*m.modules), 1),
                         "images_per_call": m.images_per_call,
@@ -324,7 +332,7 @@ def _environment(config: LatencyConfig) -> dict:
     import torch  # lazy: heavy dependency (torch)
 
     env = {
-        **describe_machine("python", "torch", "platform", "cpu_count"),
+        **describe_machine("python", "torch", "platform", "cpu_count", "cpu_capability", "native_bf16"),
         "device": config.device,
         "loadavg_at_start": load_average(2),
     }
@@ -400,7 +408,8 @@ def format_table(report: dict) -> str:
     for r in report["records"]:
         load = "/".join(f"{x:.1f}" for x in r["loadavg_1min"])
         lines.append(
-            f"{r['model']:<26}{num(r['views'], 'd'):>6}{r['dtype']:>6}{r['median_ms']:>11.1f}{r['p90_ms']:>10.1f}"
+            f"{r['model']:<26}{num(r['views'], 'd'):>6}{r['dtype'] + ('*' if r.get('emulated_bf16') else ''):>6}"
+            f"{r['median_ms']:>11.1f}{r['p90_ms']:>10.1f}"
             f"{r['cpu_median_ms']:>9.1f}"
             f"{r['peak_mem_mb']:>9.0f}{num(r['ratio_to_dinov2'], '.2f'):>9}{num(r['ratio_to_naive'], '.2f'):>8}"
             f"{load:>11}  {r['description']}"
@@ -412,6 +421,10 @@ def format_table(report: dict) -> str:
                 f"  {s['what']:<42} {s['views']} view(s) {s['dtype']}: {s['without_ms']:.1f} -> {s['with_ms']:.1f} "
                 f"({s['speedup']:.2f}x; CPU time {s['speedup_cpu']:.2f}x)"
             )
+    if any(r.get("emulated_bf16") for r in report["records"]):
+        caps = sorted({str(r.get("cpu_capability")) for r in report["records"] if r.get("emulated_bf16")})
+        lines += ["", f"* bf16 emulated: this CPU ({', '.join(caps)}) has no AVX512-BF16/AMX, so these rows are not "
+                  "what bf16 costs where it is native"]  # fmt: skip
     lines += ["", "weights / notes:"]
     for job in report["jobs"]:
         lines.append(

@@ -520,7 +520,7 @@ def run_benchmark(config: ServerLoadConfig, show_progress: bool = True) -> dict[
         },
         "request_bytes": len(wire.packb(observation_for(metadata, np.random.default_rng(0)))),
         "machine": {
-            **describe_machine("platform", "python", "cpu_count", "torch"),
+            **describe_machine("platform", "python", "cpu_count", "torch", "cpu_capability", "native_bf16"),
             "server_torch_threads": config.torch_threads or torch.get_num_threads(),
             "websockets": websockets.__version__,
             "msgpack": ".".join(map(str, msgpack.version)),

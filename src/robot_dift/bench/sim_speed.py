@@ -164,7 +164,7 @@ def run(args: argparse.Namespace) -> dict:
     worker_counts = [int(w) for w in args.workers.split(",")]
     out: dict = {
         "machine": {
-            **describe_machine(cpus="cpu_count", platform="platform"),
+            **describe_machine("cpu_capability", "native_bf16", cpus="cpu_count", platform="platform"),
             "mujoco_gl": os.environ.get("MUJOCO_GL"),
         },
         "task": BENCH_TASK,

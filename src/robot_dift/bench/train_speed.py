@@ -140,7 +140,10 @@ def run_bench(args: argparse.Namespace) -> dict:
     return {
         "rows": rows,
         "ratios": ratios,
-        "machine": {**describe_machine("platform", "torch"), "threads": args.threads},
+        "machine": {
+            **describe_machine("platform", "torch", "cpu_capability", "native_bf16"),
+            "threads": args.threads,
+        },
         "command": command_line(args),
         "args": {k: v for k, v in vars(args).items() if k not in ("func", "command_line")},
     }

@@ -45,9 +45,10 @@ def register_cli(subparsers) -> None:
     )
     p.add_argument(
         "--dtype",
-        default="fp32",
+        default="auto",
         choices=DTYPES,
-        help="precision of the deployed path, cast once (default fp32)",
+        help="precision of the deployed path, cast once; auto (default) is fp32 on every device, so results "
+        "do not depend on the machine's bf16 support (bf16 evaluates the bf16 deployed path)",
     )
     p.add_argument(
         "--size", type=int, default=None, help="render size in pixels (default: the policy's image_size)"

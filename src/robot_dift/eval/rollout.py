@@ -44,7 +44,7 @@ from typing import ClassVar
 
 from tqdm import tqdm
 
-from robot_dift.constants import PRECISIONS
+from robot_dift.constants import EVAL_PREFERS, PRECISIONS
 from robot_dift.eval.episodes import EpisodeSettings, run_episodes
 from robot_dift.eval.records import RECORDS, RecordWriter, check_config, read_records
 from robot_dift.eval.report import results_markdown, summarize
@@ -87,7 +87,7 @@ class EvalConfig:
     seed: int = 0
     workers: int = 1
     batch_episodes: int = 8  # episodes a worker runs at once, planned in one policy call
-    dtype: str = "fp32"  # the deployed path's precision (cast once)
+    dtype: str = "auto"  # the deployed path's precision (cast once); auto: fp32 (EVAL_PREFERS)
     render: str = "needed"  # "needed": only frames a plan reads; "all": every frame (the unoptimised path)
     image_size: int | None = None  # render size; None: the policy's image_size
     max_steps: int | None = None  # None: DEFAULT_MAX_STEPS of the task's simulator
@@ -139,7 +139,7 @@ _PROTOCOL_MEMBERS = (
 )
 
 
-def load_policy_checked(policy_factory: PolicyFactory, device: str | None, dtype: str = "fp32"):
+def load_policy_checked(policy_factory: PolicyFactory, device: str | None, dtype: str = "auto"):
     """Call the factory once, move the policy to `device`, check the protocol, ready the deployed path."""
     import torch  # lazy: heavy dependency (torch)
 
@@ -150,7 +150,8 @@ def load_policy_checked(policy_factory: PolicyFactory, device: str | None, dtype
     if device is not None and hasattr(policy, "to"):
         policy = policy.to(device)
     if isinstance(policy, torch.nn.Module) and hasattr(policy, "encoder"):
-        prepare_for_inference(policy, dtype)  # a RobotDiftPolicy: cast once, SDPA, eval, no grad
+        # a RobotDiftPolicy: cast once, SDPA, eval, no grad
+        prepare_for_inference(policy, dtype, prefer=EVAL_PREFERS)
     elif hasattr(policy, "eval"):
         policy.eval()
     return policy
@@ -321,7 +322,7 @@ def evaluate(
     *,
     workers: int = 1,
     batch_episodes: int = 8,
-    dtype: str = "fp32",
+    dtype: str = "auto",
     render: str = "needed",
     image_size: int | None = None,
     max_steps: int | None = None,
@@ -379,6 +380,10 @@ def evaluate(
         disable=not progress,
         position=rank,
         dynamic_ncols=True,
+        # episodes land in batches (a worker's chunk at once): the ETA is an EMA of the rate over
+        # batches finished (each update below is one batch), not over refreshes between them
+        smoothing=0.1,
+        mininterval=0,
     )
     successes, info = 0, None
     start = time.perf_counter()
@@ -389,8 +394,8 @@ def evaluate(
             writer.write(record)
             successes += record["success"]
             info = pinfo
-            bar.update(1)
-        bar.set_postfix(success=f"{successes}/{bar.n}")
+        bar.set_postfix(success=f"{successes}/{bar.n + len(results)}", refresh=False)
+        bar.update(len(results))
 
     try:
         _run_pending(pending, config, policy_factory, device, finish)

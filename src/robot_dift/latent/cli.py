@@ -44,7 +44,7 @@ def _config(args: argparse.Namespace):
         init=args.init,
         batch_size=args.batch_size,
         lr=args.lr,
-        mixed_precision="bf16" if args.precision == "bf16" else "no",
+        mixed_precision={"fp32": "no"}.get(args.precision, args.precision),
     )
 
 
@@ -79,7 +79,13 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=2000, help="optimiser steps (default 2000)")
     p.add_argument("--batch-size", type=int, default=32, help="frames per step (default 32)")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate, linear decay to 0.1x")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="autocast (default fp32)")
+    p.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16"),
+        default="auto",
+        help="autocast; auto (default) is fp32, the recipe's precision; bf16 is emulated and slow on a CPU without "
+        "AVX512-BF16/AMX",
+    )
     p.add_argument("--time-budget", type=float, help="stop after this many seconds of training (then export)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, help="torch threads")

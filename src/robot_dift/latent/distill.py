@@ -63,6 +63,7 @@ from robot_dift.constants import DEFAULT_FPN_MAPS
 from robot_dift.data.cache import model_fingerprint
 from robot_dift.hub import resolve_source
 from robot_dift.io_utils import atomic_dir, save_safetensors_atomic, write_json_atomic
+from robot_dift.precision import resolve_precision
 from robot_dift.sim.random_layouts import DEFAULT_RANDOM_LAYOUT_TASKS
 from robot_dift.teacher.frames import FrameSet, load_or_build_frame_set
 from robot_dift.train.runner import CONFIG_FILE, RunConfig, StepRunner
@@ -71,6 +72,9 @@ FRAMES_FILE = "frames.npz"  # the FrameSet, written once (robot_dift.teacher.fra
 TARGETS_FILE = "targets.safetensors"
 REPORT_FILE = "distill_report.json"
 STUDENT_TIMESTEP = 261  # the Student's initial timestep (FACTS.md section 2): the maps compared at init
+
+# what "auto" picks: fp32 (its recipe was measured and its grid cells made in fp32); --precision bf16 asks
+LATENT_PREFERS = "no"
 
 
 @dataclass(frozen=True)
@@ -92,7 +96,8 @@ class LatentDistillConfig(Config):
     lr: float = 1e-3
     lr_end_factor: float = 0.1
     grad_clip: float | None = 1.0
-    mixed_precision: Literal["no", "bf16"] = "no"
+    # bf16 autocast or not; "auto": LATENT_PREFERS where the device computes it natively (robot_dift.precision)
+    mixed_precision: Literal["auto", "no", "bf16"] = "auto"
     compare_maps: tuple[str, ...] = DEFAULT_FPN_MAPS  # U-Net maps compared in the report (() = none)
     timing_repeats: int = 3
 
@@ -114,8 +119,8 @@ class LatentDistillConfig(Config):
             raise ValueError(f"{self.val_fraction=} must be in (0, 1)")
         if self.image_size is not None and self.image_size < 8:
             raise ValueError(f"{self.image_size=} must be >= 8 (or None)")
-        if self.mixed_precision not in ("no", "bf16"):
-            raise ValueError(f"{self.mixed_precision=}; allowed: 'no', 'bf16'")
+        if self.mixed_precision not in ("auto", "no", "bf16"):
+            raise ValueError(f"{self.mixed_precision=}; allowed: 'auto', 'no', 'bf16'")
         if not self.lr > 0 or not 0 < self.lr_end_factor <= 1:
             raise ValueError(f"need lr > 0 and 0 < lr_end_factor <= 1; got {self.lr=}, {self.lr_end_factor=}")
 
@@ -225,8 +230,12 @@ class DistillJob:
         self.progress = progress
         if cfg.run.num_threads:
             torch.set_num_threads(cfg.run.num_threads)
+        self.precision = resolve_precision(
+            cfg.mixed_precision, "cuda" if torch.cuda.is_available() else "cpu", prefer=LATENT_PREFERS,
+            what="mixed_precision",
+        )  # fmt: skip
         self.accelerator = acc = Accelerator(
-            cpu=not torch.cuda.is_available(), mixed_precision=cfg.mixed_precision
+            cpu=not torch.cuda.is_available(), mixed_precision=self.precision.accelerate
         )
         self.vae = load_vae(cfg.sd_source).to(acc.device)
         self.vae_latents = LatentEncoder(self.vae)
@@ -412,6 +421,7 @@ class DistillJob:
         write_json_atomic(self.out / CONFIG_FILE, self.config.to_dict())
         result = self.runner.run(self.step_fn, resume=resume)
         report = self.report(result)
+        report["precision"] = self.precision.as_dict()
         report["latent_encoder"] = str(self.export(report))
         write_json_atomic(self.out / REPORT_FILE, report)
         return report

@@ -31,20 +31,22 @@ import torch
 from torch import nn
 
 from robot_dift.policy.history import ObservationHistory, collate
+from robot_dift.precision import resolve_precision
 from robot_dift.readout.rope2d import RoPE2D
 
-DType = Literal["fp32", "bf16", "fp16"]
+DType = Literal["auto", "fp32", "bf16", "fp16"]
 DTYPES: dict[str, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 _HOOKS_ATTR = "_inference_hooks"
 
 
-def resolve_dtype(dtype: str, device: torch.device | str) -> torch.dtype:
-    """ "fp32" | "bf16" | "fp16" -> torch dtype; fp16 only on CUDA (CPU fp16 kernels are slow or missing)."""
-    if dtype not in DTYPES:
-        raise ValueError(f"dtype={dtype!r}; allowed: {', '.join(DTYPES)}")
+def resolve_dtype(dtype: str, device: torch.device | str, prefer: str = "bf16") -> torch.dtype:
+    """ "auto" | "fp32" | "bf16" | "fp16" -> torch dtype; fp16 only on CUDA (CPU fp16 kernels are slow or
+    missing). "auto": `prefer` where the device computes it natively, else fp32 (robot_dift.precision)."""
+    if dtype not in ("auto", *DTYPES):
+        raise ValueError(f"dtype={dtype!r}; allowed: auto, {', '.join(DTYPES)}")
     if dtype == "fp16" and torch.device(device).type != "cuda":
         raise ValueError(f"dtype='fp16' needs a CUDA device (got {str(device)!r}); use 'bf16' on CPU")
-    return DTYPES[dtype]
+    return resolve_precision(dtype, device, prefer=prefer, what="dtype").dtype
 
 
 def use_sdpa_attention(module: nn.Module) -> nn.Module:
@@ -107,16 +109,18 @@ def _compile_blocks(policy: nn.Module, mode: str) -> None:
 
 def prepare_for_inference(
     policy: nn.Module,
-    dtype: DType = "fp32",
+    dtype: DType = "auto",
     compile: bool = False,
     cuda_graphs: bool = False,
     device: torch.device | str | None = None,
+    prefer: str = "bf16",
 ) -> nn.Module:
     """Ready a RobotDiftPolicy for deployment, in place (returns it).
 
     - eval mode, no gradients (frozen by construction: `requires_grad_(False)`);
     - `device`: move it first (None: stay where it is);
-    - `dtype`: cast the backbone, readout text tower, S2-FPN and readout ONCE (no per-call
+    - `dtype`: "auto" (`prefer` where the device computes it natively - CUDA, a CPU with AVX512-BF16 or
+      AMX - else fp32) or a dtype: cast the backbone, readout text tower, S2-FPN and readout ONCE (no per-call
       autocast); the head, the action/state normalisation buffers and the Student's learned
       timestep stay fp32, and the readout's embedding is returned as fp32;
     - torch SDPA attention set explicitly on every diffusers / transformers model;
@@ -129,7 +133,7 @@ def prepare_for_inference(
     if device is not None:
         policy.to(device)
     device = policy.device
-    target = resolve_dtype(dtype, device)
+    target = resolve_dtype(dtype, device, prefer)
     if cuda_graphs and device.type != "cuda":
         raise ValueError(f"cuda_graphs=True needs the policy on a CUDA device; it is on {str(device)!r}")
     if cuda_graphs and not compile:

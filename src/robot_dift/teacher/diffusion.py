@@ -36,12 +36,16 @@ from tqdm import tqdm
 
 from robot_dift.backbone.latents import LatentEncoder, to_signed_unit
 from robot_dift.config import Config, set_frozen
+from robot_dift.precision import ResolvedPrecision, resolve_precision
 from robot_dift.rng import KeyedRandom
 from robot_dift.sim.random_layouts import DEFAULT_RANDOM_LAYOUT_TASKS, check_random_layout_tasks
 from robot_dift.teacher.phase import PhaseResult, global_batch_indices, keyed_uniform, run_phase
 
-Precision = Literal["fp32", "bf16"]
-PRECISIONS: tuple[str, ...] = ("fp32", "bf16")
+Precision = Literal["auto", "fp32", "bf16"]
+PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
+# what "auto" becomes where the device computes it natively (robot_dift.precision): bf16 autocast was
+# faster for the VAE on a CPU with AMX, fp32 faster for the U-Net at this width on every CPU measured
+VAE_PREFERS, UNET_PREFERS = "bf16", "fp32"
 ShipWeights = Literal["auto", "ema", "raw"]
 SHIP_WEIGHTS: tuple[str, ...] = ("auto", "ema", "raw")
 # keyed streams of the two phases' random draws (seed offsets keep the phases' batches apart)
@@ -72,8 +76,8 @@ class TeacherConfig(Config):
     ship: ShipWeights = "auto"  # U-Net weights written out: EMA, raw, or the better on held-out frames
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
-    vae_precision: Precision = "bf16"  # FACTS.md 7: bf16 autocast was faster for the VAE here
-    unet_precision: Precision = "fp32"  # ... and fp32 faster for the U-Net at this width
+    vae_precision: Precision = "auto"  # bf16 autocast only where the device computes bf16 natively
+    unet_precision: Precision = "auto"  # fp32 (its preference at this width) unless asked otherwise
     val_fraction: float = 0.1  # held-out episodes (and random layouts)
     frame_stride: int = 1  # take every n-th frame of each episode
     random_layout_frames: int = 0  # extra frames (all cameras counted) from random MetaWorld layouts
@@ -215,8 +219,20 @@ def latent_scaling_factor(latents: torch.Tensor) -> float:
     return 1.0 / std
 
 
-def autocast(precision: str, device_type: str = "cpu"):
-    return torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bf16")
+def vae_precision(config: TeacherConfig, device: torch.device | str = "cpu") -> ResolvedPrecision:
+    return resolve_precision(config.vae_precision, device, prefer=VAE_PREFERS, what="vae_precision")
+
+
+def unet_precision(config: TeacherConfig, device: torch.device | str = "cpu") -> ResolvedPrecision:
+    return resolve_precision(config.unet_precision, device, prefer=UNET_PREFERS, what="unet_precision")
+
+
+def autocast(precision: str | ResolvedPrecision, device_type: str = "cpu"):
+    """bf16 autocast when `precision` (resolved, or "fp32" / "bf16") is bf16."""
+    name = precision.resolved if isinstance(precision, ResolvedPrecision) else precision
+    if name not in ("fp32", "bf16"):
+        raise ValueError(f"autocast needs a resolved precision (fp32 or bf16), got {name!r}")
+    return torch.autocast(device_type, dtype=torch.bfloat16, enabled=name == "bf16")
 
 
 # -- the two phases ----------------------------------------------------------------------------------
@@ -236,7 +252,7 @@ def train_vae(
     def step_fn(step: int, acc) -> tuple[torch.Tensor, dict[str, Any]]:
         idx = torch.from_numpy(global_batch_indices(step, n, batch, seed))
         x = to_signed_unit(frames_train[idx], "uint8").to(acc.device)  # (B, 3, S, S) in [-1, 1]
-        with autocast(config.vae_precision, acc.device.type):
+        with autocast(vae_precision(config, acc.device), acc.device.type):
             posterior = vae.encode(x).latent_dist
             eps = KeyedRandom(seed, step, range(batch), acc.device).randn(
                 posterior.mean.shape[1:], STREAM_POSTERIOR
@@ -256,11 +272,13 @@ def train_vae(
 
 @torch.no_grad()
 def encode_latents(
-    vae, frames: torch.Tensor, precision: str = "fp32", batch_size: int = 256, progress: bool = True
+    vae, frames: torch.Tensor, precision: str | ResolvedPrecision = "fp32", batch_size: int = 256,
+    progress: bool = True,
 ) -> torch.Tensor:
     """Unscaled posterior modes (N, 4, S/4, S/4) float32 of uint8 frames (N, 3, S, S).
 
-    `precision` "bf16" autocasts the encoder (2x faster here; latents within ~1 % of fp32, FACTS.md 6).
+    `precision` (resolved) bf16 autocasts the encoder (2x faster on a CPU with AMX, 37x slower on one
+    without native bf16; latents within ~1 % of fp32).
     The VAE's scaling factor is set to 1 here (it is what these latents decide)."""
 
     vae.register_to_config(scaling_factor=1.0)
@@ -306,7 +324,7 @@ def train_unet(
         cond = torch.where(drop[:, None, None], empty_emb, text_emb[caption_ids[idx]]).to(
             acc.device
         )  # (B, L, D)
-        with autocast(config.unet_precision, acc.device.type):
+        with autocast(unet_precision(config, acc.device), acc.device.type):
             loss = denoising_loss(unet, scheduler, z0, noise, timesteps, cond)
         return loss, {"loss/total": loss.detach()}
 

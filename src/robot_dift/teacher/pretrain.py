@@ -37,6 +37,8 @@ from robot_dift.teacher.diffusion import (
     latent_scaling_factor,
     train_unet,
     train_vae,
+    unet_precision,
+    vae_precision,
 )
 from robot_dift.teacher.evaluate import evaluate_teacher
 from robot_dift.teacher.frames import load_or_build_frame_set
@@ -83,7 +85,8 @@ def _raw_latents(path: Path, vae, frames, vae_steps: int, config: TeacherConfig,
     cached = torch.load(path, weights_only=True) if path.is_file() else None
     if cached is not None and int(cached["vae_step"]) == vae_steps:
         return cached["latents"]
-    raw_latents = encode_latents(vae, frames, config.vae_precision, progress=progress)  # unscaled
+    precision = vae_precision(config, next(vae.parameters()).device)
+    raw_latents = encode_latents(vae, frames, precision, progress=progress)  # unscaled
     save_torch_atomic({"latents": raw_latents, "vae_step": torch.tensor(vae_steps)}, path)
     return raw_latents
 
@@ -123,7 +126,7 @@ def _source_and_report(
             **vae_result.summary({"mse": "mse", "kl": "kl"}),
             "params": n_params(vae),
             "batch_size": config.vae_batch_size,
-            "precision": config.vae_precision,
+            "precision": vae_precision(config, next(vae.parameters()).device).as_dict(),
         },
         "latents": {
             "scaling_factor": scaling_factor,
@@ -134,7 +137,7 @@ def _source_and_report(
             **unet_result.summary({"loss": "loss/total"}),
             "params": n_params(unet),
             "batch_size": config.unet_batch_size,
-            "precision": config.unet_precision,
+            "precision": unet_precision(config, next(unet.parameters()).device).as_dict(),
             "shipped_weights": ev.shipped,
         },
         "held_out": {
@@ -207,6 +210,10 @@ def pretrain_teacher(
         vae_config={"sample_size": config.image_size},
     )
     vae, unet, scheduler = components.vae, components.unet, components.scheduler
+    if progress:
+        device = next(vae.parameters()).device
+        for p in (vae_precision(config, device), unet_precision(config, device)):
+            print(f"pretrain-teacher: {p.what}: {p.requested} -> {p.resolved} ({p.reason})", file=sys.stderr)
     text = CachedTextEncoder(components.tokenizer, components.text_encoder)  # frozen, as SD's is
 
     # 1. VAE -----------------------------------------------------------------------------------

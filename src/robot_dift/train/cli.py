@@ -213,7 +213,12 @@ def register_cli(subparsers) -> None:
     p.add_argument("--lr", type=float, help="Adam learning rate (paper 1e-4)")
     p.add_argument("--lr-end-factor", type=float, help="linear LR decay to lr x this at step T")
     p.add_argument("--grad-clip", type=float, help="gradient norm clip")
-    p.add_argument("--mixed-precision", choices=["no", "bf16"], help="bf16 autocast, fp32 weights")
+    p.add_argument(
+        "--mixed-precision",
+        choices=["auto", "no", "bf16"],
+        help="bf16 autocast with fp32 weights, or no; auto (default): the preset's preference where the device "
+        "computes bf16 natively (CUDA; a CPU with AVX512-BF16 or AMX), else no",
+    )
     p.add_argument("--lambda-0", type=float, help="stage1: initial alignment weight (Eq. 4)")
     p.add_argument("--lambda-min", type=float, help="stage1: final alignment weight")
     p.add_argument("--decay-fraction", type=float, help="stage1: T_decay = floor(fraction x T)")

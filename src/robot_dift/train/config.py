@@ -30,15 +30,21 @@ class OptimConfig(Config):
     lr_end_factor: float = 0.1  # linear decay to lr * end_factor over T
     weight_decay: float = 0.0
     grad_clip: float = 1.0
-    mixed_precision: Literal["no", "bf16"] = "no"  # bf16 autocast, fp32 weights
+    # bf16 autocast with fp32 weights, or not ("no"); "auto": `preferred_precision` where the device computes
+    # it natively (CUDA with bf16; a CPU with AVX512-BF16 or AMX), else "no" (robot_dift.precision)
+    mixed_precision: Literal["auto", "no", "bf16"] = "auto"
+    # what "auto" picks where the device computes it natively: the preset's choice
+    preferred_precision: Literal["no", "bf16"] = "no"
     ema_power: float = 0.75
 
     def __post_init__(self):
         for name in ("batch_size", "grad_accum"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        if self.mixed_precision not in ("no", "bf16"):
-            raise ValueError(f"mixed_precision={self.mixed_precision!r}; allowed: 'no', 'bf16'")
+        if self.mixed_precision not in ("auto", "no", "bf16"):
+            raise ValueError(f"mixed_precision={self.mixed_precision!r}; allowed: 'auto', 'no', 'bf16'")
+        if self.preferred_precision not in ("no", "bf16"):
+            raise ValueError(f"preferred_precision={self.preferred_precision!r}; allowed: 'no', 'bf16'")
         if not self.lr > 0 or not 0 < self.lr_end_factor <= 1:
             raise ValueError(
                 f"need lr > 0 and 0 < lr_end_factor <= 1; got lr={self.lr}, lr_end_factor={self.lr_end_factor}"

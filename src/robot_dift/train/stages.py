@@ -47,6 +47,7 @@ from robot_dift.data.windows import WindowConfig, WindowedDataset, collate_windo
 from robot_dift.io_utils import write_json_atomic
 from robot_dift.policy.ema import make_ema
 from robot_dift.policy.policy import RobotDiftPolicy, preprocess_images
+from robot_dift.precision import ResolvedPrecision, resolve_precision
 from robot_dift.rng import STREAM_FEATURE_DRAW, KeyedRandom
 from robot_dift.train.config import TrainConfig
 from robot_dift.train.runner import CONFIG_FILE, StepRunner
@@ -92,6 +93,8 @@ class TrainModule(nn.Module):
         self, batch: dict, step: int, sample_ids: Sequence[int]
     ) -> tuple[torch.Tensor, dict[str, Any]]:
         cfg = self.config
+        # the one owner of the device rule: every draw of the step (tau, the noise of z_tau, the
+        # policy's noise and diffusion step) is made on the model's device here; no layer below moves it
         rng = KeyedRandom(cfg.run.seed, step, sample_ids, self.policy.device)
         batch = select_noise_draws(batch, rng)
         extra = self.distiller.maps if self.distiller is not None else ()
@@ -274,12 +277,23 @@ def _build_cache(
             )
 
 
+PRECISION_FILE = "precision.json"
+
+
+def train_precision(cfg: TrainConfig) -> ResolvedPrecision:
+    """The run's autocast precision: `optim.mixed_precision` resolved on the device accelerate will use."""
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    return resolve_precision(
+        cfg.optim.mixed_precision, device, prefer=cfg.optim.preferred_precision, what="optim.mixed_precision"
+    )
+
+
 def make_accelerator(cfg: TrainConfig):
     from accelerate import Accelerator, DistributedDataParallelKwargs  # lazy: heavy dependency (accelerate)
 
     return Accelerator(
         cpu=not torch.cuda.is_available(),  # lets a CPU-only `accelerate launch` form a gloo group
-        mixed_precision=cfg.optim.mixed_precision,
+        mixed_precision=train_precision(cfg).accelerate,
         log_with=None if cfg.run.tracker == "none" else cfg.run.tracker,
         project_dir=str(cfg.run.out),
         kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
@@ -346,6 +360,12 @@ class TrainJob:
         if acc.is_main_process:
             Path(cfg.run.out).mkdir(parents=True, exist_ok=True)
             write_json_atomic(Path(cfg.run.out) / CONFIG_FILE, cfg.to_dict())
+            # what `optim.mixed_precision` resolved to on this machine, and why (beside the config)
+            precision = train_precision(cfg)
+            write_json_atomic(Path(cfg.run.out) / PRECISION_FILE, precision.as_dict())
+            acc.print(
+                f"{cfg.stage}: mixed precision {precision.requested} -> {precision.accelerate} ({precision.reason})"
+            )
         if cfg.run.tracker != "none":
             acc.init_trackers(f"robot_dift_{cfg.stage}", config=_flat(cfg.to_dict()))
         result = self.runner.run(self.step_fn, resume=resume)
@@ -365,6 +385,7 @@ class TrainJob:
             "total_train_s": totals["train_s"],
             "total_samples_per_s": totals["steps_run"] * cfg.optim.batch_size / max(totals["train_s"], 1e-9),
             "num_processes": acc.num_processes,
+            "precision": train_precision(cfg).as_dict(),
         }
         acc.wait_for_everyone()
         if acc.is_main_process:
