@@ -5,6 +5,7 @@
     python examples/serve_metaworld.py --policy runs/stage2/policy --dtype bf16 --task button-press-topdown-v3
     # a server that is already running (`robot-dift serve --policy DIR --port 8000`)
     python examples/serve_metaworld.py --connect 127.0.0.1:8000 --task button-press-topdown-v3
+    python examples/serve_metaworld.py --connect robot-pc:8000 --api-key-file ~/.robot_dift_key --episodes 10
     # wiring check without a checkpoint: the deterministic dummy policy (not a controller)
     python examples/serve_metaworld.py --dummy-policy --max-steps 40
 
@@ -12,23 +13,31 @@ The robot side is what a real deployment runs: render the cameras the server's m
 its image size, send {"images", "prompt", "state"} each step through
 `robot_dift.serve.client.ActionChunkBroker` (8 of the predicted actions, then a re-plan; it sends
 "reset": True at every episode start and the To-1 frames before each re-plan), step the env with
-the returned action. docs/serving.md has the protocol and how to do the same with openpi-client. It prints one line per episode and a JSON summary (--out).
+the returned action. docs/serving.md has the protocol and how to do the same with openpi-client.
+It prints one line per episode and a JSON summary (--out). When the server cannot be reached or
+goes away mid-run, it prints one line saying so (no traceback), keeps the summary of the episodes
+it finished (printed, and written to --out with the error), and exits with code 1.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import sys
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from robot_dift.serve.client import ActionChunkBroker, PolicyClient  # noqa: E402
+from robot_dift.io_utils import write_json_atomic  # noqa: E402
+from robot_dift.serve.client import ActionChunkBroker, PolicyClient, PolicyServerError  # noqa: E402
 from robot_dift.serve.remote_rollout import run_remote_episode  # noqa: E402
-from robot_dift.serve.server import ServerConfig, load_served_policy, serve_in_background  # noqa: E402
+from robot_dift.serve.server import (  # noqa: E402
+    ServerConfig,
+    load_served_policy,
+    read_api_key_file,
+    serve_in_background,
+)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -37,6 +46,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     src.add_argument("--policy", metavar="DIR", help="saved policy directory, served from this process")
     src.add_argument("--connect", metavar="HOST:PORT", help="use a server that is already running")
     src.add_argument("--dummy-policy", action="store_true", help="serve the deterministic dummy policy")
+    key = p.add_mutually_exclusive_group()
+    key.add_argument(
+        "--api-key", default=None, help="--connect: the server's API key (robot-dift serve --api-key)"
+    )
+    key.add_argument(
+        "--api-key-file", default=None, metavar="PATH", help="--connect: read the API key from PATH"
+    )
     p.add_argument(
         "--dtype",
         choices=("fp32", "bf16", "fp16"),
@@ -55,6 +71,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.episodes < 1 or args.max_steps < 1:
         p.error(f"--episodes and --max-steps must be >= 1, got {args.episodes} and {args.max_steps}")
+    if (args.api_key or args.api_key_file) and not args.connect:
+        p.error("--api-key / --api-key-file apply with --connect (a server started here needs no key)")
+    if args.api_key_file:
+        try:
+            args.api_key = read_api_key_file(args.api_key_file)
+        except ValueError as err:
+            p.error(str(err))
     return args
 
 
@@ -82,52 +105,72 @@ def served(args: argparse.Namespace) -> contextlib.AbstractContextManager:
     return background()
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
+def run(args: argparse.Namespace, host: str, port: int) -> tuple[dict, str | None]:
+    """The episodes against the server at host:port: (summary, None), or (summary of the episodes
+    finished so far, the error's one line) when the server could not be reached or went away."""
     from robot_dift.sim.base import EnvConfig
     from robot_dift.sim.registry import make_env
 
-    with served(args) as (host, port), PolicyClient(host, port, wait_for_server_s=30) as client:
-        meta = client.get_server_metadata()
-        print(
-            f"server {host}:{port}: {meta['policy_name']} cameras={meta['camera_names']} "
-            f"image={meta['image_size']} To/H/Ta={meta['n_obs_steps']}/{meta['horizon']}/{meta['n_action_steps']}"
-        )
-        broker = ActionChunkBroker(client, args.action_horizon or meta["n_action_steps"])
-        env = make_env(
-            EnvConfig(
-                args.task,
-                cameras=tuple(meta["camera_names"]),
-                image_size=meta["image_size"],
-                split="eval",
-                max_steps=args.max_steps,
+    result: dict = {"task": args.task, "server": None, "episodes": [], "success_rate": None}
+    episodes = result["episodes"]
+    try:
+        with PolicyClient(host, port, wait_for_server_s=30, api_key=args.api_key) as client:
+            meta = result["server"] = client.get_server_metadata()
+            print(
+                f"server {host}:{port}: {meta['policy_name']} cameras={meta['camera_names']} image="
+                f"{meta['image_size']} To/H/Ta={meta['n_obs_steps']}/{meta['horizon']}/{meta['n_action_steps']}"
             )
-        )
-        episodes = []
-        try:
-            for i in range(args.first_episode, args.first_episode + args.episodes):
-                summary = run_remote_episode(env, broker, episode=i, max_steps=args.max_steps).summary()
-                summary["episode"] = i
-                episodes.append(summary)
-                print(
-                    f"episode {i}: success={summary['success']} steps={summary['steps']} plans={summary['plans']} "
-                    f"plan round trip p50={summary['plan_latency_ms_p50']:.1f} ms "
-                    f"(server forward p50={summary['server_infer_ms_p50']:.1f} ms)"
+            broker = ActionChunkBroker(client, args.action_horizon or meta["n_action_steps"])
+            env = make_env(
+                EnvConfig(
+                    args.task,
+                    cameras=tuple(meta["camera_names"]),
+                    image_size=meta["image_size"],
+                    split="eval",
+                    max_steps=args.max_steps,
                 )
-        finally:
-            env.close()
-    result = {
-        "task": args.task,
-        "server": meta,
-        "episodes": episodes,
-        "success_rate": sum(e["success"] for e in episodes) / len(episodes),
-    }
-    print(f"success rate {result['success_rate']:.2f} over {len(episodes)} episode(s)")
+            )
+            try:
+                for i in range(args.first_episode, args.first_episode + args.episodes):
+                    summary = run_remote_episode(env, broker, episode=i, max_steps=args.max_steps).summary()
+                    summary["episode"] = i
+                    episodes.append(summary)
+                    print(
+                        f"episode {i}: success={summary['success']} steps={summary['steps']} "
+                        f"plans={summary['plans']} plan round trip p50={summary['plan_latency_ms_p50']:.1f} ms "
+                        f"(server forward p50={summary['server_infer_ms_p50']:.1f} ms)"
+                    )
+            finally:
+                env.close()
+    except (ConnectionError, PolicyServerError) as err:  # one line, no traceback; finished episodes kept
+        error = str(err)
+    else:
+        error = None
+    if episodes:
+        result["success_rate"] = sum(e["success"] for e in episodes) / len(episodes)
+    if error is not None:
+        result["error"] = error
+        result["episodes_requested"] = args.episodes
+    return result, error
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    with served(args) as (host, port):
+        result, error = run(args, host, port)
+    episodes = result["episodes"]
+    if episodes:
+        print(f"success rate {result['success_rate']:.2f} over {len(episodes)} episode(s)")
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.out.with_name(f".{args.out.name}.tmp")
-        tmp.write_text(json.dumps(result, indent=2))
-        os.replace(tmp, args.out)
+        write_json_atomic(args.out, result)
+    if error is not None:
+        kept = f"; the summary of the {len(episodes)} finished episode(s) is above" if episodes else ""
+        where = f" (and in {args.out})" if args.out and episodes else ""
+        print(
+            f"serve_metaworld.py: stopped after {len(episodes)} of {args.episodes} episode(s): {error}{kept}{where}",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

@@ -143,7 +143,7 @@ def test_fuzz_thousands_of_messages_then_a_valid_request_is_served():
     )
     rng = np.random.default_rng(0)
     counts = {"error": 0, "actions": 0, "control": 0}
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # CPU seconds of this process (client and server threads): robust to load
     config = ServerConfig(max_message_bytes=4096, hard_max_message_bytes=2**20)  # larger ones: error replies
     with serve_in_background(policy, config=config) as srv:
         with connect(srv.url, compression=None, max_size=None) as ws:
@@ -157,11 +157,11 @@ def test_fuzz_thousands_of_messages_then_a_valid_request_is_served():
             ws.send(wire.packb(valid_obs(rng)))
             assert check_reply(ws.recv(timeout=5)) == "actions"
         stats = srv.server.stats
-    elapsed = time.perf_counter() - t0
+    elapsed = time.process_time() - t0
     assert sum(counts.values()) == N_MESSAGES
     assert counts["error"] > N_MESSAGES / 2 and counts["actions"] > N_MESSAGES / 20, counts
     assert stats["requests"] == N_MESSAGES + 1 and stats["errors"] == counts["error"]
-    assert elapsed < 20, f"fuzzing took {elapsed:.1f} s"
+    assert elapsed < 20, f"fuzzing took {elapsed:.1f} CPU seconds"
 
 
 @pytest.mark.parametrize("seed", range(3))

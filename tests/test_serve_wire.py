@@ -1,5 +1,7 @@
 """msgpack-numpy wire format: round trips, openpi byte layout, refusals."""
 
+import time
+
 import msgpack
 import numpy as np
 import pytest
@@ -65,8 +67,15 @@ def _descriptor(data=b"\x00" * 4, dtype="<f4", shape=(1,)):
     [
         (_descriptor(dtype="|O"), "refused"),
         (_descriptor(dtype="<c8", data=b"\x00" * 8), "refused"),
-        (_descriptor(dtype="i4,i4", data=b"\x00" * 8), "refused"),
-        (_descriptor(dtype="not-a-dtype"), "not a NumPy dtype"),
+        (_descriptor(dtype="i4,i4", data=b"\x00" * 8), "'i4,i4' is refused: only a plain dtype string"),
+        (_descriptor(dtype="(1,1)u1"), "no shape, tuple or field list"),
+        (_descriptor(dtype=b"2u1"), "'2u1' is refused"),
+        (_descriptor(dtype="<f4 "), "only a plain dtype string"),
+        (_descriptor(dtype="{'names': ['a']}"), "only a plain dtype string"),
+        (_descriptor(dtype="f" * 33), "dtype of 33 characters is refused: a dtype is a short string"),
+        (_descriptor(dtype=b"u1," * 2**20), "dtype of 3145728 bytes is refused"),
+        (_descriptor(dtype="notadtype"), "not a NumPy dtype"),
+        (_descriptor(dtype="not-a-dtype"), "only a plain dtype string"),
         (_descriptor(dtype=5), "must be a string"),
         (_descriptor(shape=(2,)), "needs 8"),
         (_descriptor(shape=(-1,)), "non-negative"),
@@ -80,6 +89,37 @@ def _descriptor(data=b"\x00" * 4, dtype="<f4", shape=(1,)):
 def test_unpack_rejects_bad_descriptors(descriptor, match):
     with pytest.raises(wire.WireError, match=match):
         wire.unpackb(msgpack.packb({"x": descriptor}, use_bin_type=True))
+
+
+@pytest.mark.parametrize(
+    "dtype", ["<f4", "|u1", "|b1", "<i8", ">f2", "<U3", "|S5", "<M8[ns]", "float32", "uint8"]
+)
+def test_plain_dtypes_pass_the_dtype_check(dtype):
+    value = np.zeros(2, np.dtype(dtype))
+    out = wire.unpackb(wire.packb(value))
+    assert out.dtype == value.dtype and out.shape == (2,)
+    raw = msgpack.packb({"x": _descriptor(data=value.tobytes(), dtype=dtype, shape=(2,))}, use_bin_type=True)
+    assert wire.unpackb(raw)["x"].dtype == np.dtype(dtype)  # a dtype name, not only dtype.str
+
+
+@pytest.mark.parametrize(
+    "dtype",
+    [
+        "u1," * (2**16 // 3),  # a 64 KiB field list: np.dtype takes ~0.4 s on it here
+        "(" + "1," * (2**15 - 3) + ")u1",  # a 64 KiB shape, parsed by np.dtype with ast.literal_eval
+        b"u1," * (2**24 // 3),  # 16 MiB as bin (a str that long is over max_str_len already)
+    ],
+    ids=["64KiB-fields", "64KiB-shape", "16MiB-bin"],
+)
+def test_long_or_shaped_dtypes_are_refused_before_numpy_parses_them(dtype):
+    message = msgpack.packb({"x": _descriptor(dtype=dtype)}, use_bin_type=True)
+    best = float("inf")
+    for _ in range(3):  # the best of 3: a loaded machine may preempt any single run
+        t0 = time.thread_time()
+        with pytest.raises(wire.WireError, match="is refused: a dtype is a short string"):
+            wire.unpackb(message, wire.WireLimits(max_bin_len=2**25))
+        best = min(best, time.thread_time() - t0)
+    assert best < 0.05, best  # CPU seconds of the whole decode; np.dtype alone took 0.4 s at 64 KiB
 
 
 @pytest.mark.parametrize(

@@ -13,6 +13,8 @@ loop keeps serving meanwhile. Each row draws its noise from its own generator (t
 row b's initial noise from generator b alone), so a row's actions do not depend on what it was
 batched with, beyond float rounding (~1e-6).
 
+A row whose waiter is cancelled before its forward starts (the server cancels it when the client
+disconnects) is dropped when the batch is formed: it never reaches the policy (`rows_dropped`).
 A row's history is not touched while its plan runs: a connection sends its next request only
 after this reply. Faults stay with their senders: when a batched forward raises, each row is
 planned again alone, so only the rows that fail alone get the error; a row whose actions are not
@@ -79,7 +81,9 @@ class PlanBatcher:
         self._rows: deque[_Row] = deque()
         self._arrived: asyncio.Event | None = None
         self.forwards = 0  # batched policy calls
-        self.rows_planned = 0
+        self.rows_computed = 0  # rows sent into a forward
+        self.rows_planned = 0  # rows whose result reached a waiter
+        self.rows_dropped = 0  # rows whose waiter was gone (client disconnected) before their forward
 
     async def plan(
         self, history: ObservationHistory, prompt: str, generator: torch.Generator | None
@@ -111,8 +115,13 @@ class PlanBatcher:
                         await asyncio.wait_for(self._arrived.wait(), remaining)
                     except TimeoutError:
                         break
-                rows = [self._rows.popleft() for _ in range(min(self.max_batch, len(self._rows)))]
-                rows = [r for r in rows if not r.future.done()]  # a cancelled waiter needs no plan
+                rows = []
+                while self._rows and len(rows) < self.max_batch:
+                    row = self._rows.popleft()
+                    if row.future.done():  # its waiter was cancelled (the client left): no forward
+                        self.rows_dropped += 1
+                    else:
+                        rows.append(row)
                 if rows:
                     await self._forward(loop, rows)
         finally:
@@ -131,6 +140,7 @@ class PlanBatcher:
             outcomes = [err] * len(rows)
         infer_ms = (time.perf_counter() - start) * 1000
         self.forwards += 1
+        self.rows_computed += len(rows)
         for row, outcome in zip(rows, outcomes, strict=True):
             if row.future.done():
                 continue

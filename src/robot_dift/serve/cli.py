@@ -2,6 +2,7 @@
 
     robot-dift serve --policy runs/quickstart/stage2/policy --port 8000
     robot-dift serve --dummy-policy --port 0        (robot-side wiring checks, no checkpoint)
+    robot-dift serve --policy DIR --host 0.0.0.0 --api-key-file /etc/robot_dift/key   (a robot's network)
 
 `robot_dift.serve.server` is the server (protocol, limits, batching); this module parses and calls.
 """
@@ -13,11 +14,27 @@ import logging
 import math
 
 from robot_dift.constants import PRECISIONS
-from robot_dift.serve.server import ServerConfig, load_served_policy, serve_policy
+from robot_dift.serve.server import (
+    ServerConfig,
+    check_api_key,
+    load_served_policy,
+    read_api_key_file,
+    serve_policy,
+)
 from robot_dift.serve.server import __doc__ as server_doc
 
 
+def _api_key(args: argparse.Namespace) -> str | None:
+    try:
+        if args.api_key_file is not None:
+            return read_api_key_file(args.api_key_file)
+        return None if args.api_key is None else check_api_key(args.api_key)
+    except ValueError as err:
+        raise SystemExit(f"robot-dift serve: {err}") from None
+
+
 def _run_cli(args: argparse.Namespace) -> int:
+    api_key = _api_key(args)  # before loading a policy: a bad key fails at once
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(levelname)s %(message)s"
     )
@@ -57,6 +74,8 @@ def _run_cli(args: argparse.Namespace) -> int:
             stateless=args.stateless,
             reset_after_idle_s=args.reset_after_idle,
             warn_idle_s=args.warn_idle or None,
+            api_key=api_key,
+            max_connections=args.max_connections or None,
         )
     except ValueError as err:
         raise SystemExit(f"robot-dift serve: {err}") from None
@@ -85,6 +104,13 @@ def _non_negative_float(text: str) -> float:
     value = float(text)
     if not (math.isfinite(value) and value >= 0):
         raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}")
     return value
 
 
@@ -120,7 +146,8 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "--dtype",
         choices=PRECISIONS,
         default=None,
-        help="--policy weights cast once to this dtype (default fp32; fp16 needs CUDA); the action head stays fp32",
+        help="--policy weights cast once to this dtype (default auto: bf16 where the device computes it "
+        "natively - CUDA, a CPU with AVX512-BF16 or AMX - else fp32; fp16 needs CUDA); the action head stays fp32",
     )
     p.add_argument(
         "--device", default=None, help="--policy device, e.g. cuda or cpu (default: where it loads, the CPU)"
@@ -135,8 +162,33 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--host",
         default="127.0.0.1",
-        help="address to listen on (default 127.0.0.1, this machine only; the server has no authentication, "
-        "so listen on other interfaces only inside a trusted network)",
+        help="address to listen on (default 127.0.0.1, this machine only). Stay on 127.0.0.1 unless an API key "
+        "is set: anyone who reaches the port can drive the robot; without a key, other addresses log a warning",
+    )
+    key = p.add_mutually_exclusive_group()
+    key.add_argument(
+        "--api-key",
+        default=None,
+        metavar="KEY",
+        help="require openpi's 'Authorization: Api-Key KEY' header in the websocket handshake (openpi-client: "
+        "WebsocketClientPolicy(api_key=KEY); robot_dift PolicyClient(api_key=KEY)); a wrong or missing key "
+        "gets HTTP 401. A key on the command line is visible to other users of this machine (ps): prefer "
+        "--api-key-file",
+    )
+    key.add_argument(
+        "--api-key-file",
+        default=None,
+        metavar="PATH",
+        help="read the API key from PATH (its text, surrounding whitespace dropped), e.g. a file made with "
+        "`python -c 'import secrets; print(secrets.token_urlsafe(32))' > key && chmod 600 key`",
+    )
+    p.add_argument(
+        "--max-connections",
+        type=_non_negative_int,
+        default=64,
+        metavar="N",
+        help="open websocket connections at most (default 64; 0 = no cap); a connection beyond them gets "
+        "HTTP 503 with the reason, the ones already open are unaffected",
     )
     p.add_argument(
         "--port", type=_port, default=8000, help="TCP port (default 8000, openpi's default; 0 = any free)"

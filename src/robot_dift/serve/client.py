@@ -1,6 +1,7 @@
 """Robot-side client for the policy server, and an action-chunk broker.
 
     client = PolicyClient("127.0.0.1", 8000)        # receives the server metadata on connect
+    client = PolicyClient("robot-pc", 8000, api_key=key)   # a server started with --api-key(-file)
     broker = ActionChunkBroker(client, action_horizon=8)
     broker.reset()                                    # at every episode start
     while not done:
@@ -11,6 +12,11 @@
 `PolicyClient` mirrors openpi-client's `WebsocketClientPolicy` (same wire format, same
 `infer(obs) -> dict` / `reset()` / `get_server_metadata()`), and also sends the server the
 episode reset (openpi's reset() sends nothing). It depends only on numpy, msgpack and websockets.
+With `api_key` it sends the header openpi-client 0.1.2 sends, `Authorization: Api-Key <key>`.
+Connection failures raise `ConnectionError` (`PolicyServerRefusedError` when the server answered
+the handshake with an HTTP error, e.g. 401 for a wrong key, 503 at its connection limit) and a
+server that goes away mid-run raises `PolicyServerError`; each is one line saying what happened and
+what to do, with no chained traceback.
 """
 
 from __future__ import annotations
@@ -35,6 +41,32 @@ class PolicyServerError(RuntimeError):
     """The server refused a request or closed the connection; the text is the server's reason."""
 
 
+class PolicyServerRefusedError(ConnectionError):
+    """The server answered the websocket handshake with an HTTP error (`status`: 401, 503, ...)."""
+
+    def __init__(self, message: str, status: int) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def _refusal(uri: str, err: websockets.InvalidStatus) -> PolicyServerRefusedError:
+    status = err.response.status_code
+    body = (err.response.body or b"").decode("utf-8", errors="replace").strip().splitlines()
+    said = f": {wire.cut(body[0], 200)}" if body else ""
+    if status == 401:
+        advice = (
+            "the API key is wrong or missing; pass api_key= the key the server was started with "
+            "(robot-dift serve --api-key / --api-key-file)"
+        )
+    elif status == 503:
+        advice = "the server is full or shutting down; retry later, or raise its --max-connections"
+    else:
+        advice = "is this a robot-dift (openpi-style) policy server?"
+    return PolicyServerRefusedError(
+        f"the server at {uri} refused the connection (HTTP {status}{said}); {advice}", status
+    )
+
+
 class PolicyClient:
     """Synchronous websocket client: one connection, one request in flight at a time."""
 
@@ -46,14 +78,19 @@ class PolicyClient:
         connect_timeout_s: float = 10.0,
         timeout_s: float | None = 120.0,
         wait_for_server_s: float = 0.0,
+        api_key: str | None = None,
     ) -> None:
         """`host` is a host name or a full "ws://host:port" URI (then `port` is unused);
         `timeout_s` bounds each reply (None waits forever); `wait_for_server_s` retries the
-        connection that long (e.g. while a server process is still loading its checkpoint)."""
+        connection that long (e.g. while a server process is still loading its checkpoint);
+        `api_key` is sent as openpi-client sends it (`Authorization: Api-Key <key>`)."""
         if wait_for_server_s < 0:
             raise ValueError(f"wait_for_server_s must be >= 0, got {wait_for_server_s=}")
+        if api_key is not None and (not api_key or any(not ("!" <= c <= "~") for c in api_key)):
+            raise ValueError("api_key must be a non-empty string of printable ASCII without spaces")
         self.uri = host if host.startswith(("ws://", "wss://")) else f"ws://{host}:{port}"
         self.timeout_s = timeout_s
+        headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         deadline = time.monotonic() + wait_for_server_s
         while True:
             try:
@@ -62,15 +99,19 @@ class PolicyClient:
                     compression=None,
                     max_size=None,
                     open_timeout=connect_timeout_s,
+                    additional_headers=headers,
                     **_CONNECT_KWARGS,
                 )
                 break
+            except websockets.InvalidStatus as err:  # the server is there and said no: retrying won't help
+                raise _refusal(self.uri, err) from None
             except (OSError, websockets.InvalidHandshake, TimeoutError) as err:
                 if time.monotonic() >= deadline:
                     raise ConnectionError(
-                        f"no policy server at {self.uri} ({type(err).__name__}: {err}); start one with "
-                        f"`robot-dift serve --policy DIR --port {port}`"
-                    ) from err
+                        f"no policy server at {self.uri} ({type(err).__name__}: {wire.cut(str(err), 160)}); "
+                        f"start one with `robot-dift serve --policy DIR --port {self.uri.rsplit(':', 1)[-1]}`, "
+                        f"or check the host and port"
+                    ) from None
                 time.sleep(0.2)
         self._metadata = self._decode(self._recv())
 
@@ -106,17 +147,31 @@ class PolicyClient:
         try:
             return self._ws.recv(timeout=self.timeout_s)
         except TimeoutError:
-            raise PolicyServerError(f"no reply from {self.uri} within {self.timeout_s} s") from None
+            raise PolicyServerError(
+                f"no reply from {self.uri} within {self.timeout_s} s; the server is overloaded or hung "
+                f"(raise timeout_s for a slow policy)"
+            ) from None
         except websockets.ConnectionClosed as closed:
-            rcvd = closed.rcvd
-            reason = f"code {rcvd.code}: {rcvd.reason}" if rcvd is not None else "no close frame"
-            raise PolicyServerError(f"server at {self.uri} closed the connection ({reason})") from None
+            raise self._closed_error(closed) from None
+
+    def _closed_error(self, closed: websockets.ConnectionClosed) -> PolicyServerError:
+        rcvd = closed.rcvd
+        reason = f"code {rcvd.code}: {rcvd.reason}" if rcvd is not None else "no close frame"
+        reason = reason.rstrip(": ")
+        return PolicyServerError(
+            f"the server at {self.uri} closed the connection ({reason}); if it stopped, restart it "
+            f"(robot-dift serve) and reconnect"
+        )
 
     def _request(self, msg: dict[str, Any]) -> dict[str, Any]:
         try:
             self._ws.send(wire.packb(msg))
         except websockets.ConnectionClosed as closed:
-            raise PolicyServerError(f"connection to {self.uri} is closed ({closed})") from None
+            raise self._closed_error(closed) from None
+        except OSError as err:
+            raise PolicyServerError(
+                f"sending to {self.uri} failed ({type(err).__name__}: {err}); reconnect when the server is back"
+            ) from None
         return self._decode(self._recv())
 
     @staticmethod

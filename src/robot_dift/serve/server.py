@@ -41,14 +41,23 @@ docs/serving.md has the whole protocol, every limit and how to drive it with ope
    msgpack builds anything); above `hard_max_message_bytes` the websocket layer closes that
    connection with code 1009 (the frame is refused from its header, never buffered).
 
+Access (checked in the websocket handshake, before any message; `/healthz` stays open):
+with `--api-key KEY` / `--api-key-file PATH` a connection must send openpi-client's header
+`Authorization: Api-Key <key>` (what `WebsocketClientPolicy(api_key=...)` and
+`PolicyClient(api_key=...)` send); a wrong or missing key gets HTTP 401 and nothing more (the
+comparison is constant-time). `--max-connections N` (default 64): a connection beyond N open
+ones gets HTTP 503 with a one-line reason; connections already open are unaffected. Listening
+beyond loopback without a key logs a warning at start-up.
+
 Concurrency: the event loop only moves bytes. Each message is decoded and validated in a decode
 thread (bounded by the structural limits to ~1 ms of GIL time, so no message stalls other
 connections; docs/serving.md has the measurements behind a thread rather than a process), and
 the policy runs in one policy thread (`robot_dift.serve.batching.PlanBatcher`) that gathers the
 requests arriving while a forward runs into one batched forward (`--max-batch`,
 `--batch-wait-ms`). Every row keeps its connection's history and generator, so batching does not
-change a robot's actions. The server holds all per-episode state itself (history, frame
-embeddings, generator); the policy's `reset()` is never needed between robots.
+change a robot's actions. A request whose client disconnects while it waits is dropped before
+its forward (its row never reaches the policy). The server holds all per-episode state itself
+(history, frame embeddings, generator); the policy's `reset()` is never needed between robots.
 """
 
 from __future__ import annotations
@@ -58,7 +67,10 @@ import collections
 import concurrent.futures
 import contextlib
 import dataclasses
+import hashlib
+import hmac
 import http
+import ipaddress
 import logging
 import math
 import signal
@@ -66,11 +78,14 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import websockets
 from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.protocol import State
 
+from robot_dift.constants import SERVE_PREFERS
 from robot_dift.policy.inference import prepare_for_inference
 from robot_dift.serve import wire
 from robot_dift.serve.batching import PlanBatcher
@@ -88,6 +103,41 @@ from robot_dift.serve.protocol import (  # noqa: F401  (re-exported: the protoco
 logger = logging.getLogger(__name__)
 
 HEALTH_PATH = "/healthz"
+API_KEY_SCHEME = "Api-Key"  # openpi-client: {"Authorization": f"Api-Key {api_key}"}
+MAX_API_KEY_CHARS = 4096
+
+
+def check_api_key(key: str) -> str:
+    """`key` if it can travel in an HTTP header as openpi sends it, else ValueError naming the problem."""
+    if not isinstance(key, str) or not key:
+        raise ValueError("the API key is empty; give a key of printable ASCII characters without spaces")
+    if len(key) > MAX_API_KEY_CHARS:
+        raise ValueError(f"the API key has {len(key)} characters; at most {MAX_API_KEY_CHARS} are allowed")
+    bad = sorted({c for c in key if not ("!" <= c <= "~")})
+    if bad:
+        raise ValueError(
+            f"the API key holds {len(bad)} character(s) outside printable ASCII or whitespace "
+            f"(e.g. {bad[0]!r}); an HTTP header carries printable ASCII without spaces"
+        )
+    return key
+
+
+def read_api_key_file(path: str) -> str:
+    """The key in `path` (surrounding whitespace and the trailing newline dropped)."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as err:
+        raise ValueError(f"cannot read the API key file {path}: {err.strerror or err}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"the API key file {path} is not UTF-8 text") from None
+    try:
+        return check_api_key(text.strip())
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+
+
+def _digest(text: str) -> bytes:
+    return hashlib.sha256(text.encode("utf-8", errors="surrogateescape")).digest()
 
 
 @dataclass(frozen=True)
@@ -108,8 +158,17 @@ class ServerConfig:
     reset_after_idle_s: float | None = None  # an idle gap longer than this starts a new episode
     warn_idle_s: float | None = 5.0  # an idle gap longer than this without a reset draws the warning
     decode_threads: int = 2
+    # a connection must send "Authorization: Api-Key <api_key>"; None: no check (loopback use)
+    api_key: str | None = dataclasses.field(default=None, repr=False)
+    max_connections: int | None = 64  # open websocket connections; None = no cap
 
     def __post_init__(self) -> None:
+        if self.api_key is not None:
+            check_api_key(self.api_key)
+        if self.max_connections is not None and (
+            not isinstance(self.max_connections, int) or self.max_connections < 1
+        ):
+            raise ValueError(f"max_connections must be an int >= 1 or None, got {self.max_connections=}")
         if self.max_message_bytes < 1024:
             raise ValueError(f"max_message_bytes must be >= 1024, got {self.max_message_bytes=}")
         if self.hard_max_message_bytes < self.max_message_bytes:
@@ -183,15 +242,46 @@ class PolicyServer:
         self.batcher: PlanBatcher | None = None  # created by run(), on the serving loop
         self._decoder: concurrent.futures.ThreadPoolExecutor | None = None
         self.open_connections = 0
+        self._admitted: set[ServerConnection] = set()  # handshakes accepted and not yet closed
+        self._expected_auth = (
+            None if self.config.api_key is None else _digest(f"{API_KEY_SCHEME} {self.config.api_key}")
+        )
         # connections, requests, inferences (rows planned), forwards (policy calls), errors, warnings,
-        # episodes, idle_resets
+        # episodes, idle_resets, dropped (requests whose client left before their forward),
+        # refused_auth (HTTP 401), refused_full (HTTP 503)
         self.stats = collections.Counter()
 
     # -- HTTP ------------------------------------------------------------------------------------
     def process_request(self, connection: ServerConnection, request: Any) -> Any:
+        """The handshake's checks, in order: /healthz (open), the API key (401), the cap (503)."""
         if request.path.split("?", 1)[0] == HEALTH_PATH:
             return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self._expected_auth is not None and not self._authorized(request.headers):
+            self.stats["refused_auth"] += 1
+            logger.warning("refused %s: wrong or missing API key (HTTP 401)", connection.remote_address)
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED, "Unauthorized\n")
+        cap = self.config.max_connections
+        if cap is not None:
+            # handshakes accepted earlier whose connection is not closed yet, handled or about to be
+            self._admitted = {c for c in self._admitted if c.protocol.state is not State.CLOSED}
+            if len(self._admitted) >= cap:
+                self.stats["refused_full"] += 1
+                logger.warning(
+                    "refused %s: %d connections open, the limit (HTTP 503)", connection.remote_address, cap
+                )
+                return connection.respond(
+                    http.HTTPStatus.SERVICE_UNAVAILABLE,
+                    f"the server holds its limit of {cap} connections (--max-connections); retry later\n",
+                )
+            self._admitted.add(connection)
         return None
+
+    def _authorized(self, headers: Any) -> bool:
+        values = headers.get_all("Authorization")
+        if len(values) != 1:
+            return False
+        # constant time: compare fixed-length digests, so neither the key nor its length leaks
+        return hmac.compare_digest(_digest(values[0].strip()), self._expected_auth)
 
     # -- websocket -------------------------------------------------------------------------------
     async def handler(self, ws: ServerConnection) -> None:
@@ -200,18 +290,30 @@ class PolicyServer:
         peer = ws.remote_address
         session = Session(self.spec, self._new_generator, self._rules, peer)
         logger.info("connection from %s", peer)
+        closed = asyncio.ensure_future(ws.wait_closed())  # resolves when the client goes, even mid-request
         try:
             await ws.send(self._metadata_frame)
             prev_total_ms: float | None = None
             async for message in ws:
                 t0 = time.perf_counter()
-                reply = await self._respond(session, message, t0, prev_total_ms)
-                await ws.send(reply)
+                respond = asyncio.ensure_future(self._respond(session, message, t0, prev_total_ms))
+                await asyncio.wait((respond, closed), return_when=asyncio.FIRST_COMPLETED)
+                if not respond.done():
+                    # The client left while its request waited (decode, batch queue): cancelling the
+                    # waiter cancels its row, which the batcher then drops before the forward.
+                    respond.cancel()
+                    await asyncio.wait((respond,))
+                    self.stats["dropped"] += 1
+                    logger.info("connection from %s closed with a request in flight; dropped it", peer)
+                    break
+                await ws.send(respond.result())
                 session.last_reply = time.monotonic()
                 prev_total_ms = (time.perf_counter() - t0) * 1000
-        except websockets.ConnectionClosed as closed:
-            logger.info("connection from %s closed (%s)", peer, closed)
+        except websockets.ConnectionClosed as closed_error:
+            logger.info("connection from %s closed (%s)", peer, closed_error)
         finally:
+            closed.cancel()
+            self._admitted.discard(ws)
             self.open_connections -= 1
 
     async def _respond(self, session: Session, message: Any, t0: float, prev_total_ms: float | None) -> Any:
@@ -330,14 +432,24 @@ class PolicyServer:
         try:
             async with self._serve(host, port) as server:
                 bound = _bound_port(server)
+                if c.api_key is None and not _loopback_only(server):
+                    logger.warning(
+                        "listening on %s:%d beyond loopback WITHOUT an API key: anyone who can reach this "
+                        "port can drive the robot. Set --api-key-file PATH (or --api-key KEY), or listen "
+                        "on 127.0.0.1",
+                        host,
+                        bound,
+                    )
                 logger.info(
-                    "serving %s (%s) on ws://%s:%d, max_batch=%d, %s",
+                    "serving %s (%s) on ws://%s:%d, max_batch=%d, %s, %s, max_connections=%s",
                     self.spec.name,
                     PROTOCOL,
                     host,
                     bound,
                     c.max_batch,
                     "stateless" if c.stateless else "history kept per connection",
+                    "API key required" if c.api_key is not None else "no API key",
+                    c.max_connections,
                 )
                 if on_ready is not None:
                     on_ready(bound)
@@ -360,6 +472,18 @@ def _policy_device(policy: Any) -> Any:
 
 def _bound_port(server: Server) -> int:
     return int(next(iter(server.sockets)).getsockname()[1])
+
+
+def _loopback_only(server: Server) -> bool:
+    """True when every socket listens on a loopback address (127.0.0.0/8, ::1)."""
+    for sock in server.sockets:
+        address = sock.getsockname()
+        try:
+            if not ipaddress.ip_address(address[0].split("%", 1)[0]).is_loopback:
+                return False
+        except (ValueError, IndexError, TypeError):  # a Unix socket or an unknown family: not loopback
+            return False
+    return True
 
 
 def serve_policy(
@@ -441,7 +565,7 @@ def serve_in_background(
 # -- the deployed path ---------------------------------------------------------------------------
 def load_served_policy(
     path: str,
-    dtype: str = "fp32",
+    dtype: str | None = "auto",
     device: str | None = None,
     runtime: str = "torch",
     threads: int | None = None,
@@ -451,7 +575,7 @@ def load_served_policy(
     run by ONNX Runtime (fp32, CPU). The server then plans with `plan_trajectories`, which embeds each
     frame of a connection's history once."""
     if runtime == "onnx":
-        if dtype not in (None, "fp32") or device not in (None, "cpu"):
+        if dtype not in (None, "auto", "fp32") or device not in (None, "cpu"):
             raise ValueError("--runtime onnx runs fp32 on the CPU (ONNX Runtime); drop --dtype / --device")
         # lazy: keeps 'serve --help' free of transformers/diffusers
         from robot_dift.policy.onnx_runtime import load_onnx_policy
@@ -461,4 +585,6 @@ def load_served_policy(
         raise ValueError(f"runtime={runtime!r}; allowed: 'torch', 'onnx'")
     from robot_dift.policy import load_policy  # lazy: the policy stack pulls torch/diffusers
 
-    return prepare_for_inference(load_policy(path), dtype=dtype or "fp32", device=device)
+    return prepare_for_inference(
+        load_policy(path), dtype=dtype or "auto", device=device, prefer=SERVE_PREFERS
+    )

@@ -10,7 +10,11 @@ writes exactly that layout and reads it back; no pickle is ever involved, and ob
 
 Unlike openpi's decoder, `unpackb` checks every array descriptor (dtype string, shape, byte count)
 and raises `WireError` naming the problem, so a server can answer a malformed message instead of
-crashing on it. Decoded arrays are read-only views of the message buffer (as in openpi); copy
+crashing on it. A dtype is a short plain string (`dtype.str`, or a name such as "float32"): at
+most `MAX_DTYPE_CHARS` characters matching `[<>|=]?letter alnum*` with an optional `[unit]`, checked
+before NumPy sees it. NumPy also parses shapes, tuples and field lists in a dtype string
+("(1,1)u1", "u1,u1"), in time that grows with the string (a 64 KiB one ~0.5 s, a 16 MiB one tens
+of seconds, holding the GIL); those are refused by their form, in microseconds. Decoded arrays are read-only views of the message buffer (as in openpi); copy
 before writing into them.
 
 Structural limits (`WireLimits`). A message's byte size says little about what decoding it costs:
@@ -31,6 +35,7 @@ holds ~60 values at depth 4.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,6 +46,10 @@ NDARRAY_KEY = b"__ndarray__"
 NPGENERIC_KEY = b"__npgeneric__"
 REFUSED_DTYPE_KINDS = ("O", "V", "c")  # object, void/structured, complex: as openpi_client refuses
 MAX_NDIM = 32  # NumPy's own limit (NPY_MAXDIMS) in 1.x; larger shapes are refused as malformed
+MAX_DTYPE_CHARS = 32  # the longest dtype.str of an allowed dtype is 7 ("<M8[ns]"); names such as "float32"
+# A plain dtype: optional byte order, a type code or name, an optional datetime unit. No "(", ",", ":"
+# or digits first, so no shape, tuple, field list or dict ever reaches np.dtype.
+_PLAIN_DTYPE = re.compile(r"[<>|=]?[A-Za-z][A-Za-z0-9]*(?:\[[A-Za-z0-9]+\])?")
 
 
 class WireError(ValueError):
@@ -224,10 +233,23 @@ def packb(obj: Any) -> bytes:
 
 
 def _parse_dtype(raw: Any) -> np.dtype:
+    """A NumPy dtype from a descriptor's dtype string; its length and form are checked first, since
+    np.dtype's parse of shapes, tuples and field lists costs time that grows with the string."""
+    if not isinstance(raw, (str, bytes)):
+        raise WireError(f"ndarray dtype must be a string like '<f4', got {type(raw).__name__}")
+    if len(raw) > MAX_DTYPE_CHARS:
+        unit = "bytes" if isinstance(raw, bytes) else "characters"
+        raise WireError(
+            f"ndarray dtype of {len(raw)} {unit} is refused: a dtype is a short string like '<f4' or "
+            f"'|u1' (at most {MAX_DTYPE_CHARS} characters)"
+        )
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", errors="replace")
-    if not isinstance(raw, str):
-        raise WireError(f"ndarray dtype must be a string like '<f4', got {type(raw).__name__}")
+    if not _PLAIN_DTYPE.fullmatch(raw):
+        raise WireError(
+            f"ndarray dtype {short_repr(raw)} is refused: only a plain dtype string like '<f4', '|u1' "
+            f"or '<U8' is allowed (no shape, tuple or field list)"
+        )
     try:
         dtype = np.dtype(raw)
     except (TypeError, ValueError, SyntaxError) as err:
