@@ -18,6 +18,8 @@
                 steps-matched unless a spec says otherwise. The shipped CPU specs give every stand-in a
                 step count too, so a stand-in rebuilt later (a new root) is the same model.
     [eval]      episodes, max_steps, seed, batch_episodes
+    [[targets]]                        # optional: what the report checks (each printed met / not met)
+    name = "floor-to-ceiling"; arms = ["oracle-state"]; minus = "blind"; at_least = 0.30
     [[arms]]
     name = "robot-dift"                # the row label
     encoder = "robot-dift"             # a registry name (robot-dift encoders)
@@ -233,6 +235,29 @@ class Eval:
 
 
 @dataclass(frozen=True)
+class Target:
+    """A difference the report checks: some arm of `arms` (all of them with `every = true`) minus `minus`,
+    on `on` ("average" or "contact_sensitive_average"), is at least `at_least` and resolved (its
+    Holm-corrected seed-level interval over the spec's targets excludes 0)."""
+
+    name: str
+    arms: tuple[str, ...]
+    minus: str
+    at_least: float = 0.0
+    on: str = "average"
+    every: bool = False
+    description: str = ""
+
+    def __post_init__(self):
+        if not self.arms:
+            raise ValueError(f"target {self.name!r}: arms={self.arms!r} names no arm")
+        if self.on not in ("average", "contact_sensitive_average"):
+            raise ValueError(f"on={self.on!r}; allowed: 'average', 'contact_sensitive_average'")
+        if isinstance(self.at_least, bool) or not isinstance(self.at_least, int | float):
+            raise ValueError(f"at_least={self.at_least!r} must be a number")
+
+
+@dataclass(frozen=True)
 class GridSpec:
     name: str
     arms: tuple[Arm, ...]
@@ -246,6 +271,7 @@ class GridSpec:
     eval: Eval = Eval()
     description: str = ""
     notes: str = ""
+    targets: tuple[Target, ...] = ()
 
     @property
     def target_tasks(self) -> tuple[str, ...]:
@@ -276,6 +302,7 @@ def parse_spec(data: dict, where: str = "spec") -> GridSpec:
         "budgets",
         "eval",
         "arms",
+        "targets",
     ]
     _check_keys(where, data, top)
     for key in ("name", "arms", "tasks"):
@@ -306,6 +333,16 @@ def parse_spec(data: dict, where: str = "spec") -> GridSpec:
     names = [a.name for a in arms]
     if len(set(names)) != len(names):
         raise SpecError(f"{where}.arms: arm names repeat: {sorted({n for n in names if names.count(n) > 1})}")
+    targets = []
+    for i, raw in enumerate(data.get("targets", [])):
+        w = f"{where}.targets[{i}]"
+        if not {"name", "arms", "minus"} <= set(raw):
+            raise SpecError(f"{w}: a target needs 'name', 'arms' and 'minus'")
+        target = _build(Target, w, _tuple_fields(dict(raw), ("arms",)))
+        for arm_name in (*target.arms, target.minus):
+            if arm_name not in names:
+                raise SpecError(f"{w} ({target.name}): {arm_name!r} is not an arm; arms: {', '.join(names)}")
+        targets.append(target)
     spec = GridSpec(
         name=data["name"],
         arms=tuple(arms),
@@ -319,6 +356,7 @@ def parse_spec(data: dict, where: str = "spec") -> GridSpec:
         eval=_build(Eval, f"{where}.eval", dict(data.get("eval", {}))),
         description=data.get("description", ""),
         notes=data.get("notes", ""),
+        targets=tuple(targets),
     )
     if spec.reference is not None and spec.reference not in names:
         raise SpecError(f"{where}.reference: {spec.reference!r} is not an arm; arms: {', '.join(names)}")
