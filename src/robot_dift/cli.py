@@ -28,13 +28,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "robot_dift.teacher.cli",
         "pretrain a stand-in ViT encoder (DINO) on simulator frames",
     ),
-    "train": ("robot_dift.train.cli", "two-stage training: stage1 / stage2"),
+    "train": ("robot_dift.train.cli", "two-stage training: stage1 / stage2; the VLA: train vla"),
     "quickstart": ("robot_dift.quickstart", "the whole method at CPU scale, end to end"),
     "grid": (
         "robot_dift.grid.cli",
         "the paper's controlled comparisons: a resumable grid of arms x tasks x seeds",
     ),
     "diagnose": ("robot_dift.diagnose.cli", "correspondence diagnostics with simulator ground truth"),
+    "submit": ("robot_dift.launch.submit", "one command as a Slurm job, one process per task (submitit)"),
     "export-onnx": ("robot_dift.export.cli", "a saved policy's deployed path as ONNX graphs (ONNX Runtime)"),
     "distill-latent-encoder": (
         "robot_dift.latent.cli",
@@ -45,6 +46,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "put a fast latent encoder into a trained Robot-DIFT policy (no retraining)",
     ),
 }
+
+# (command, subcommand) -> the module that registers it instead of the command's own
+SUBCOMMAND_MODULES: dict[tuple[str, ...], str] = {("train", "vla"): "robot_dift.vla.cli"}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -79,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0 if argv else 2
     module_name, summary = COMMANDS[argv[0]]
+    module_name = SUBCOMMAND_MODULES.get(tuple(argv[:2]), module_name)
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as err:

@@ -130,6 +130,8 @@ def prepare_for_inference(
     Calling it again re-prepares (e.g. bf16 -> fp32): casts are applied to the current weights, so
     going bf16 -> fp32 does not restore the lost mantissa bits; reload for exact fp32.
     """
+    if callable(getattr(policy, "prepare_for_inference", None)):  # a policy kind with its own (the VLA)
+        return policy.prepare_for_inference(dtype=dtype, compile=compile, cuda_graphs=cuda_graphs, device=device)
     if device is not None:
         policy.to(device)
     device = policy.device
