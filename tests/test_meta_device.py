@@ -82,27 +82,51 @@ def test_stage2_step_and_inference_on_meta(encoder, monkeypatch):
     assert chunk.shape == (2, 8, 4) and chunk.device == META
 
 
-def test_a_forgotten_cpu_tensor_fails_on_meta(monkeypatch):
-    """The test can fail: tau left on the CPU (the original bug) raises inside the step."""
-    from robot_dift import rng
+# what mixing a CPU tensor into a meta computation raises (torch's own message, either way round)
+_CPU_ON_META = r"Tensor on device (cpu|meta) is not on the expected device (meta|cpu)"
 
-    real = rng.KeyedRandom.randint
 
-    def cpu_randint(self, low, high, stream):
-        return real(self, low, high, stream).cpu()  # forgets the device
+def _owner_forgets_the_device(monkeypatch):
+    """Break the one owner of the device rule: the step's draws (tau, eps, the policy's noise and
+    diffusion step) are made on the CPU and never moved to the model's device."""
+    from robot_dift.train import stages
 
-    monkeypatch.setattr(rng.KeyedRandom, "randint", cpu_randint)
-    from robot_dift.distill import heads
+    class CpuRandom(stages.KeyedRandom):
+        def __init__(self, seed, step, ids, device="cpu"):
+            super().__init__(seed, step, ids, "cpu")  # forgets `device`
 
-    monkeypatch.setattr(heads.ProjectionHeads, "forward", _heads_forward_without_move)
-    module = _module("stage1", "robot-dift")
-    with pytest.raises((RuntimeError, NotImplementedError), match="meta|device"):
+    monkeypatch.setattr(stages, "KeyedRandom", CpuRandom)
+
+
+@pytest.mark.parametrize("stage,encoder", [("stage1", "robot-dift"), ("stage2", "resnet18-gn")])
+def test_a_forgotten_cpu_tensor_fails_on_meta(stage, encoder, monkeypatch):
+    """The tests above can fail: with the owner broken, a tensor made on the CPU reaches the step
+    (no layer below moves it back), and torch reports the CPU tensor in a meta computation."""
+    _owner_forgets_the_device(monkeypatch)
+    module = _module(stage, encoder, freeze_encoder=stage == "stage2" and encoder != "resnet18-gn")
+    with pytest.raises(RuntimeError, match=_CPU_ON_META):
         module(_batch(), step=0, sample_ids=[0, 1])
 
 
-def _heads_forward_without_move(self, features, tau):
-    cond = self.time(tau)  # no .to(device): the pre-fix code path
-    return {k: self.heads[k](features[k], cond.to(features[k].dtype)) for k in self.maps}
+def test_tau_made_on_the_cpu_fails_in_the_alignment(monkeypatch):
+    """Only tau forgotten (the original CUDA bug): the Teacher and the heads do not rescue it."""
+    from robot_dift import rng
+
+    real = rng.KeyedRandom.randint
+    drawn = []
+
+    def cpu_tau(self, low, high, stream):
+        if stream != rng.STREAM_TAU:
+            return real(self, low, high, stream)
+        rows = [torch.randint(low, high, (1,), generator=self._generator(i, stream)) for i in self.ids]
+        drawn.append(torch.cat(rows))  # made on the CPU, never moved
+        return drawn[-1]
+
+    monkeypatch.setattr(rng.KeyedRandom, "randint", cpu_tau)
+    module = _module("stage1", "robot-dift")
+    with pytest.raises(RuntimeError, match=_CPU_ON_META):
+        module(_batch(), step=0, sample_ids=[0, 1])
+    assert drawn and drawn[0].device.type == "cpu"  # the failure came after tau was drawn
 
 
 def test_inference_policy_on_meta_with_history():

@@ -36,12 +36,15 @@ def noise_latents(
     generator: torch.Generator | None = None,
     noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """z_tau = sqrt(abar_tau) z0 + sqrt(1 - abar_tau) eps, eps ~ N(0, I) (paper Eq. 1 / S5.2)."""
+    """z_tau = sqrt(abar_tau) z0 + sqrt(1 - abar_tau) eps, eps ~ N(0, I) (paper Eq. 1 / S5.2).
+
+    `tau` and a given `noise` are on z0's device already: the training step draws them there
+    (`robot_dift.rng.KeyedRandom`, the one owner of that rule); nothing here moves them."""
     if noise is not None:
-        eps = noise.to(z0)
+        eps = noise.to(dtype=z0.dtype)
     else:
         eps = torch.randn(z0.shape, generator=generator, device=z0.device, dtype=z0.dtype)
-    return scheduler.add_noise(z0, eps, tau.to(z0.device))
+    return scheduler.add_noise(z0, eps, tau)
 
 
 class TeacherUNet(nn.Module):
@@ -75,9 +78,9 @@ class TeacherUNet(nn.Module):
         generator: torch.Generator | None = None,
         noise: torch.Tensor | None = None,
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Teacher maps f^(k)_tau at z_tau built from z0 (N, c, h, w); returns (maps, tau (N,))."""
+        """Teacher maps f^(k)_tau at z_tau built from z0 (N, c, h, w); returns (maps, tau (N,)).
+        A given `tau` (and `noise`) is on z0's device (drawn there by the caller); else drawn there."""
         if tau is None:
             tau = sample_tau(z0.shape[0], self.tau_low, self.tau_high, z0.device, generator)
-        tau = tau.to(z0.device)
         z_tau = noise_latents(self.scheduler, z0, tau, generator, noise)  # (N, c, h, w)
         return self.extractor(z_tau, tau, text_emb.to(z0.dtype), maps), tau

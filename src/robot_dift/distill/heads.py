@@ -98,6 +98,5 @@ class ProjectionHeads(nn.Module):
         )
 
     def forward(self, features: Mapping[str, torch.Tensor], tau: torch.Tensor) -> dict[str, torch.Tensor]:
-        device = next(iter(features.values())).device
-        cond = self.time(tau.to(device))  # (N, D)
+        cond = self.time(tau)  # (N, D); tau is on the maps' device (drawn there: robot_dift.rng)
         return {k: self.heads[k](features[k], cond.to(features[k].dtype)) for k in self.maps}

@@ -109,7 +109,7 @@ class DiffusionActionHead(nn.Module):
                 f"noise {tuple(noise.shape)} / timesteps {tuple(timesteps.shape)} must match actions "
                 f"{tuple(actions.shape)} (noise_samples_per_obs={k})"
             )
-        noise, timesteps = noise.to(actions), timesteps.to(actions.device)
+        noise = noise.to(dtype=actions.dtype)  # on the actions' device already (drawn there: robot_dift.rng)
         noisy = self.scheduler.add_noise(actions, noise, timesteps)  # (B k, H, Da)
         pred = self.unet(noisy, timesteps, global_cond)
         err = F.mse_loss(pred.float(), noise.float(), reduction="none")  # (B k, H, Da)
