@@ -68,7 +68,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--action-horizon", type=int, default=None, help="actions executed per chunk (default: Ta)"
     )
     p.add_argument("--out", type=Path, default=None, help="write the per-episode summary as JSON here")
+    p.add_argument(
+        "--wait-for-server",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="retry connecting this long while the server is still starting (default 30 s)",
+    )
     args = p.parse_args(argv)
+    if not args.wait_for_server >= 0:
+        p.error(f"--wait-for-server must be >= 0, got {args.wait_for_server}")
     if args.episodes < 1 or args.max_steps < 1:
         p.error(f"--episodes and --max-steps must be >= 1, got {args.episodes} and {args.max_steps}")
     if (args.api_key or args.api_key_file) and not args.connect:
@@ -114,7 +123,7 @@ def run(args: argparse.Namespace, host: str, port: int) -> tuple[dict, str | Non
     result: dict = {"task": args.task, "server": None, "episodes": [], "success_rate": None}
     episodes = result["episodes"]
     try:
-        with PolicyClient(host, port, wait_for_server_s=30, api_key=args.api_key) as client:
+        with PolicyClient(host, port, wait_for_server_s=args.wait_for_server, api_key=args.api_key) as client:
             meta = result["server"] = client.get_server_metadata()
             print(
                 f"server {host}:{port}: {meta['policy_name']} cameras={meta['camera_names']} image="

@@ -2,6 +2,8 @@
 in bytes, and no in-limit message stalls other connections or grows the server's memory."""
 
 import json
+import threading
+import time
 
 import msgpack
 import numpy as np
@@ -10,6 +12,7 @@ from websockets.sync.client import connect
 
 from robot_dift.bench import server_load
 from robot_dift.serve import wire
+from robot_dift.serve.client import PolicyClient
 from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig
 from robot_dift.serve.protocol import error_frame
 from robot_dift.serve.server import ServerConfig, serve_in_background
@@ -161,3 +164,84 @@ def test_hostile_in_limit_messages_stall_no_other_client_and_grow_no_memory():
         assert m["reply_bytes"] <= BOUND, m
     assert report["server_peak_growth_mib"] < 300, report
     assert sum(m["probe_round_trips_overlapping"] for m in report["messages"]) >= len(shapes)  # the probe ran
+
+
+def dtype_bomb(dtype: str | bytes) -> bytes:
+    """A request whose one camera image is a valid 16x16x3 array but for its dtype string."""
+    return raw({"images": {CAMS[0]: descriptor(dtype=dtype)}, "prompt": "x"})
+
+
+def test_long_dtypes_are_refused_in_milliseconds_while_another_client_is_served():
+    """The outside probe's messages: a 16 MiB `u1,u1,...` dtype took 31-50 s to refuse and stalled
+    every client 10-17 s. Each is now refused by its length before NumPy parses it. Bounds are loose
+    for a loaded 2-core machine (the issue's 10 ms / 100 ms and the figures measured here are in
+    docs/measured/server_hardening.json); the old parse takes 0.4 s at 64 KiB alone."""
+    policy = DummyPolicy(DummyPolicyConfig(camera_names=CAMS, image_size=SIZE))
+    bombs = {
+        "64KiB str": dtype_bomb("u1," * (2**16 // 3)),  # a str under max_str_len reaches the dtype check
+        "64KiB shape": dtype_bomb("(" + "1," * (2**15 - 3) + ")u1"),
+        "16MiB bin": dtype_bomb(b"u1," * ((2**24 - 2**14) // 3)),  # just under max_message_bytes
+    }
+    with serve_in_background(policy) as srv:
+        decode_ms: list[tuple[float, float]] = []  # (wall, CPU) of the server's decode of each message
+        decode = srv.server._decode
+
+        def timed_decode(message):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            try:
+                return decode(message)
+            finally:
+                decode_ms.append(((time.perf_counter() - t0) * 1000, (time.thread_time() - c0) * 1000))
+
+        srv.server._decode = timed_decode
+        probe_log: list[tuple[float, float]] = []
+        probe_errors: list[BaseException] = []
+        stop = threading.Event()
+
+        def probe():
+            try:
+                with PolicyClient(port=srv.port) as client:
+                    while not stop.is_set():
+                        t0 = time.perf_counter()
+                        client.infer(valid())
+                        probe_log.append((t0, time.perf_counter()))
+                        time.sleep(0.002)
+            except BaseException as err:
+                probe_errors.append(err)
+
+        thread = threading.Thread(target=probe, daemon=True)
+        thread.start()
+        time.sleep(0.3)
+        try:
+            with connect(srv.url, compression=None, max_size=None) as ws:
+                ws.recv(timeout=5)
+                for name, message in bombs.items():
+                    assert len(message) <= srv.server.config.max_message_bytes
+                    cpu = []
+                    for _ in range(3):
+                        n_decoded = len(decode_ms)
+                        t0 = time.perf_counter()
+                        ws.send(message)
+                        reply = ws.recv(timeout=30)
+                        t1 = time.perf_counter()
+                        time.sleep(0.05)  # the probe's overlapping round trip ends
+                        assert isinstance(reply, str) and len(reply) <= BOUND
+                        assert (
+                            "is refused: a dtype is a short string like '<f4'" in json.loads(reply)["error"]
+                        )
+                        (wall_ms, cpu_ms), *_ = decode_ms[n_decoded:]
+                        cpu.append(cpu_ms)
+                        assert wall_ms < 250, (
+                            name,
+                            wall_ms,
+                        )  # np.dtype alone: 400 ms at 64 KiB, 30 s at 16 MiB
+                        overlapping = [e - s for s, e in probe_log if e >= t0 and s <= t1]
+                        assert max(overlapping, default=0) < 1.0, (
+                            name,
+                            overlapping,
+                        )  # the old stall: 10-17 s
+                    assert min(cpu) < 10, (name, cpu)  # CPU ms of the decode; the first may page in 16 MiB
+        finally:
+            stop.set()
+            thread.join(timeout=30)
+        assert not probe_errors and len(probe_log) > 10  # the other client was served throughout

@@ -1,6 +1,8 @@
 """A MetaWorld episode through server + client over loopback (dummy policy, a few steps)."""
 
 import json
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -86,3 +88,63 @@ def test_example_script_runs_an_episode(tmp_path):
     result = json.loads(out.read_text())
     assert result["episodes"][0]["steps"] == 10 and result["episodes"][0]["plans"] == 2
     assert "success rate" in proc.stdout
+
+
+def test_example_keeps_the_finished_episodes_when_the_server_dies(tmp_path):
+    """A real `robot-dift serve` process killed (SIGKILL, no close frame) after the first episode: the
+    example prints one line saying what happened, keeps episode 0's summary, and exits 1."""
+    server = subprocess.Popen(
+        [sys.executable, "-m", "robot_dift.cli", "serve", "--dummy-policy", "--port", "0"]
+        + ["--dummy-image-size", "32", "--dummy-compute-ms", "30"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    out = tmp_path / "summary.json"
+    example = None
+    try:
+        line = server.stdout.readline()
+        assert line.startswith("serving on ws://127.0.0.1:"), line
+        port = int(line.rsplit(":", 1)[1])
+        example = subprocess.Popen(
+            [sys.executable, str(REPO / "examples" / "serve_metaworld.py"), "--connect", f"127.0.0.1:{port}"]
+            + ["--episodes", "4", "--max-steps", "60", "--out", str(out)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        lines = []
+        for line in example.stdout:  # kill the server as soon as the first episode is reported
+            lines.append(line)
+            if line.startswith("episode 0:"):
+                os.kill(server.pid, signal.SIGKILL)
+                break
+        stdout, stderr = example.communicate(timeout=120)
+        lines.extend(stdout.splitlines(keepends=True))
+    finally:
+        for proc in (server, example):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+    assert example.returncode == 1, stderr
+    assert stderr.count("\n") == 1 and "Traceback" not in stderr, stderr
+    assert stderr.startswith(
+        "serve_metaworld.py: stopped after 1 of 4 episode(s): the server at ws://127.0.0.1:"
+    )
+    assert "closed the connection" in stderr and "the summary of the 1 finished episode(s) is above" in stderr
+    assert any(line.startswith("success rate") and "over 1 episode(s)" in line for line in lines), lines
+    result = json.loads(out.read_text())
+    assert [e["episode"] for e in result["episodes"]] == [0] and result["episodes_requested"] == 4
+    assert "closed the connection" in result["error"] and result["server"]["camera_names"]
+
+
+def test_example_without_a_server_says_so_in_one_line():
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "examples" / "serve_metaworld.py"), "--connect", "127.0.0.1:1"]
+        + ["--wait-for-server", "0"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert proc.stderr.count("\n") == 1, proc.stderr
+    assert "stopped after 0 of 1 episode(s): no policy server at ws://127.0.0.1:1 " in proc.stderr

@@ -2,8 +2,9 @@
 
 openpi-client pins numpy < 2, so it runs in its own virtualenv (scripts/setup_openpi_client_venv.sh,
 default .venv-openpi; created on first use, ~10 s with PyPI reachable) in a subprocess, against a
-server in this process on loopback. Without PyPI and without that venv the test is skipped, and
-the skip reason says why.
+server in this process on loopback. Every test here needs that venv, so the whole file is marked
+`network` (out of the default run; `pytest -m network` runs it). Without PyPI and without that venv
+the tests are skipped, and the skip reason says why.
 """
 
 import json
@@ -15,7 +16,9 @@ import numpy as np
 import pytest
 
 from robot_dift.serve.dummy import DummyPolicy, DummyPolicyConfig, expected_dummy_actions
-from robot_dift.serve.server import serve_in_background
+from robot_dift.serve.server import ServerConfig, serve_in_background
+
+pytestmark = pytest.mark.network  # builds the openpi-client venv from the package index
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -177,7 +180,7 @@ print(json.dumps(out))
 def test_two_episodes_on_one_openpi_connection(openpi_python, tmp_path):
     from helpers import tiny_policy
 
-    from robot_dift.serve.server import ServerConfig, load_served_policy
+    from robot_dift.serve.server import load_served_policy
 
     torch = pytest.importorskip("torch")
     torch.manual_seed(0)
@@ -214,3 +217,43 @@ def test_two_episodes_on_one_openpi_connection(openpi_python, tmp_path):
     assert leak > 1e-3
     assert out["default_warnings"][0] is None and "prompt changed" in out["default_warnings"][1]
     assert stats["default"]["warnings"] == 1
+
+
+# The unmodified openpi client against a server started with an API key: `api_key=` is served, a
+# wrong or missing key is refused in the handshake (websockets raises InvalidStatus, HTTP 401).
+AUTH_DRIVER = r"""
+import json, sys
+import numpy as np
+import websockets
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+port, key = int(sys.argv[1]), sys.argv[2]
+out = {}
+for name, api_key in (("wrong", key + "-not"), ("missing", None)):
+    try:
+        WebsocketClientPolicy(host="127.0.0.1", port=port, api_key=api_key)
+        out[name] = "served"
+    except websockets.InvalidStatus as err:
+        out[name] = err.response.status_code
+client = WebsocketClientPolicy(host="127.0.0.1", port=port, api_key=key)
+meta = client.get_server_metadata()
+images = {c: np.zeros((meta["image_size"], meta["image_size"], 3), np.uint8) for c in meta["camera_names"]}
+out["right"] = list(client.infer({"images": images, "prompt": "push"})["actions"].shape)
+print(json.dumps(out))
+"""
+
+
+def test_openpi_client_with_the_right_api_key_is_served_and_a_wrong_one_gets_401(openpi_python, tmp_path):
+    key = "lab-key_0123456789"
+    policy = DummyPolicy(DummyPolicyConfig(camera_names=("exterior", "wrist"), image_size=16))
+    driver = tmp_path / "auth_driver.py"
+    driver.write_text(AUTH_DRIVER)
+    with serve_in_background(policy, config=ServerConfig(api_key=key)) as srv:
+        proc = subprocess.run(
+            [openpi_python, str(driver), str(srv.port), key], capture_output=True, text=True, timeout=120
+        )
+        assert proc.returncode == 0, proc.stderr
+        stats = dict(srv.server.stats)
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out == {"wrong": 401, "missing": 401, "right": [15, 4]}
+    assert stats["refused_auth"] == 2 and stats["connections"] == 1 and stats["inferences"] == 1

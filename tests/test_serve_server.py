@@ -268,8 +268,24 @@ def test_policy_batch_layout(server, policy):
 def test_client_accepts_a_uri_and_names_a_missing_server(server):
     with PolicyClient(server.url) as client:
         assert client.uri == server.url and client.get_server_metadata()["policy_name"] == "dummy"
-    with pytest.raises(ConnectionError, match="no policy server at ws://127.0.0.1:1 "):
+    with pytest.raises(ConnectionError, match="no policy server at ws://127.0.0.1:1 ") as info:
         PolicyClient("127.0.0.1", 1, connect_timeout_s=2)
+    message = str(info.value)  # one line: what happened and what to do, no chained traceback
+    assert "start one with `robot-dift serve --policy DIR --port 1`" in message and "\n" not in message
+    assert info.value.__cause__ is None and info.value.__suppress_context__
+
+
+def test_client_errors_when_the_server_goes_away_are_one_line(policy):
+    with serve_in_background(policy) as srv:
+        client = PolicyClient(port=srv.port)
+        client.infer(make_obs(state=STATE))
+    with pytest.raises(PolicyServerError) as info:  # the server stopped: its close frame said 1001
+        client.infer(make_obs(state=STATE))
+    message = str(info.value)
+    assert message.startswith(f"the server at ws://127.0.0.1:{srv.port} closed the connection (code 1001")
+    assert "restart it (robot-dift serve) and reconnect" in message and "\n" not in message
+    assert info.value.__cause__ is None and info.value.__suppress_context__
+    client.close()
 
 
 def test_broker_plays_chunks_and_rejects_a_horizon_longer_than_the_chunk(server, policy):
