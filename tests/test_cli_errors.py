@@ -1,17 +1,22 @@
 """Every command fails the way a user can act on: exit code 2, one line on stderr naming the bad value,
 no traceback, and no network retries when the hub is off (issue: "Every command fails the way `train` does").
 
-Each case runs the real command line in a subprocess, as a user would (HF_HUB_OFFLINE=1: a hub id
-must fail at once, naming what to download).
+Each case runs the real command line, `robot_dift.cli.main(argv)`, in this process (a new process per
+case cost 3-12 s of importing torch; tests/helpers.py `run_cli` gives the exit code the interpreter
+would). Two cases also run as real `robot-dift` processes, as a user would, and must print exactly
+what the in-process run printed. HF_HUB_OFFLINE=1 (tests/conftest.py): a hub id must fail at once,
+naming what to download.
 """
 
 import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import run_cli
 
 BAD_SPEC = """
 name = "bad"
@@ -192,22 +197,64 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("name, argv, needle", CASES, ids=[c[0] for c in CASES])
-def test_bad_input_gets_one_line_and_exit_code_2(name, argv, needle, files):
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "ROBOT_DIFT_DEBUG": "", "PYTHONWARNINGS": "ignore"}
-    env.pop("ROBOT_DIFT_DEBUG")
-    start = time.perf_counter()
-    proc = subprocess.run(
-        [sys.executable, "-m", "robot_dift.cli", *(a.format(root=files) for a in argv)],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=240,
-    )
-    seconds = time.perf_counter() - start
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+def _argv(argv, root):
+    return [a.format(root=root) for a in argv]
+
+
+def _check(code, stderr, seconds, needle):
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert "Traceback" not in stderr, stderr[-3000:]
+    assert code == 2, (code, stderr[-2000:])
     assert len(lines) == 1, lines
     assert needle in lines[0], lines[0]
-    assert "Retrying" not in proc.stderr and seconds < 120  # offline: no retry loop
+    assert "Retrying" not in stderr and seconds < 120  # offline: no retry loop
+    return lines[0]
+
+
+# cases about a missing package: hidden from the import system, whatever this machine has installed
+HIDDEN = {"eval: missing simulator": ("libero",)}
+
+
+@pytest.fixture(autouse=True)
+def _user_env(monkeypatch, files):
+    monkeypatch.delenv("ROBOT_DIFT_DEBUG", raising=False)  # it turns the one line into a traceback
+    monkeypatch.chdir(files)  # a few cases name relative outputs (`--out f`): never in the checkout
+
+
+def test_hub_is_offline():
+    import huggingface_hub.constants
+
+    assert huggingface_hub.constants.HF_HUB_OFFLINE, "the hub-id cases need HF_HUB_OFFLINE=1 at start-up"
+
+
+@pytest.mark.parametrize("name, argv, needle", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_gets_one_line_and_exit_code_2(name, argv, needle, files, capfd, monkeypatch):
+    for module in HIDDEN.get(name, ()):
+        monkeypatch.setitem(sys.modules, module, None)  # `import libero` raises ImportError
+    start = time.perf_counter()
+    code, stderr = run_cli(_argv(argv, files))
+    seconds = time.perf_counter() - start
+    captured = capfd.readouterr()  # what C libraries wrote to fd 2, and any stray prints
+    _check(code, stderr + captured.err, seconds, needle)
+
+
+# two cases as real processes: a bad value through the installed console script (robot-dift demos
+# imports no torch: 0.3 s of CPU), and an error raised deep in a command with the hub offline from a
+# fresh interpreter's start (11 s of CPU: torch, diffusers, transformers)
+SMOKE = {
+    "demos: unknown task": [str(Path(sys.executable).with_name("robot-dift"))],
+    "extract: hub id offline": [sys.executable, "-m", "robot_dift.cli"],
+}
+
+
+@pytest.mark.parametrize("name", sorted(SMOKE))
+def test_a_real_process_prints_what_the_in_process_run_prints(name, files, capfd):
+    _, argv, needle = next(c for c in CASES if c[0] == name)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
+    start = time.perf_counter()
+    proc = subprocess.run(
+        [*SMOKE[name], *_argv(argv, files)], capture_output=True, text=True, env=env, timeout=240
+    )
+    line = _check(proc.returncode, proc.stderr, time.perf_counter() - start, needle)
+    code, stderr = run_cli(_argv(argv, files))
+    assert (code, [x for x in (stderr + capfd.readouterr().err).splitlines() if x.strip()]) == (2, [line])
