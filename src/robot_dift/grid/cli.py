@@ -8,6 +8,10 @@
     robot-dift grid --spec cpu-table1 --spec cpu-table2 --out runs/grid   # both, one runner, lanes shared
     robot-dift grid --spec my_grid.toml --lanes 8        # on a bigger machine
     robot-dift grid --spec cpu-table1 --out runs/grid --archive docs/measured/grid/cells  # commit DIR
+    robot-dift grid --spec table1 --out /shared/grid --executor slurm --slurm-partition gpu  # on Slurm
+    robot-dift grid --spec table1 --out /shared/grid --executor slurm --detach   # submit the graph, return
+    robot-dift grid --spec table1 --out /shared/grid --status      # every job: state, Slurm id, node, log
+    robot-dift grid --spec table1 --out /shared/grid --cancel      # cancel its queued and running jobs
 
 `--spec` takes a TOML file or the name of a shipped spec (table1, table2 at paper scale;
 cpu-table1, cpu-table2, cpu-pilot at CPU scale; see robot_dift/grid/specs/). Several specs may
@@ -24,19 +28,27 @@ are not copied) and restores from it the cells a root lacks, so a fresh checkout
 resumes where the last run stopped; the training that only finished cells need is not run again.
 Several `--spec` run together on one `--out` (one runner per root): their jobs once each, seed-major
 across the specs, so a lane one spec cannot use (its next job waits on another) runs the other's.
+`--executor slurm` runs every job as a Slurm job (submitit; the `slurm` extra), with what the spec's
+`[resources.<kind>]` ask for and the `--slurm-*` overrides; the root must be on storage every node
+shares. Re-running the command resumes there too: a job still queued or running is never submitted
+twice, a failed, cancelled or preempted one is submitted again and continues from its checkpoints
+(docs/cluster.md).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from collections import Counter
 from pathlib import Path
 
 from robot_dift.grid.archive import restorable, restore_cells, save_cells
+from robot_dift.grid.executors import EXECUTORS, make_executor
 from robot_dift.grid.plan import GridPlan, UnionPlan
 from robot_dift.grid.report import read_latency, report_dir, write_report
-from robot_dift.grid.runner import GridRunner, root_lock, write_status
+from robot_dift.grid.resources import RESOURCE_FIELDS
+from robot_dift.grid.runner import format_status, root_lock, write_status
 from robot_dift.grid.spec import load_spec
 
 
@@ -86,7 +98,14 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--spec {' --spec '.join(args.spec)}: several specs run on one root; give --out")
     if args.report_to and not args.report:
         raise ValueError(f"--report-to {args.report_to}: only with --report (a run writes to <out>/reports/)")
+    for flag, used in (("--detach", args.detach), ("--slurm-*", bool(slurm_overrides(args)))):
+        if used and args.executor != "slurm":
+            raise ValueError(f"{flag}: only with --executor slurm")
+    if sum(map(bool, (args.status, args.cancel, args.report, args.dry_run))) > 1:
+        raise ValueError("give one of --status, --cancel, --report, --dry-run")
     root = Path(args.out or Path("runs/grid") / specs[0].name)
+    if args.executor == "slurm" or args.status or args.cancel:
+        root = root.resolve()  # the jobs run elsewhere: their paths must not depend on a working directory
     fulls = [GridPlan(spec, root) for spec in specs]  # the reports always read every seed on disk
     plans = []
     for spec, full in zip(specs, fulls, strict=True):
@@ -108,6 +127,14 @@ def run(args: argparse.Namespace) -> int:
             if args.archive:
                 save_cells(full, args.archive)
 
+    if args.status or args.cancel:
+        executor = make_executor(_recorded_executor(root, args.executor), plan, lanes=args.lanes)
+        if args.cancel:
+            cancelled = executor.cancel()
+            print(f"cancelled {len(cancelled)} job(s)" + "".join(f"\n  {c}" for c in cancelled))
+        else:
+            print(format_status(executor.status(), root))
+        return 0
     if args.dry_run:
         if archived:
             print(f"{len(archived)} cell(s) would be restored from {args.archive}, not run")
@@ -128,9 +155,22 @@ def run(args: argparse.Namespace) -> int:
     root.mkdir(parents=True, exist_ok=True)
     for p in plans:
         print_plan(p, args.lanes)
-    runner = GridRunner(plan, args.lanes, on_cell=report)
-    status = runner.run()
-    write_status(root, {"specs": names, "seeds": args.seeds or "all", **status})
+    executor = make_executor(
+        args.executor,
+        plan,
+        lanes=args.lanes,
+        on_cell=report,
+        detach=args.detach,
+        resources=slurm_overrides(args),
+    )
+    status = executor.run()
+    if args.detach:
+        print(
+            f"submitted {len(status['submitted'])} job(s), {len(status['waiting'])} queued or running; "
+            f"follow with: robot-dift grid {' '.join(f'--spec {s}' for s in args.spec)} --out {root} --status"
+        )
+        return 0
+    write_status(root, {"specs": names, "seeds": args.seeds or "all", "executor": args.executor, **status})
     report()
     for full in fulls:
         print((report_dir(full) / "results.md").read_text())
@@ -138,6 +178,33 @@ def run(args: argparse.Namespace) -> int:
         print(f"{len(status['failed'])} job(s) failed: {', '.join(status['failed'])}; see {root / 'logs'}")
         return 1
     return 0
+
+
+def slurm_overrides(args: argparse.Namespace) -> dict:
+    """The `--slurm-<field>` values given (every job kind takes them over its spec's resources)."""
+    given = {f: getattr(args, f"slurm_{f}", None) for f in RESOURCE_FIELDS if f != "extra"}
+    given = {k: v for k, v in given.items() if v is not None}
+    if args.slurm_extra:
+        extra = {}
+        for text in args.slurm_extra:
+            key, sep, value = text.partition("=")
+            if not sep or not key:
+                raise ValueError(
+                    f"--slurm-extra {text!r}: give OPTION=VALUE, e.g. --slurm-extra exclude=node13"
+                )
+            extra[key] = value
+        given["extra"] = extra
+    return given
+
+
+def _recorded_executor(root: Path, asked: str) -> str:
+    """--status / --cancel on a root that Slurm ran read Slurm's records whatever --executor says."""
+    if (root / "slurm" / "jobs.json").is_file():
+        return "slurm"
+    status = root / "run_status.json"
+    if status.is_file():
+        return json.loads(status.read_text()).get("executor", asked)
+    return asked
 
 
 def register_cli(subparsers) -> None:
@@ -179,5 +246,39 @@ def register_cli(subparsers) -> None:
         "--latency",
         action="append",
         help="a `robot-dift bench latency` JSON for the latency column (repeat to join several runs' rows)",
+    )
+    p.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default="local",
+        help="who runs the jobs: local (lanes of subprocesses here, default) or slurm (submitit; see "
+        "docs/cluster.md)",
+    )
+    p.add_argument(
+        "--detach",
+        action="store_true",
+        help="with --executor slurm: submit the whole graph (afterok dependencies) and return",
+    )
+    p.add_argument(
+        "--status",
+        action="store_true",
+        help="every job's state (done, queued, running, failed, not started), Slurm id, node, wall, log",
+    )
+    p.add_argument("--cancel", action="store_true", help="cancel the grid's queued and running Slurm jobs")
+    types = {"cpus": int, "gpus": int, "nodes": int, "tasks_per_node": int, "time_min": int, "mem_gb": float}
+    for f in RESOURCE_FIELDS:
+        if f == "extra":
+            continue
+        p.add_argument(
+            f"--slurm-{f.replace('_', '-')}",
+            dest=f"slurm_{f}",
+            type=types.get(f, str),
+            help=f"every job's {f}, over the spec's [resources.<kind>]",
+        )
+    p.add_argument(
+        "--slurm-extra",
+        action="append",
+        metavar="OPTION=VALUE",
+        help="an sbatch option for every job, over the spec's resources extra (repeat)",
     )
     p.set_defaults(func=run)

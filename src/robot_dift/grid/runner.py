@@ -17,8 +17,10 @@ import os
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 from robot_dift.encoders import get_spec
@@ -95,19 +97,15 @@ class GridRunner:
             write_json_atomic(self.timings_file, {**timings, **add})
 
     def _launch(self, job: Job) -> subprocess.Popen:
-        spec_file = self.root / "jobs" / f"{job.name.replace('/', '__')}.json"
-        write_json_atomic(
-            spec_file,
-            {"name": job.name, "kind": job.kind, "params": job.params, "out": str(job.out(self.root))},
-        )
-        log = self.root / "logs" / f"{job.name.replace('/', '__')}.log"
+        spec_file = write_job_file(job, self.root)
+        log = log_file(job, self.root)
         log.parent.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "LP_NUM_THREADS": "1"}
         f = open(log, "a")  # noqa: SIM115 - closed when the process ends
         f.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} start {job.name}\n")
         f.flush()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "robot_dift.grid.jobs", str(spec_file)],
+            job_command(spec_file),
             stdout=f,
             stderr=subprocess.STDOUT,
             env=env,
@@ -118,6 +116,23 @@ class GridRunner:
     def run(self) -> dict:
         with root_lock(self.root):
             return self._run()
+
+    def status(self) -> list[JobStatus]:
+        """Every job's state as the disk shows it (the local runner's jobs are its own children)."""
+        timings = load_json(self.timings_file) if self.timings_file.is_file() else {}
+        rows = []
+        for name, job in self.plan.jobs.items():
+            done = job.done(self.root)
+            wall = timings.get(name, {}).get("wall_s") if done else None
+            log = log_file(job, self.root)
+            rows.append(JobStatus(name, "done" if done else "not started", wall_s=wall, log=str(log)))
+        return rows
+
+    def cancel(self) -> list[str]:
+        raise ValueError(
+            "--cancel: the local executor's jobs are its own child processes; stop its runner (Ctrl-C) "
+            "and re-run the command to resume"
+        )
 
     def _run(self) -> dict:
         jobs = self.plan.jobs
@@ -183,6 +198,66 @@ class GridRunner:
             "skipped": sorted(blocked),
             "wall_seconds": time.perf_counter() - t0,
         }
+
+
+def safe_name(name: str) -> str:
+    """A job's name as one file name (its folders joined by '__')."""
+    return name.replace("/", "__")
+
+
+def write_job_file(job: Job, root: Path) -> Path:
+    """The job's complete description, `<root>/jobs/<job>.json`, that `python -m robot_dift.grid.jobs` runs."""
+    spec_file = root / "jobs" / f"{safe_name(job.name)}.json"
+    write_json_atomic(
+        spec_file, {"name": job.name, "kind": job.kind, "params": job.params, "out": str(job.out(root))}
+    )
+    return spec_file
+
+
+def log_file(job: Job, root: Path) -> Path:
+    return root / "logs" / f"{safe_name(job.name)}.log"
+
+
+def job_command(spec_file: Path) -> list[str]:
+    return [sys.executable, "-m", "robot_dift.grid.jobs", str(spec_file)]
+
+
+@dataclass
+class JobStatus:
+    """One row of `robot-dift grid --status`."""
+
+    name: str
+    state: str  # done | queued | running | failed | cancelled | blocked | not started | ...
+    slurm_id: str = ""
+    node: str = ""
+    wall_s: float | None = None
+    log: str = ""
+    note: str = ""
+
+
+def format_status(rows: list[JobStatus], root: Path) -> str:
+    """The rows as a table (wall time as h:mm:ss) and a count per state."""
+
+    def wall(s: float | None) -> str:
+        if s is None:
+            return ""
+        s = int(s)
+        return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+    header = ("job", "state", "slurm id", "node", "wall", "log")
+    table = [header] + [
+        (r.name, r.state + (f" ({r.note})" if r.note else ""), r.slurm_id, r.node, wall(r.wall_s), r.log)
+        for r in rows
+    ]
+    widths = [max(len(row[i]) for row in table) for i in range(len(header) - 1)]
+    lines = [
+        "  ".join(c.ljust(w) for c, w in zip(row[:-1], widths, strict=True)) + "  " + row[-1] for row in table
+    ]
+    counts = Counter(r.state for r in rows)
+    lines.append(
+        f"{len(rows)} jobs in {root}: " + ", ".join(f"{n} {state}" for state, n in counts.most_common())
+    )
+    return "\n".join(lines)
 
 
 def pace_key(job: Job) -> str:

@@ -18,6 +18,8 @@
                 steps-matched unless a spec says otherwise. The shipped CPU specs give every stand-in a
                 step count too, so a stand-in rebuilt later (a new root) is the same model.
     [eval]      episodes, max_steps, seed, batch_episodes
+    [resources.<kind>]  what a cluster job asks for (cpus, gpus, mem_gb, time_min, partition, ...; see
+                grid/resources.py); read by `--executor slurm`, never part of a job's name
     [[targets]]                        # optional: what the report checks (each printed met / not met)
     name = "floor-to-ceiling"; arms = ["oracle-state"]; minus = "blind"; at_least = 0.30
     [[arms]]
@@ -42,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from robot_dift.encoders import ENCODERS, get_spec
+from robot_dift.grid.resources import Resources, parse_resources
 from robot_dift.readout.build import READOUT_KINDS
 from robot_dift.sim.suites import check_task, get_suite
 
@@ -272,6 +275,7 @@ class GridSpec:
     description: str = ""
     notes: str = ""
     targets: tuple[Target, ...] = ()
+    resources: dict[str, Resources] = field(default_factory=dict)  # per job kind (grid/resources.py)
 
     @property
     def target_tasks(self) -> tuple[str, ...]:
@@ -303,6 +307,7 @@ def parse_spec(data: dict, where: str = "spec") -> GridSpec:
         "eval",
         "arms",
         "targets",
+        "resources",
     ]
     _check_keys(where, data, top)
     for key in ("name", "arms", "tasks"):
@@ -357,6 +362,9 @@ def parse_spec(data: dict, where: str = "spec") -> GridSpec:
         description=data.get("description", ""),
         notes=data.get("notes", ""),
         targets=tuple(targets),
+        resources=parse_resources(
+            data.get("resources", {}), f"{where}.resources", _check_keys, _build, SpecError
+        ),
     )
     if spec.reference is not None and spec.reference not in names:
         raise SpecError(f"{where}.reference: {spec.reference!r} is not an arm; arms: {', '.join(names)}")
