@@ -230,7 +230,10 @@ def test_a_disconnected_clients_queued_request_is_not_computed():
                 ws.recv(timeout=5)
                 ws.send(wire.packb(obs()))
                 leavers.append(ws)
-            time.sleep(0.1)  # their requests are decoded and queued behind the running forward
+            deadline = time.monotonic() + 10
+            while len(batcher._rows) < 5 and time.monotonic() < deadline:  # queued behind the forward
+                time.sleep(0.005)
+            assert len(batcher._rows) == 5 and policy.n_calls == 1
             for i, ws in enumerate(leavers):
                 if i % 2:  # abortive close: a TCP reset, no close frame
                     ws.socket.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))

@@ -247,7 +247,8 @@ class PolicyServer:
             None if self.config.api_key is None else _digest(f"{API_KEY_SCHEME} {self.config.api_key}")
         )
         # connections, requests, inferences (rows planned), forwards (policy calls), errors, warnings,
-        # episodes, idle_resets, dropped (requests whose client left before their forward),
+        # episodes, idle_resets, dropped (requests whose client left before the reply; the batcher's
+        # rows_dropped counts those of them whose row it never computed),
         # refused_auth (HTTP 401), refused_full (HTTP 503)
         self.stats = collections.Counter()
 
