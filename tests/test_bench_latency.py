@@ -54,6 +54,39 @@ def test_ratios_and_savings_by_hand():
     assert summary["bf16 instead of fp32", "bf16"]["speedup"] == pytest.approx(3.0)
 
 
+def test_best_against_best_divides_each_models_fastest_row_by_dinov2s_fastest():
+    records = [
+        _record("dinov2_b14", 2, "fp32", 1177.0),
+        _record("dinov2_b14", 2, "bf16", 212.0),  # DINOv2's best: bf16 torch
+        _record("dinov2_b14_onnx", 2, "fp32", 400.0),
+        _record("robot_dift_tiny_latents", 2, "bf16", 1398.0),
+        _record("robot_dift_onnx", 2, "fp32", 3142.0),  # the same model in ONNX Runtime: slower here
+        _record("robot_dift", 2, "fp32", 4000.0),
+        _record("head_ddim", None, "fp32", 300.0),  # no views: not a backbone comparison
+    ]
+    records[1]["emulated_bf16"] = True
+    best = {(b["model"], b["views"]): b for b in L.best_of(records)}
+    assert set(best) == {("dinov2_b14", 2), ("robot_dift_tiny_latents", 2), ("robot_dift", 2)}
+    tiny = best["robot_dift_tiny_latents", 2]
+    assert (tiny["best_row"], tiny["dtype"], tiny["rows_compared"]) == ("robot_dift_tiny_latents", "bf16", 2)
+    assert tiny["ratio_to_dinov2_best"] == pytest.approx(1398 / 212, abs=1e-3)  # 6.6x, not 1398/1177
+    assert (
+        best["dinov2_b14", 2]["emulated_bf16"] is True
+        and best["dinov2_b14", 2]["ratio_to_dinov2_best"] == 1.0
+    )
+    assert tiny["dinov2_best_row"] == "dinov2_b14 bf16"
+    # an ONNX Runtime row wins when it is the fastest of its model
+    records.append(_record("dinov2_b14_onnx", 1, "fp32", 90.0))
+    records.append(_record("dinov2_b14", 1, "fp32", 120.0))
+    records.append(_record("robot_dift_onnx", 1, "fp32", 900.0))
+    best = {(b["model"], b["views"]): b for b in L.best_of(records)}
+    assert (best["dinov2_b14", 1]["best_row"], best["dinov2_b14", 1]["runtime"]) == (
+        "dinov2_b14_onnx",
+        "onnxruntime",
+    )
+    assert best["robot_dift_tiny_latents", 1]["ratio_to_dinov2_best"] == pytest.approx(10.0)
+
+
 def test_config_validation_and_jobs():
     with pytest.raises(ValueError, match="unknown model\\(s\\) \\['dinov3'\\]"):
         L.LatencyConfig(models=("dinov3",))
@@ -144,6 +177,36 @@ def test_vit_worker_rows_and_error_reporting():
     assert row["model"] == "dinov2_b14" and row["views"] == 2 and row["image_size"] == L.TINY_VIT_SIZE
     with pytest.raises(ValueError, match="fp16.*CUDA"):
         _run_worker_inline(L.LatencyConfig(dtypes=("fp16",), device="cpu"), "clip", "fp16")
+
+
+def test_vit_onnx_rows_inline():
+    pytest.importorskip("onnxruntime")
+    config = L.LatencyConfig(
+        preset="tiny", dtypes=("fp32",), views=(2,), repeats=1, warmup=0,
+        models=("dinov2_b14_onnx", "clip_b16_onnx"), device="cpu",
+    )  # fmt: skip
+    assert config.jobs() == [("vit_onnx", "fp32")]
+    result = _run_worker_inline(config, "vit_onnx", "fp32")
+    assert "error" not in result, result.get("error")
+    assert {(r["model"], r["views"]) for r in result["records"]} == {
+        ("dinov2_b14_onnx", 2),
+        ("clip_b16_onnx", 2),
+    }
+    assert all(r["median_ms"] > 0 and r["emulated_bf16"] is False for r in result["records"])
+
+
+def test_a_bf16_row_on_a_cpu_without_native_bf16_is_marked_emulated(monkeypatch):
+    monkeypatch.setattr("torch.cpu._is_avx512_bf16_supported", lambda: False)
+    monkeypatch.setattr("torch.cpu._is_amx_tile_supported", lambda: False)
+    config = L.LatencyConfig(preset="tiny", dtypes=("bf16",), views=(1,), repeats=1, warmup=0, device="cpu")
+    (row,) = _run_worker_inline(config, "dinov2", "bf16")["records"]
+    assert row["dtype"] == "bf16" and row["emulated_bf16"] is True and row["cpu_capability"]
+    report = {"config": {"preset": "tiny", "repeats": 1, "warmup": 0}, "environment": {"cpu": "x", "torch": "t"},
+              "records": [dict(row, loadavg_1min=[0.0, 0.0], ratio_to_dinov2=None, ratio_to_naive=None,
+                               description="d")],
+              "summary": [], "jobs": [], "best_against_best": L.best_of([row])}  # fmt: skip
+    table = L.format_table(report)
+    assert "bf16*" in table and "bf16 emulated" in table
 
 
 def test_resume_skips_finished_jobs(tmp_path, monkeypatch):

@@ -4,9 +4,9 @@ Rule (one place; every component asks it):
 
 - on CUDA, "auto" is what the component (or its preset) prefers: bf16 where the GPU supports it;
 - on a CPU, "auto" is bf16 only where the CPU computes bf16 natively - AVX512-BF16 or AMX, both
-  reported by torch - and fp32 elsewhere. On an AVX2-only CPU torch emulates bf16: the tiny VAE
-  encoder measured 71 ms per 64 px frame in fp32 and 2,593 ms in bf16 autocast (37x) on an AMD EPYC
-  with AVX2 only (docs/measured/precision_cpu.json).
+  reported by torch - and fp32 elsewhere. On an AVX2-only CPU torch emulates bf16:
+  the tiny teacher VAE's encoder measured 212 ms per 64 px frame in fp32 and 8,965 ms in bf16
+  autocast (42x) on an AMD EPYC with AVX2 only, at load 15 (docs/measured/precision_cpu.json).
 - an explicit "bf16" is honoured everywhere, but on a CPU without native bf16 it is flagged as
   emulated (`ResolvedPrecision.emulated`), logged, and marked in benchmark rows.
 

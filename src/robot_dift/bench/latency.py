@@ -26,7 +26,11 @@ memory is that model's own), with warm-up calls, `--repeats` timed calls under
 Images: 256 px (paper) / the preset's size (tiny) for the SD-based rows, 224 px (paper) for ViTs;
 "views" images go through the backbone in one batched call. `ratio_to_dinov2` divides by
 dinov2_b14 at the same views and dtype (the paper's Robot-DIFT / DINOv2 = 68 / 30 = 2.27 ms is
-the anchor); `ratio_to_naive` divides the Robot-DIFT rows by robot_dift_naive.
+the anchor); `ratio_to_naive` divides the Robot-DIFT rows by robot_dift_naive. Those two compare
+like with like only within one runtime and precision: the headline is `best_against_best`, each
+model's fastest row over runtimes (torch, ONNX Runtime) and precisions in the same run divided by
+DINOv2-B's fastest (`x DINOv2 best`). Rows ending in `_onnx` are the same models in ONNX Runtime.
+A bf16 row on a CPU without AVX512-BF16/AMX is emulated and marked `*` (`emulated_bf16`).
 
 At --preset paper, SD2.1 / CLIP / DINOv2 / SigLIP weights are used when present locally (a folder
 via --sd-source, or the hub cache), else the same architectures are built from their configs with
@@ -62,6 +66,7 @@ from robot_dift.bench.latency_models import (
     MODELS,
     NOT_BACKBONE,
     ONNX_MODELS,
+    SAME_MODEL_AS,
     TINY_VIT_SIZE,  # noqa: F401 (re-exported: the tiny ViT input size the rows use)
     WeightsMode,
     _Measure,
@@ -131,8 +136,9 @@ class LatencyConfig:
     def jobs(self) -> list[tuple[str, str]]:
         """(family, dtype) pairs to run, each in its own process; ONNX Runtime rows run once, in fp32."""
         wanted = {MODELS[m][0] for m in self.models}
-        jobs = [(f, d) for d in self.dtypes for f in FAMILIES if f in wanted and f != "onnx"]
-        return jobs + ([("onnx", "fp32")] if "onnx" in wanted else [])
+        onnx_families = ("onnx", "vit_onnx")  # ONNX Runtime rows: fp32 only, once
+        jobs = [(f, d) for d in self.dtypes for f in FAMILIES if f in wanted and f not in onnx_families]
+        return jobs + [(f, "fp32") for f in onnx_families if f in wanted]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -357,6 +363,40 @@ def add_ratios(records: list[dict]) -> None:
             r["ratio_to_naive" + suffix] = round(r[stat] / naive[stat], 3) if naive and robot else None
 
 
+def best_of(records: list[dict]) -> list[dict]:
+    """Best against best: for each model (an ONNX Runtime row counts as its torch model, SAME_MODEL_AS)
+    and view count, its fastest row over runtimes and precisions measured in this run, and that
+    median divided by DINOv2-B's fastest at the same views. Emulated bf16 rows take part (they are
+    what that precision costs on this CPU) and are flagged."""
+    best: dict[tuple[str, int], dict] = {}
+    for r in records:
+        if r["views"] is None:
+            continue
+        model = SAME_MODEL_AS.get(r["model"], r["model"])
+        key = (model, r["views"])
+        if key not in best or r["median_ms"] < best[key]["median_ms"]:
+            best[key] = {
+                "model": model,
+                "views": r["views"],
+                "best_row": r["model"],
+                "runtime": "onnxruntime" if r["model"] in ONNX_MODELS else "torch",
+                "dtype": r["dtype"],
+                "emulated_bf16": bool(r.get("emulated_bf16")),
+                "median_ms": r["median_ms"],
+                "rows_compared": 0,
+            }
+        best[key]["rows_compared"] += 1
+    out = sorted(best.values(), key=lambda b: (b["views"], list(MODELS).index(b["model"])))
+    for b in out:
+        dino = best.get(("dinov2_b14", b["views"]))
+        backbone = b["model"] not in NOT_BACKBONE
+        b["ratio_to_dinov2_best"] = (
+            round(b["median_ms"] / dino["median_ms"], 3) if dino and backbone else None
+        )
+        b["dinov2_best_row"] = f"{dino['best_row']} {dino['dtype']}" if dino and backbone else None
+    return out
+
+
 def optimisation_summary(records: list[dict]) -> list[dict]:
     """What each optimisation bought: (what, views, dtype, without_ms, with_ms, speedup)."""
     index = {(r["model"], r["views"], r["dtype"]): r for r in records}
@@ -414,6 +454,18 @@ def format_table(report: dict) -> str:
             f"{r['peak_mem_mb']:>9.0f}{num(r['ratio_to_dinov2'], '.2f'):>9}{num(r['ratio_to_naive'], '.2f'):>8}"
             f"{load:>11}  {r['description']}"
         )
+    if report.get("best_against_best"):
+        lines += [
+            "",
+            "best against best (each model's fastest runtime and precision in this run / DINOv2-B's fastest):",
+            f"  {'model':<26}{'views':>6}  {'best row':<30}{'median ms':>10}{'x DINOv2 best':>15}",
+        ]
+        for b in report["best_against_best"]:
+            row = f"{b['best_row']} {b['dtype']}{'*' if b['emulated_bf16'] else ''} ({b['runtime']})"
+            lines.append(
+                f"  {b['model']:<26}{b['views']:>6}  {row:<30}{b['median_ms']:>10.1f}"
+                f"{num(b['ratio_to_dinov2_best'], '.2f'):>15}"
+            )
     if report["summary"]:
         lines += ["", "what each optimisation bought (median ms without -> with):"]
         for s in report["summary"]:
@@ -480,6 +532,7 @@ def run_benchmark(config: LatencyConfig, out: Path | None = None, resume: bool =
         "environment": environment,
         "records": records,
         "summary": optimisation_summary(records),
+        "best_against_best": best_of(records),
         "jobs": [done[f"{f}/{d}"]["job"] for f, d in jobs],
         "paper_reference_ms": {"robot_dift": 68, "dinov2": 30, "clip": 19, "siglip": 59, "dift": 66},
     }

@@ -61,8 +61,29 @@ MODELS: dict[str, tuple[str, str]] = {
     "head_onnx": ("onnx", "head_ddim in ONNX Runtime, DDIM unrolled into the graph"),
     "head_onnx_loop": ("onnx", "head_ddim in ONNX Runtime, DDIM loop in Python around the denoiser"),
     "policy_chunk_onnx": ("onnx", "policy_chunk in ONNX Runtime (OnnxPolicy.predict_trajectory)"),
+    "dinov2_b14_onnx": ("vit_onnx", "dinov2_b14 in ONNX Runtime (fp32, all its maps)"),
+    "siglip_b16_onnx": ("vit_onnx", "siglip_b16 in ONNX Runtime (fp32)"),
+    "clip_b16_onnx": ("vit_onnx", "clip_b16 in ONNX Runtime (fp32)"),
+    # the VLA (robot_dift.vla): one action per forward pass = tower + projector, then the LLM's
+    # prefill and Da greedy tokens; a 7B Llama does not fit a 24 GiB CPU in fp32, so the LLM rows hold
+    # 1 and 2 decoder layers (real embeddings / lm_head) and `vla_extrapolate` adds the other layers
+    "vla_tower_openvla": ("vla", "VLA tower: DINOv2-reg L/14 + SigLIP SO400M/14 @224 + projector (1 image)"),
+    "vla_tower_dift": ("vla", "VLA tower: Robot-DIFT Student to us8 + S2-FPN -> tokens + projector (1 image)"),
+    "vla_llm_layers1": ("vla", "VLA LLM pass (prefill + 7 greedy tokens), 1 decoder layer"),
+    "vla_llm_layers2": ("vla", "VLA LLM pass (prefill + 7 greedy tokens), 2 decoder layers"),
 }
-ONNX_MODELS = tuple(m for m, (family, _) in MODELS.items() if family == "onnx")
+ONNX_MODELS = tuple(m for m, (family, _) in MODELS.items() if family in ("onnx", "vit_onnx"))
+# the torch row each ONNX Runtime row runs (the same model in another runtime): "best against best"
+# ratios (latency.best_of) compare a model's fastest runtime and precision with DINOv2's fastest
+SAME_MODEL_AS: dict[str, str] = {
+    "robot_dift_onnx": "robot_dift_tiny_latents",
+    "policy_chunk_onnx": "policy_chunk_tiny_latents",
+    "head_onnx": "head_ddim",
+    "head_onnx_loop": "head_ddim",
+    "dinov2_b14_onnx": "dinov2_b14",
+    "siglip_b16_onnx": "siglip_b16",
+    "clip_b16_onnx": "clip_b16",
+}
 NOT_BACKBONE = (
     "head_ddim",
     "policy_chunk",
@@ -549,6 +570,144 @@ def _measures_onnx(config, dtype_name, dtype, device, notes) -> list[_Measure]:
     return measures
 
 
+def _measures_vit_onnx(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+    """The ViT rows in ONNX Runtime (CPU, fp32): each torch encoder of `_measures_vit` exported (build
+    time) with the project's exporter, all its maps as one flat output, run by an InferenceSession."""
+    import numpy as np  # lazy: with onnxruntime
+    import onnxruntime as ort  # lazy: optional dependency (robot-dift[onnx])
+    import torch  # lazy: heavy dependency (torch)
+    from torch import nn
+
+    from robot_dift.export.onnx import _export_one
+
+    class _Flat(nn.Module):  # {map: (V, C, h, w)} -> (V, sum C h w): one graph output
+        def __init__(self, encoder):
+            super().__init__()
+            self.encoder = encoder
+
+        def forward(self, x):
+            return torch.cat([m.flatten(1) for m in self.encoder(x).values()], dim=1)
+
+    tmp = Path(tempfile.mkdtemp(prefix="robot_dift_vit_onnx_bench_"))
+    atexit.register(shutil.rmtree, tmp, True)
+    options = ort.SessionOptions()
+    if config.threads:
+        options.intra_op_num_threads = config.threads
+    measures = []
+    for family in ("dinov2", "siglip", "clip"):
+        name = {"dinov2": "dinov2_b14", "siglip": "siglip_b16", "clip": "clip_b16"}[family] + "_onnx"
+        if name not in config.models:
+            continue
+        (torch_row,) = [m for m in _measures_vit(family)(config, "fp32", torch.float32, device, notes)][:1]
+        encoder = torch_row.modules[0]
+        for v in config.views:
+            x = _unit_images(v, torch_row.image_size, device)
+            path = tmp / f"{name}_views{v}.onnx"
+            t0 = time.perf_counter()
+            exporter = _export_one(_Flat(encoder), (x,), path, ["images"], "maps", {}, 18, "auto")
+            session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            feed = {"images": x.cpu().numpy().astype(np.float32)}
+            notes.append(f"{name} ONNX export ({exporter}) for {v} view(s): {time.perf_counter() - t0:.0f} s")
+            measures.append(
+                _Measure(name, v, lambda s=session, f=feed: s.run(None, f), (), v, torch_row.image_size)
+            )
+        del encoder, torch_row
+        gc.collect()
+    notes.append(f"ViT ONNX rows: CPUExecutionProvider, fp32, intra-op threads {config.threads or 'default'}")
+    return measures
+
+
+VLA_PROMPT_TOKENS = 24  # BOS + OpenVLA's prompt for a short instruction (random ids: no tokenizer needed)
+VLA_ACTION_DIM = 7  # OpenVLA's action (xyz, rpy, gripper): 7 greedy tokens per forward pass
+
+
+def _measures_vla(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+    """The VLA's parts at the preset's widths, one image (a VLA reads one camera), random weights."""
+    import torch  # lazy: heavy dependency (torch)
+    from transformers import LlamaConfig, LlamaForCausalLM  # lazy: heavy dependency (transformers)
+
+    # lazy: keeps 'bench --help' free of transformers/diffusers
+    from robot_dift.presets import get_preset
+    from robot_dift.readout.s2fpn import S2FPN
+    from robot_dift.vla.config import LLAMA2_7B
+    from robot_dift.vla.model import FusedGELUMLP, greedy_decode
+    from robot_dift.vla.presets import TINY_LLAMA, resolve_tower
+    from robot_dift.vla.tower import DinoSigLIPTower, to_tokens
+
+    torch.manual_seed(config.seed)
+    wanted, measures = set(config.models), []
+    llm_arch = dict(TINY_LLAMA if config.preset == "tiny" else {**LLAMA2_7B, "vocab_size": 32064})
+    width = llm_arch["hidden_size"]
+    if "vla_tower_openvla" in wanted:
+        tower = DinoSigLIPTower(resolve_tower(config.preset, ["openvla"]))
+        proj = FusedGELUMLP(tower.width, width)
+        cast_module(tower.to(device).eval().requires_grad_(False), dtype)
+        cast_module(proj.to(device).eval().requires_grad_(False), dtype)
+        size = tower.config.image_size
+        x = _unit_images(1, size, device)
+        measures.append(_Measure("vla_tower_openvla", 1, lambda: proj(tower(x)), (tower, proj), 1, size))
+        notes.append(f"vla_tower_openvla: {tower.n_tokens} tokens x {tower.width} channels, random weights")
+    if "vla_tower_dift" in wanted:
+        encoders, _ = _robot_dift_parts(config, dtype, device, notes)
+        enc = encoders["vae"]
+        fpn_cfg = get_preset(config.preset).fpn
+        fpn = S2FPN(fpn_cfg, enc.map_channels())
+        dproj = FusedGELUMLP(fpn.out_channels, width)
+        for m in (enc, fpn, dproj):
+            cast_module(m.to(device).eval().requires_grad_(False), dtype)
+        size = enc.input_size
+        x = _unit_images(1, size, device)
+
+        def dift_tokens(x=x):
+            maps = enc.forward_inputs(enc.encode_inputs(x), [TASK_TEXT], fpn_cfg.maps).maps
+            return dproj(to_tokens(fpn(maps), "robot-dift S2-FPN"))
+
+        measures.append(_Measure("vla_tower_dift", 1, dift_tokens, (enc, fpn, dproj), 1, size))
+        notes.append(f"vla_tower_dift: S2-FPN {fpn_cfg.maps} width {fpn.out_channels} at {size} px")
+    n_patches = 64 if config.preset == "tiny" else 256
+    for layers in (1, 2):
+        name = f"vla_llm_layers{layers}"
+        if name not in wanted:
+            continue
+        llm = LlamaForCausalLM._from_config(
+            LlamaConfig(**{**llm_arch, "num_hidden_layers": layers}), attn_implementation="sdpa"
+        )
+        cast_module(llm.to(device).eval().requires_grad_(False), dtype)
+        length = n_patches + VLA_PROMPT_TOKENS
+        g = torch.Generator().manual_seed(layers)
+        embeds = torch.randn(1, length, width, generator=g).to(device, dtype)
+        inputs = {
+            "inputs_embeds": embeds,
+            "attention_mask": torch.ones(1, length, dtype=torch.long, device=device),
+            "position_ids": torch.arange(length, device=device)[None],
+        }
+        measures.append(
+            _Measure(name, 1, lambda m=llm, i=inputs: greedy_decode(m, i, VLA_ACTION_DIM), (llm,), 1, 0)
+        )
+        notes.append(
+            f"{name}: Llama width {width}, {layers} layer(s), {length}-token prefill ({n_patches} patches + "
+            f"{VLA_PROMPT_TOKENS} prompt), {VLA_ACTION_DIM} greedy tokens"
+        )
+    return measures
+
+
+def vla_extrapolate(rows: dict[str, float], n_layers: int, actions: int = 8) -> dict[str, dict[str, float]]:
+    """Seconds per action and per `actions` executed actions (one forward pass each) for each tower,
+    the LLM extrapolated from the 1- and 2-layer rows: t(L) = t1 + (L - 1) (t2 - t1) (labelled
+    "extrapolated" wherever reported). `rows`: {model: median seconds}."""
+    t1, t2 = rows["vla_llm_layers1"], rows["vla_llm_layers2"]
+    per_layer = t2 - t1
+    llm = t1 + (n_layers - 1) * per_layer
+    out = {}
+    for tower in ("openvla", "dift"):
+        key = f"vla_tower_{tower}"
+        if key in rows:
+            step = rows[key] + llm
+            out[tower] = {"tower_s": rows[key], "llm_s": llm, "per_layer_s": per_layer, "per_action_s": step,
+                          f"per_{actions}_actions_s": actions * step}  # fmt: skip
+    return out
+
+
 _BUILDERS = {
     "robot_dift": _measures_robot_dift,
     "naive": _measures_naive,
@@ -558,4 +717,6 @@ _BUILDERS = {
     "clip": _measures_vit("clip"),
     "resnet": _measures_resnet,
     "onnx": _measures_onnx,
+    "vit_onnx": _measures_vit_onnx,
+    "vla": _measures_vla,
 }
