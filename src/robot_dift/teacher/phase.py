@@ -3,7 +3,8 @@
 The tiny teacher's VAE and U-Net phases and the encoder objectives all run here: a single-process
 accelerate `Accelerator` (CPU unless CUDA is there), AdamW with a linear LR warmup (`lr_factor`),
 the runner's gradient clipping, non-finite skip, EMA step, atomic checkpoints every
-`save_every_s` seconds and at the end, resume, and a time budget (shown by its progress bar).
+`save_every_s` seconds and at the end, resume, and an optional time budget; its progress bar counts
+steps (the budget, when set, is shown beside them).
 Every batch is a pure function of (seed, step) (`global_batch_indices`, keyed noise), so a resume
 continues exactly without saving generator state. Every step is logged to `metrics.jsonl`; the
 phase's loss curve is read back from it (it spans resumes).

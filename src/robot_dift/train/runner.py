@@ -128,24 +128,21 @@ def remove_stale_temporaries(out: Path) -> list[str]:
 
 
 class _Progress:
-    """A tqdm bar over steps, or over the time budget when the budget will stop the run first."""
+    """A tqdm bar over steps (a time budget, when there is one, is shown beside it: it may stop the run
+    first). Its ETA is tqdm's exponential moving average of the step rate (smoothing 0.05: over about
+    the last 20 refreshes), so one slow step (a checkpoint save) does not swing it."""
 
     def __init__(self, name: str, start: int, steps: int, budget: float | None, enabled: bool):
-        self.by_time = budget is not None
         self.start, self.steps, self.budget = start, steps, budget
-        total = round(budget) if self.by_time else steps
-        unit = "s" if self.by_time else "step"
         self.bar = tqdm(
-            total=total, initial=0 if self.by_time else start, desc=name, unit=unit, disable=not enabled
+            total=steps, initial=start, desc=name, unit="step", smoothing=0.05, disable=not enabled
         )
 
     def update(self, step: int, elapsed: float, postfix: dict) -> None:
-        if self.by_time:
-            self.bar.n = min(round(elapsed), self.bar.total)
-            self.bar.set_postfix({"step": f"{step}/{self.steps}", **postfix}, refresh=False)
-            self.bar.refresh()
-        else:
-            self.bar.update(1)
+        if self.budget is not None:
+            postfix = {**postfix, "budget": f"{min(elapsed, self.budget):.0f}/{self.budget:.0f}s"}
+        self.bar.update(step - self.bar.n)
+        if postfix:
             self.bar.set_postfix(postfix, refresh=False)
 
     def close(self) -> None:
