@@ -35,7 +35,8 @@ class _StopForward(Exception):
 
 def unet_tap_modules(unet: UNet2DConditionModel) -> dict[str, nn.Module]:
     """Map name -> the module whose output is that map, for any UNet2DConditionModel config."""
-    taps: dict[str, nn.Module] = {"mid": unet.mid_block}
+    # a U-Net without a mid block (a pruned Student, robot_dift.backbone.prune) has no "mid" map
+    taps: dict[str, nn.Module] = {"mid": unet.mid_block} if unet.mid_block is not None else {}
     for i, block in enumerate(unet.up_blocks):
         layers = list(block.attentions) if getattr(block, "attentions", None) else list(block.resnets)
         for j in range(3):
@@ -87,7 +88,7 @@ class UNetFeatureExtractor(nn.Module):
     def map_channels(self) -> dict[str, int]:
         """Channels of each map, from the config (no forward needed)."""
         out_channels = list(reversed(self.unet.config.block_out_channels))
-        channels = {"mid": self.unet.config.block_out_channels[-1]}
+        channels = {"mid": self.unet.config.block_out_channels[-1]} if "mid" in self._taps else {}
         for name in self._taps:
             if name == "mid":
                 continue
