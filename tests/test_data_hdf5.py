@@ -114,16 +114,18 @@ def _libero_like(path, T=4):
 def test_libero_layout_cameras_flip_state(tmp_path):
     p = tmp_path / "libero.hdf5"
     _libero_like(p)
-    r = open_dataset(p)
+    # the generic reader on LIBERO's layout (open_dataset's probe picks LiberoHDF5Reader: test_libero_unit.py)
+    r = open_dataset(p, format="robomimic-hdf5")
     # env_args names cameras the file does not store -> every image obs key, suffix stripped
     assert r.camera_keys == ("agentview", "eye_in_hand")
     assert r.instruction(0) == "put the bowl on the plate"
     assert r.state_dim is None
     raw = r.read_images(0, "agentview")
-    flipped = open_dataset(p, flip="rotate180").read_images(0, "agentview")
+    flipped = open_dataset(p, format="robomimic-hdf5", flip="rotate180").read_images(0, "agentview")
     np.testing.assert_array_equal(flipped, raw[:, ::-1, ::-1])
     np.testing.assert_array_equal(
-        open_dataset(p, flip="vertical").read_images(0, "agentview", [1])[0], raw[1, ::-1]
+        open_dataset(p, format="robomimic-hdf5", flip="vertical").read_images(0, "agentview", [1])[0],
+        raw[1, ::-1],
     )
 
     mapped = open_dataset(
@@ -133,16 +135,24 @@ def test_libero_layout_cameras_flip_state(tmp_path):
     )
     assert mapped.camera_keys == ("third", "wrist") and mapped.state_dim == 8
     assert mapped.read_state(0).dtype == np.float32 and mapped.read_state(0).shape == (4, 8)
-    assert open_dataset(p, cameras=["eye_in_hand"]).camera_obs_keys == {"eye_in_hand": "eye_in_hand_rgb"}
-    assert open_dataset(p, instruction="override").instruction(0) == "override"
+    assert open_dataset(p, format="robomimic-hdf5", cameras=["eye_in_hand"]).camera_obs_keys == {
+        "eye_in_hand": "eye_in_hand_rgb"
+    }
+    assert open_dataset(p, format="robomimic-hdf5", instruction="override").instruction(0) == "override"
     assert (
-        len({open_dataset(p).fingerprint, open_dataset(p, flip="rotate180").fingerprint, mapped.fingerprint})
+        len(
+            {
+                open_dataset(p, format="robomimic-hdf5").fingerprint,
+                open_dataset(p, format="robomimic-hdf5", flip="rotate180").fingerprint,
+                mapped.fingerprint,
+            }
+        )
         == 3
     )
     with pytest.raises(ValueError, match="flip='upside'"):
-        open_dataset(p, flip="upside")
+        open_dataset(p, format="robomimic-hdf5", flip="upside")
     with pytest.raises(DatasetFormatError, match="no obs key for camera 'top'"):
-        open_dataset(p, cameras=["top"])
+        open_dataset(p, format="robomimic-hdf5", cameras=["top"])
 
 
 def test_robocasa_ep_meta_instruction(tmp_path):

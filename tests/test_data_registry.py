@@ -49,7 +49,7 @@ def test_base_module_imports_none_of_its_readers():
 
 
 def test_builtin_formats_in_probe_order():
-    assert [f.name for f in dataset_formats()] == ["robomimic-hdf5", "lerobot-v3"]
+    assert [f.name for f in dataset_formats()] == ["libero-hdf5", "robomimic-hdf5", "lerobot-v3"]
 
 
 def test_probe_picks_reader_and_format_name_forces_one(demos):

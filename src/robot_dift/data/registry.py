@@ -1,6 +1,6 @@
 """Which reader opens which dataset: a table of formats, each with a cheap probe of the path.
 
-    reader = open_dataset("demos.hdf5")            # robomimic HDF5 (ours, LIBERO, RoboCasa)
+    reader = open_dataset("demos.hdf5")            # robomimic HDF5 (ours, RoboCasa; LIBERO's: data/libero.py)
     reader = open_dataset("droid_lerobot/")        # LeRobot v3.0 directory
     reader = open_dataset(path, format="lerobot-v3", episodes=[0, 3])   # force one; kwargs go to it
 
@@ -19,6 +19,7 @@ from pathlib import Path
 from robot_dift.data.base import DatasetFormatError, EpisodeReader
 from robot_dift.data.hdf5 import RobomimicHDF5Reader, is_hdf5_file, why_not_hdf5
 from robot_dift.data.lerobot_reader import LeRobotV3Reader, is_lerobot_dir, why_not_lerobot
+from robot_dift.data.libero import LiberoHDF5Reader, is_libero_hdf5
 
 
 def _no_reason(path: Path) -> str | None:
@@ -85,6 +86,14 @@ def open_dataset(path: str | os.PathLike, format: str | None = None, **kwargs) -
     raise DatasetFormatError(f"{p}: {reasons[0] if reasons else 'unsupported dataset'}; expected {expected}")
 
 
+register_format(  # before robomimic-hdf5: LIBERO's files are robomimic HDF5 with their own names
+    DatasetFormat(
+        "libero-hdf5",
+        LiberoHDF5Reader,
+        is_libero_hdf5,
+        "a LIBERO demonstration file (.hdf5 with obs/agentview_rgb and obs/eye_in_hand_rgb)",
+    )
+)
 register_format(
     DatasetFormat(
         "robomimic-hdf5",

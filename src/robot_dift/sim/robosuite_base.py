@@ -1,9 +1,15 @@
 """What the robosuite-based adapters (LIBERO, RoboCasa) share: observations, reset options, steps.
 
 Both wrap a robosuite environment whose observations are a dict of `<camera>_image` arrays
-(OpenGL bottom-up rows, flipped to upright here) and robot proprioception; `state` = end-effector
-position (3) + quaternion (4) + gripper joint positions (2). A subclass builds `self._env` and
-implements `_reset_env(episode) -> (raw observation, layout seed or None)` and `_success()`.
+and robot proprioception. Orientation: robosuite returns MuJoCo's OpenGL rows, bottom row first,
+so a raw frame is upside down but not mirrored; reversing the rows (`img[::-1]`) makes it upright
+(the LIBERO tests check this against the pinhole projection of scene geoms: a 180-degree rotation,
+openpi's convention for LIBERO, leaves the image mirrored left-right). `state` is `_state(raw)`:
+by default end-effector position (3) + quaternion (4) + gripper joint positions (2).
+
+A subclass builds `self._env` and implements `_reset_env(episode) -> (raw observation, layout
+seed or None)` and `_success()`. `set_render(False)` switches the camera observables off, so
+steps whose frames no policy reads skip rendering (`images` is then empty), as MetaWorld does.
 """
 
 from __future__ import annotations
@@ -23,6 +29,8 @@ class RobosuiteEnv(gym.Env):
     simulator = "robosuite"
     clip_actions = True  # clip to [-1, 1] before stepping (the controller's normalised range)
     terminate_on_success = False  # report success as gymnasium's `terminated`
+    state_dim = STATE_DIM
+    timing_reference = "robot0_eef_pos"  # an observable that is never switched off
 
     def _setup(self, config: EnvConfig, env: Any, action_low, action_high, instruction: str = "") -> None:
         """Called by the subclass's __init__ once `env` (the robosuite environment) exists."""
@@ -30,7 +38,6 @@ class RobosuiteEnv(gym.Env):
         self.camera_names = tuple(config.cameras)
         self.image_size = config.image_size
         self.action_dim = int(np.asarray(action_low).size)
-        self.state_dim = STATE_DIM
         self.instruction = instruction
         s = self.image_size
         self.observation_space = gym.spaces.Dict(
@@ -38,7 +45,7 @@ class RobosuiteEnv(gym.Env):
                 "images": gym.spaces.Dict(
                     {cam: gym.spaces.Box(0, 255, (s, s, 3), np.uint8) for cam in self.camera_names}
                 ),
-                "state": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
+                "state": gym.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
                 "instruction": gym.spaces.Text(max_length=512),
             }
         )
@@ -48,6 +55,7 @@ class RobosuiteEnv(gym.Env):
         self._raw: dict | None = None
         self._steps = 0
         self._next_episode = 0
+        self._render_on = True
 
     # -- subclass hooks ----------------------------------------------------------------------------
     def _reset_env(self, episode: int) -> tuple[dict, int | None]:
@@ -100,8 +108,41 @@ class RobosuiteEnv(gym.Env):
     def close(self) -> None:
         self._env.close()
 
+    def set_render(self, on: bool) -> None:
+        """Whether the next steps render the cameras (evaluation skips frames no plan reads)."""
+        on = bool(on)
+        if on == self._render_on:
+            return
+        observables = self._env_observables()
+        # robosuite samples every observable on a timer (once per control step, at a sub-step the
+        # timer picks); a camera switched back on takes the timer state of an observable that was
+        # never off, so its frames are the ones it would have given had it rendered all along.
+        reference = observables[self.timing_reference]
+        for cam in self.camera_names:
+            camera = observables[f"{cam}_image"]
+            camera.set_enabled(on)
+            if on:
+                camera._time_since_last_sample = reference._time_since_last_sample
+                camera._sampled = reference._sampled
+                camera._current_delay = reference._current_delay
+        self._render_on = on
+
+    def _env_observables(self) -> dict:
+        inner = getattr(self._env, "env", self._env)  # LIBERO's ControlEnv wraps the robosuite env
+        return inner._observables
+
+    def _state(self, raw: dict) -> np.ndarray:
+        return np.concatenate([raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"]])
+
     def _observation(self) -> dict[str, Any]:
         raw = self._raw
-        images = {cam: np.ascontiguousarray(raw[f"{cam}_image"][::-1]) for cam in self.camera_names}
-        state = np.concatenate([raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"]])
+        images = {}
+        if all(f"{cam}_image" in raw for cam in self.camera_names):
+            images = {cam: upright(raw[f"{cam}_image"]) for cam in self.camera_names}
+        state = self._state(raw)
         return {"images": images, "state": state.astype(np.float32), "instruction": self.instruction}
+
+
+def upright(raw_frame: np.ndarray) -> np.ndarray:
+    """A robosuite camera frame (OpenGL rows, bottom first) the right way up: rows reversed."""
+    return np.ascontiguousarray(raw_frame[::-1])
