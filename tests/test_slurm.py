@@ -1,0 +1,429 @@
+"""The grid and training on Slurm. Fast checks (resources, the distributed environment, the command line's
+errors) run by default; the tests marked `slurm` go through a real slurmctld (sudo bash
+scripts/slurm-local.sh start): a tiny grid with --detach, --status and --report whose records equal the
+local executor's, a failed job whose dependents are cancelled while its siblings run, a Stage II job
+cancelled with scancel that resumes bit-exact, --cancel, and 2-task gloo training through srun equal to
+the 2-process accelerate run."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from robot_dift.grid.plan import GridPlan
+from robot_dift.grid.resources import Resources, resource_kind
+from robot_dift.grid.spec import SpecError, parse_spec
+from robot_dift.launch.slurm import SlurmEnvError, distributed_env, master_port
+
+BASE = {
+    "name": "slurm-tiny",
+    "seeds": [0, 1],
+    "reference": "resnet",
+    "tasks": {"target": ["handle-press-v3"]},
+    "data": {"image_size": 32, "pretrain_episodes": 1, "target_episodes": 2},
+    "budgets": {"stage2_steps": 2, "stage2_batch": 4, "ddim_steps": 2},
+    "eval": {"episodes": 3, "max_steps": 16, "batch_episodes": 3},
+    "arms": [
+        {"name": "resnet", "encoder": "resnet18-gn", "readout": "native", "encoder_options": {"width": 16}},
+        {"name": "resnet32", "encoder": "resnet18-gn", "readout": "native", "encoder_options": {"width": 32}},
+    ],
+}
+
+
+def _spec(**changes) -> dict:
+    return {**json.loads(json.dumps(BASE)), **changes}
+
+
+def _toml(value) -> str:
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + " }"
+    return json.dumps(value)
+
+
+def write_spec(path: Path, spec: dict) -> Path:
+    lines = [f"{k} = {_toml(v)}" for k, v in spec.items() if not isinstance(v, dict | list) or k == "seeds"]
+    for section in ("tasks", "data", "budgets", "eval"):
+        lines += [f"[{section}]"] + [f"{k} = {_toml(v)}" for k, v in spec.get(section, {}).items()]
+    for kind, table in spec.get("resources", {}).items():
+        lines += [f"[resources.{kind}]"] + [f"{k} = {_toml(v)}" for k, v in table.items()]
+    for arm in spec["arms"]:
+        lines += ["[[arms]]"] + [f"{k} = {_toml(v)}" for k, v in arm.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# -- fast: no Slurm needed ---------------------------------------------------------------------------
+def test_resources_parse_fail_by_name_and_never_enter_job_names(tmp_path):
+    spec = parse_spec(
+        _spec(resources={"stage2": {"gpus": 2, "partition": "gpu", "extra": {"exclude": "n3"}}})
+    )
+    assert spec.resources["stage2"] == Resources(gpus=2, partition="gpu", extra={"exclude": "n3"})
+    assert spec.resources["stage2"].tasks("stage2") == 2 and Resources(gpus=2).tasks("eval") == 1
+    plain = GridPlan(parse_spec(_spec()), tmp_path)
+    assert list(GridPlan(spec, tmp_path).jobs) == list(plain.jobs)  # where a job runs is not what it is
+    cases = [
+        ({"stage2": {"gpu": 2}}, r"resources.stage2: unknown field 'gpu' \(did you mean 'gpus'\?\)"),
+        ({"stage3": {"gpus": 1}}, r"resources: unknown field 'stage3'"),
+        ({"eval": {"cpus": 0}}, r"resources.eval: cpus=0 must be an integer >= 1"),
+        ({"eval": {"mem_gb": "lots"}}, r"resources.eval: mem_gb='lots' must be a positive number"),
+        ({"eval": {"extra": {"exclude": [1]}}}, r"extra.exclude=\[1\] must be a string"),
+        ({"eval": 3}, r"resources.eval: 3 must be a table"),
+    ]
+    for resources, match in cases:
+        with pytest.raises(SpecError, match=match):
+            parse_spec(_spec(resources=resources))
+    kinds = {resource_kind(j.kind, j.params) for j in plain.jobs.values()}
+    assert kinds == {"demos", "stage2", "eval"}
+
+
+def test_shipped_specs_ask_for_what_their_jobs_use():
+    from robot_dift.grid.spec import load_spec
+
+    for name in ("table1", "table2", "table2b"):  # the paper's Stage I: 8 GPUs on one node
+        res = load_spec(name).resources["stage1"]
+        assert (res.gpus, res.nodes, res.tasks("stage1")) == (8, 1, 8), name
+    for name in ("cpu-pilot", "cpu-table1", "cpu-table2"):  # one core a job, two for the demos
+        res = load_spec(name).resources
+        assert res["demos"].cpus == 2 and all(r.gpus == 0 for r in res.values()), name
+        assert {k: r.cpus for k, r in res.items() if k != "demos"} == dict.fromkeys(
+            ("teacher", "dino", "latent", "stage1", "stage2", "finetune", "eval"), 1
+        )
+
+
+SLURM_ENV = {
+    "SLURM_NTASKS": "4",
+    "SLURM_PROCID": "3",
+    "SLURM_LOCALID": "1",
+    "SLURM_NODEID": "1",
+    "SLURM_JOB_NUM_NODES": "2",
+    "SLURM_JOB_NODELIST": "gpu7",
+    "SLURM_JOB_ID": "123456",
+}
+
+
+def test_distributed_env_from_slurm_variables():
+    env = distributed_env(SLURM_ENV)
+    assert env == {
+        "RANK": "3",
+        "WORLD_SIZE": "4",
+        "LOCAL_RANK": "1",
+        "LOCAL_WORLD_SIZE": "2",
+        "NODE_RANK": "1",
+        "GROUP_RANK": "1",
+        "MASTER_ADDR": "gpu7",
+        "MASTER_PORT": str(20000 + 123456 % 20000),
+    }
+    assert master_port(123456) != master_port(123457)  # two jobs on one node: two ports
+    assert distributed_env({**SLURM_ENV, "SLURM_NTASKS": "1"}) == {}  # one task: the command as it is
+    with pytest.raises(SlurmEnvError, match="SLURM_NTASKS=3 over 2 nodes"):
+        distributed_env({**SLURM_ENV, "SLURM_NTASKS": "3"})
+    with pytest.raises(SlurmEnvError, match="SLURM_PROCID is not set"):
+        distributed_env({k: v for k, v in SLURM_ENV.items() if k != "SLURM_PROCID"})
+
+
+def test_sbatch_parameters_and_the_command_line_errors(tmp_path, monkeypatch):
+    from robot_dift.cli import main
+    from robot_dift.launch.submit import SlurmMissingError, require_slurm, sbatch_parameters
+
+    p = sbatch_parameters(
+        name="j", cpus=2, gpus=8, nodes=1, tasks_per_node=8, time_min=60, mem_gb=1.5, dependency="afterok:7:8"
+    )
+    assert p["gpus_per_node"] == 8 and p["ntasks_per_node"] == 8 and p["mem"] == "1536M"
+    assert p["additional_parameters"] == {"requeue": True, "dependency": "afterok:7:8"}
+    spec = write_spec(tmp_path / "s.toml", _spec())
+    assert main(["grid", "--spec", str(spec), "--out", str(tmp_path), "--detach"]) == 2
+    assert main(["grid", "--spec", str(spec), "--out", str(tmp_path), "--slurm-partition", "gpu"]) == 2
+    assert main(["grid", "--spec", str(spec), "--out", str(tmp_path), "--cancel"]) == 2  # local: no cancel
+    monkeypatch.setitem(sys.modules, "submitit", None)  # not installed
+    with pytest.raises(SlurmMissingError, match=r"pip install 'robot-dift\[slurm\]'"):
+        require_slurm()
+
+
+def test_local_status_lists_every_job(tmp_path, capsys):
+    from robot_dift.cli import main
+
+    spec = write_spec(tmp_path / "s.toml", _spec())
+    assert main(["grid", "--spec", str(spec), "--out", str(tmp_path / "root"), "--status"]) == 0
+    out = capsys.readouterr().out
+    assert "9 jobs in" in out and "9 not started" in out and "demos/target-" in out
+
+
+# -- through a real slurmctld -------------------------------------------------------------------------
+def _slurm_up() -> None:
+    missing = [c for c in ("sbatch", "squeue", "sinfo") if shutil.which(c) is None]
+    if missing:
+        pytest.fail(
+            f"{missing} not on PATH: start the local cluster (sudo bash scripts/slurm-local.sh start)"
+        )
+    res = subprocess.run(["sinfo", "-h", "-o", "%T"], capture_output=True, text=True)
+    if res.returncode != 0 or not any(s.startswith(("idle", "mixed", "alloc")) for s in res.stdout.split()):
+        pytest.fail(
+            f"no Slurm node up ({res.stdout.strip()} {res.stderr.strip()}): scripts/slurm-local.sh start"
+        )
+
+
+def _grid(*args, check: int | None = 0) -> subprocess.CompletedProcess:
+    """`robot-dift grid ...` as its own process (a user's command; the follower polls every 5 s)."""
+    cmd = [sys.executable, "-m", "robot_dift.cli", "grid", *args]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    if check is not None:
+        assert res.returncode == check, res.stdout[-3000:] + res.stderr[-3000:]
+    return res
+
+
+def _squeue_names() -> list[str]:
+    res = subprocess.run(["squeue", "-h", "-o", "%j"], capture_output=True, text=True, check=True)
+    return res.stdout.split()
+
+
+def _records(root: Path) -> dict[str, dict]:
+    return json.loads((root / "slurm" / "jobs.json").read_text())
+
+
+def _episodes(root: Path) -> dict[str, list[dict]]:
+    """Every cell's episode records, the wall time of each episode left out."""
+    out = {}
+    for path in sorted((root / "eval").rglob("episodes.jsonl")):
+        rows = [json.loads(line) for line in path.read_text().splitlines()]
+        out[path.parent.relative_to(root).as_posix()] = [
+            {k: v for k, v in r.items() if k != "seconds"} for r in rows
+        ]
+    return out
+
+
+def _wait(predicate, timeout_s: float, what: str, poll_s: float = 1.0):
+    t0 = time.time()
+    while time.time() - t0 < timeout_s:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def tiny_roots(tmp_path_factory):
+    """The tiny spec (2 arms x 1 task x 2 seeds x 3 episodes) run by the local executor, and submitted
+    to Slurm with --detach (then --detach again while its jobs are queued), followed with --status."""
+    _slurm_up()
+    base = tmp_path_factory.mktemp("slurm_grid")
+    spec = write_spec(base / "tiny.toml", _spec())
+    local, slurm = base / "local", base / "slurm"
+    t0 = time.perf_counter()
+    _grid("--spec", str(spec), "--out", str(local))
+    local_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    first = _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm", "--detach")
+    assert "submitted 9 job(s)" in first.stdout, first.stdout
+    ids = {name: r["ids"] for name, r in _records(slurm).items()}
+    queued = _squeue_names()
+    again = _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm", "--detach")
+    assert {name: r["ids"] for name, r in _records(slurm).items()} == ids  # nothing submitted twice
+    after = _squeue_names()
+    assert sorted(set(after)) == sorted(after) and set(after) <= set(queued)  # each job queued once
+    assert "submitted 0 job(s)" in again.stdout and "already queued or running" in again.stdout
+    seen: set[str] = set()
+
+    def finished():
+        out = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
+        seen.update(line.split()[1] for line in out.splitlines()[1:-1])
+        return "9 done" in out.splitlines()[-1] and out
+
+    status = _wait(finished, 900, "the detached grid to finish", poll_s=3.0)
+    slurm_s = time.perf_counter() - t0
+    return {
+        "spec": spec,
+        "local": local,
+        "slurm": slurm,
+        "status": status,
+        "seen": seen,
+        "local_s": local_s,
+        "slurm_s": slurm_s,
+        "ids": ids,
+    }
+
+
+@pytest.mark.slurm
+def test_tiny_grid_on_slurm_equals_the_local_executor(tiny_roots):
+    local, slurm = tiny_roots["local"], tiny_roots["slurm"]
+    assert tiny_roots["seen"] & {"queued", "running"}  # --status showed it on the way
+    for line in tiny_roots["status"].splitlines()[1:-1]:  # every job: done, its Slurm id, node, log
+        name, state, job_id, node, _, log = line.split()
+        assert state == "done" and tiny_roots["ids"][name][-1] == job_id and node and Path(log).is_file()
+    report = _grid("--spec", str(tiny_roots["spec"]), "--out", str(slurm), "--report").stdout
+    assert "Table 1 layout" in report and "not complete" not in report
+    cells = _episodes(slurm)
+    assert len(cells) == 4 and cells == _episodes(local)  # record for record
+    timings = {n: json.loads((root / "timings.json").read_text()) for n, root in (("l", local), ("s", slurm))}
+    for name, t in timings["s"].items():
+        assert t["executor"] == "slurm" and t["slurm_job_id"] == tiny_roots["ids"][name][-1]
+        if "weights_sha256" in timings["l"][name]:  # the trained policies, bit for bit
+            assert t["weights_sha256"] == timings["l"][name]["weights_sha256"], name
+        log = (slurm / "logs" / f"{name.replace('/', '__')}.log").read_text()
+        assert f"(slurm job {t['slurm_job_id']} on {t['node']}" in log, name
+    print(
+        f"tiny grid: local {tiny_roots['local_s']:.0f} s, slurm {tiny_roots['slurm_s']:.0f} s; "
+        f"submitted to start: {[t['submitted_to_start_s'] for t in timings['s'].values()]}"
+    )
+
+
+def _corrupt_checkpoint(out: Path) -> None:
+    """A checkpoint whose state is not JSON: the job's resume fails, as a real corrupt file would."""
+    from robot_dift.train.runner import CHECKPOINTS, STATE_FILE
+
+    ckpt = out / CHECKPOINTS / "step_00000001"
+    ckpt.mkdir(parents=True)
+    (ckpt / STATE_FILE).write_text("not json")
+
+
+@pytest.mark.slurm
+def test_a_failed_job_is_reported_its_dependents_cancelled_its_siblings_run(tiny_roots):
+    slurm = tiny_roots["slurm"]
+    spec = write_spec(slurm.parent / "seed2.toml", _spec(name="slurm-seed2", seeds=[2]))
+    plan = GridPlan(parse_spec(_spec(name="slurm-seed2", seeds=[2])), slurm)
+    broken = next(j for j in plan.jobs.values() if j.kind == "train" and j.name.startswith("train/resnet32-"))
+    _corrupt_checkpoint(broken.out(slurm))
+    res = _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm", check=1)
+    out = res.stdout
+    assert f"FAILED {broken.name}" in out and "JSONDecodeError" in out  # the log's tail
+    dependents = [j for j in plan.jobs.values() if broken.name in j.deps]
+    assert len(dependents) == 1 and f"cancelled 1 job(s) that need {broken.name}" in out
+    assert not any(j.done(slurm) for j in dependents)
+    siblings = [j for j in plan.jobs.values() if j.name not in {broken.name, *(d.name for d in dependents)}]
+    assert all(j.done(slurm) for j in siblings)  # the other arm trained and was evaluated
+    status = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
+    rows = {line.split()[0]: line for line in status.splitlines()[1:-1]}
+    assert " failed " in rows[broken.name] and "exit 1" in rows[broken.name]
+    assert all(" cancelled " in rows[d.name] or " blocked " in rows[d.name] for d in dependents)
+
+
+@pytest.mark.slurm
+def test_a_stage2_job_cancelled_with_scancel_resumes_bit_exact(tiny_roots, tmp_path):
+    from robot_dift.grid.runner import weights_sha256
+
+    slurm = tiny_roots["slurm"]
+    data = _spec(name="slurm-resume", seeds=[3], arms=BASE["arms"][:1])
+    data["budgets"] = {
+        **data["budgets"],
+        "stage2_steps": 260,
+    }  # checkpoints at 250 (the grid's save_every) and 260
+    spec = write_spec(slurm.parent / "resume.toml", data)
+    plan = GridPlan(parse_spec(data), slurm)
+    train = next(j for j in plan.jobs.values() if j.kind == "train")
+    _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm", "--detach")
+    job_id = _records(slurm)[train.name]["ids"][-1]
+    # the same job uninterrupted, outside the grid and Slurm, on the other core meanwhile
+    job = json.loads((slurm / "jobs" / f"{train.name.replace('/', '__')}.json").read_text())
+    job["out"] = str(tmp_path / "uninterrupted")
+    (tmp_path / "job.json").write_text(json.dumps(job))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "robot_dift.grid.jobs", str(tmp_path / "job.json")]
+    reference = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    _wait(
+        lambda: (train.out(slurm) / "checkpoints" / "step_00000250").is_dir(), 600, "the step-250 checkpoint"
+    )
+    subprocess.run(["scancel", job_id], check=True)
+    _wait(
+        lambda: (
+            job_id
+            not in subprocess.run(["squeue", "-h", "-o", "%i"], capture_output=True, text=True).stdout.split()
+        ),
+        120,
+        "the cancel",
+    )
+    assert not train.done(slurm)
+    status = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
+    assert " cancelled " in next(line for line in status.splitlines() if line.startswith(train.name))
+    _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm")  # the re-run resumes it
+    ids = _records(slurm)[train.name]["ids"]
+    assert len(ids) == 2 and ids[0] == job_id
+    log = (slurm / "logs" / f"{train.name.replace('/', '__')}.log").read_text()
+    assert f"slurm job {ids[1]} " in log and "resumed from" in log and "step 250" in log
+    _, err = reference.communicate(timeout=900)
+    assert reference.returncode == 0, err[-3000:]
+    assert weights_sha256(tmp_path / "uninterrupted" / "policy") == weights_sha256(
+        train.out(slurm) / "policy"
+    )
+
+
+@pytest.mark.slurm
+def test_cancel_stops_the_grids_queued_and_running_jobs(tiny_roots):
+    slurm = tiny_roots["slurm"]
+    data = _spec(name="slurm-cancel", seeds=[4])
+    spec = write_spec(slurm.parent / "cancel.toml", data)
+    first = _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm", "--detach").stdout
+    assert "submitted 4 job(s)" in first  # two trainings, two evaluations (the demos are done)
+    ids = [r["ids"][-1] for n, r in _records(slurm).items() if "/seed4" in n]
+    out = _grid("--spec", str(spec), "--out", str(slurm), "--cancel").stdout
+    assert "cancelled 4 job(s)" in out
+    _wait(
+        lambda: (
+            not set(ids)
+            & set(subprocess.run(["squeue", "-h", "-o", "%i"], capture_output=True, text=True).stdout.split())
+        ),
+        60,
+        "the jobs to leave the queue",
+    )
+
+
+@pytest.mark.slurm
+def test_two_task_gloo_training_through_srun_equals_two_process_accelerate(tmp_path):
+    """`robot-dift submit --tasks-per-node 2`: 2 Slurm tasks, each with the distributed environment from
+    Slurm's, against `accelerate launch --multi_gpu --num_processes 2` (tests/test_train.py's run)."""
+    import numpy as np
+    import torch
+    from safetensors.torch import load_file
+
+    from robot_dift.data.base import Episode
+    from robot_dift.data.hdf5 import write_robomimic_hdf5
+
+    _slurm_up()
+    rng = np.random.default_rng(0)
+    episodes = [
+        Episode(
+            actions=rng.uniform(-1, 1, (18 + i, 4)).astype(np.float32),
+            images={
+                c: rng.integers(0, 256, (18 + i, 32, 32, 3), dtype=np.uint8) for c in ("corner", "wrist")
+            },
+            instruction="press the button",
+            state=rng.normal(size=(18 + i, 4)).astype(np.float32),
+        )
+        for i in range(3)
+    ]
+    demos = tmp_path / "demos.hdf5"
+    write_robomimic_hdf5(
+        demos,
+        episodes,
+        env_args={"env_name": "synthetic", "type": "test", "env_kwargs": {"cameras": ["corner", "wrist"]}},
+    )
+    train = ["train", "stage2", "--encoder", "resnet18-gn", "--encoder-opt", "width=16", "--readout", "native",
+             "--data", str(demos), "--steps", "2", "--batch-size", "4", "--save-every", "1", "--tracker", "none",
+             "--quiet"]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    accelerate = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
+                  "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "robot_dift.cli"]  # fmt: skip
+    res = subprocess.run(
+        [*accelerate, *train, "--out", str(tmp_path / "acc")], capture_output=True, text=True, env=env
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    submit = [sys.executable, "-m", "robot_dift.cli", "submit", "--folder", str(tmp_path / "slurm"), "--name", "gloo",
+              "--tasks-per-node", "2", "--time-min", "10", "--wait", "--poll-s", "1", "--", "robot-dift", *train,
+              "--out", str(tmp_path / "srun")]  # fmt: skip
+    res = subprocess.run(submit, capture_output=True, text=True, env=env, timeout=900)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    log = (tmp_path / "slurm" / "gloo.log").read_text()
+    assert "task 0/2" in log and (tmp_path / "slurm" / "gloo.task1.log").is_file()
+    summary = json.loads((tmp_path / "srun" / "train_summary.json").read_text())
+    assert summary["num_processes"] == 2
+    last = lambda out: sorted((out / "checkpoints").glob("step_*"))[-1] / "model.safetensors"  # noqa: E731
+    a, b = load_file(str(last(tmp_path / "acc"))), load_file(str(last(tmp_path / "srun")))
+    assert set(a) == set(b) and all(
+        torch.equal(a[k], b[k]) for k in a
+    )  # the same 2-rank gloo run, bit for bit
