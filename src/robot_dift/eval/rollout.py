@@ -47,7 +47,8 @@ from tqdm import tqdm
 from robot_dift.constants import EVAL_PREFERS, PRECISIONS
 from robot_dift.eval.episodes import EpisodeSettings, run_episodes
 from robot_dift.eval.records import RECORDS, RecordWriter, check_config, read_records
-from robot_dift.eval.report import results_markdown, summarize
+from robot_dift.eval.report import summarize
+from robot_dift.eval.report_libero import check_libero_episodes, results_markdown_for
 from robot_dift.eval.video import write_mp4
 from robot_dift.io_utils import write_json_atomic, write_text_atomic
 from robot_dift.policy.inference import prepare_for_inference
@@ -357,6 +358,7 @@ def evaluate(
         policy_name=policy_name,
         device=device,
     )
+    check_libero_episodes(config.tasks, config.episodes)
     for task in dict.fromkeys(config.tasks):  # a missing simulator fails before any work
         check_available(task)
     out = Path(out_dir)
@@ -425,5 +427,5 @@ def evaluate(
         if world > 1:  # merge every rank's records into episodes.jsonl
             write_text_atomic(out / RECORDS, "".join(json.dumps(r) + "\n" for r in records))
         write_json_atomic(out / RESULTS_JSON, result)
-        write_text_atomic(out / RESULTS_MD, results_markdown(result, config.policy_name))
+        write_text_atomic(out / RESULTS_MD, results_markdown_for(result, config.policy_name))
     return result
