@@ -72,7 +72,7 @@ def _descriptor(data=b"\x00" * 4, dtype="<f4", shape=(1,)):
         (_descriptor(dtype=b"2u1"), "'2u1' is refused"),
         (_descriptor(dtype="<f4 "), "only a plain dtype string"),
         (_descriptor(dtype="{'names': ['a']}"), "only a plain dtype string"),
-        (_descriptor(dtype="f" * 33), "dtype of 33 characters is refused: a dtype is a short string"),
+        (_descriptor(dtype="f" * 33), "dtype of 33 bytes is refused: a dtype is a short string"),
         (_descriptor(dtype=b"u1," * 2**20), "dtype of 3145728 bytes is refused"),
         (_descriptor(dtype="notadtype"), "not a NumPy dtype"),
         (_descriptor(dtype="not-a-dtype"), "only a plain dtype string"),
@@ -89,6 +89,20 @@ def _descriptor(data=b"\x00" * 4, dtype="<f4", shape=(1,)):
 def test_unpack_rejects_bad_descriptors(descriptor, match):
     with pytest.raises(wire.WireError, match=match):
         wire.unpackb(msgpack.packb({"x": descriptor}, use_bin_type=True))
+
+
+def test_a_long_dtype_is_refused_by_the_scan_before_msgpack_copies_it():
+    message = msgpack.packb({"x": _descriptor(dtype=b"u1," * 2**22)}, use_bin_type=True)  # 12 MiB
+    with pytest.raises(wire.WireError, match="dtype of 12582912 bytes is refused"):
+        wire.scan(message, wire.WireLimits(max_bin_len=2**25))
+    with pytest.raises(wire.WireError, match="dtype of 12582912 bytes is refused"):  # unchecked: the parser's
+        wire.unpackb(message, limits=None)
+    # only the value of a map's *bin* key b"dtype" (a descriptor's) is a dtype: no false positives
+    assert wire.unpackb(wire.packb({"dtype": "x" * 100})) == {"dtype": "x" * 100}
+    assert wire.unpackb(msgpack.packb([b"dtype", b"x" * 100], use_bin_type=True)) == [b"dtype", b"x" * 100]
+    assert (
+        wire.unpackb(msgpack.packb({b"k": b"dtype", b"v": b"x" * 100}, use_bin_type=True))[b"v"] == b"x" * 100
+    )
 
 
 @pytest.mark.parametrize(

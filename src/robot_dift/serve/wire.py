@@ -10,12 +10,15 @@ writes exactly that layout and reads it back; no pickle is ever involved, and ob
 
 Unlike openpi's decoder, `unpackb` checks every array descriptor (dtype string, shape, byte count)
 and raises `WireError` naming the problem, so a server can answer a malformed message instead of
-crashing on it. A dtype is a short plain string (`dtype.str`, or a name such as "float32"): at
-most `MAX_DTYPE_CHARS` characters matching `[<>|=]?letter alnum*` with an optional `[unit]`, checked
-before NumPy sees it. NumPy also parses shapes, tuples and field lists in a dtype string
-("(1,1)u1", "u1,u1"), in time that grows with the string (a 64 KiB one ~0.5 s, a 16 MiB one tens
-of seconds, holding the GIL); those are refused by their form, in microseconds. Decoded arrays are read-only views of the message buffer (as in openpi); copy
+crashing on it. Decoded arrays are read-only views of the message buffer (as in openpi); copy
 before writing into them.
+
+Dtype strings. A dtype is a short plain string (`dtype.str`, or a name such as "float32"): at most
+`MAX_DTYPE_CHARS` characters matching `[<>|=]?letter alnum*` with an optional `[unit]`, checked
+before NumPy sees it (a longer one already by `scan`, before msgpack copies it). NumPy also parses
+shapes, tuples and field lists in a dtype string ("(1,1)u1", "u1,u1"), in time that grows with
+the string and holding the GIL (0.9-1.7 s for 64 KiB, minutes for 16 MiB here:
+docs/measured/server_hardening.md); those are refused by their length and form, in microseconds.
 
 Structural limits (`WireLimits`). A message's byte size says little about what decoding it costs:
 16 MiB of 1-byte empty arrays decode into 16M Python lists (~5 s and ~1.2 GB here), and msgpack
@@ -131,17 +134,24 @@ def scan(data: bytes | bytearray | memoryview, limits: WireLimits = DEFAULT_LIMI
 
     Raises `WireLimitError` at the first value over a limit and `WireError` on bytes that are not
     msgpack (reserved byte, truncation). Work is bounded by `limits.max_objects`, not by len(data).
+    The value of a bin map key b"dtype" (an ndarray descriptor's) longer than `MAX_DTYPE_CHARS` is
+    refused here too, so msgpack never copies a long dtype string out of the message.
     """
     view = memoryview(data).cast("B")
     end = len(view)
     pos = 0
     objects = 0
     pending = [1]  # values still to read in each open container; the root holds one value
+    in_map = [False]  # whether each open container is a map (its values alternate key, value)
+    dtype_next = False  # the previous value was a map's bin key b"dtype": this one is its value
     while pending:
         if pending[-1] == 0:
             pending.pop()
+            in_map.pop()
             continue
+        is_key = in_map[-1] and pending[-1] % 2 == 0
         pending[-1] -= 1
+        is_dtype, dtype_next = dtype_next, False
         if pos >= end:
             raise WireError(f"malformed msgpack (truncated at byte {pos})")
         objects += 1
@@ -172,9 +182,12 @@ def scan(data: bytes | bytearray | memoryview, limits: WireLimits = DEFAULT_LIMI
             n = int.from_bytes(view[pos : pos + size], "big")
             pos += size
         if kind == _STR or kind == _BIN:
+            if is_dtype and n > MAX_DTYPE_CHARS:
+                raise _long_dtype(n, "bytes")
             limit, what = (limits.max_str_len, "str") if kind == _STR else (limits.max_bin_len, "bin")
             if n > limit:
                 raise WireLimitError(f"a {what} of {n} bytes exceeds max_{what}_len={limit}")
+            dtype_next = is_key and kind == _BIN and n == 5 and view[pos : pos + 5] == b"dtype"
             pos += n
             continue
         limit, what = (limits.max_array_len, "array") if kind == _ARRAY else (limits.max_map_len, "map")
@@ -185,6 +198,7 @@ def scan(data: bytes | bytearray | memoryview, limits: WireLimits = DEFAULT_LIMI
         if len(pending) > limits.max_depth:
             raise WireLimitError(f"containers nested deeper than max_depth={limits.max_depth}")
         pending.append(n if kind == _ARRAY else 2 * n)
+        in_map.append(kind == _MAP)
     if pos > end:
         raise WireError(f"malformed msgpack (truncated: {pos - end} bytes missing)")
     if pos < end:
@@ -232,17 +246,20 @@ def packb(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_pack_default, use_bin_type=True)
 
 
+def _long_dtype(n: int, unit: str) -> WireError:
+    return WireError(
+        f"ndarray dtype of {n} {unit} is refused: a dtype is a short string like '<f4' or '|u1' "
+        f"(at most {MAX_DTYPE_CHARS} characters)"
+    )
+
+
 def _parse_dtype(raw: Any) -> np.dtype:
     """A NumPy dtype from a descriptor's dtype string; its length and form are checked first, since
     np.dtype's parse of shapes, tuples and field lists costs time that grows with the string."""
     if not isinstance(raw, (str, bytes)):
         raise WireError(f"ndarray dtype must be a string like '<f4', got {type(raw).__name__}")
-    if len(raw) > MAX_DTYPE_CHARS:
-        unit = "bytes" if isinstance(raw, bytes) else "characters"
-        raise WireError(
-            f"ndarray dtype of {len(raw)} {unit} is refused: a dtype is a short string like '<f4' or "
-            f"'|u1' (at most {MAX_DTYPE_CHARS} characters)"
-        )
+    if len(raw) > MAX_DTYPE_CHARS:  # unpackb's scan refuses these first; this is for limits=None
+        raise _long_dtype(len(raw), "bytes" if isinstance(raw, bytes) else "characters")
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", errors="replace")
     if not _PLAIN_DTYPE.fullmatch(raw):
