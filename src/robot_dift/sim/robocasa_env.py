@@ -12,7 +12,7 @@ Observations: `images` from the named cameras (default `robot0_agentview_left` a
 end-effector position (3) + quaternion (4) + gripper joint positions (2); actions are the
 robot's composite-controller actions (`env.action_spec`). Success is `env._check_success()`.
 
-RoboCasa needs `robosuite` (its robocasa branch), `robocasa`, and ~5 GB of kitchen assets
+RoboCasa needs `robosuite` (its robocasa branch), `robocasa`, and about 10 GB of kitchen assets
 (`python -m robocasa.scripts.download_kitchen_assets`); without them construction fails with a
 message naming the missing piece.
 """
@@ -27,7 +27,10 @@ from robot_dift.sim.base import EnvConfig, SimulatorUnavailableError, require_mo
 from robot_dift.sim.layouts import layout_seed
 from robot_dift.sim.robosuite_base import RobosuiteEnv
 
-_INSTALL = "pip install robosuite robocasa (see robocasa.ai for the matching robosuite branch)"
+_INSTALL = (
+    "pip install robosuite robocasa (see robocasa.ai for the matching robosuite branch; robocasa pins "
+    "mujoco 3.3.1, metaworld 3.3.0, so use a separate venv: docs/benchmarks.md)"
+)
 OBJECT_INSTANCE_SPLIT = {"train": "A", "eval": "B"}
 
 
@@ -51,7 +54,7 @@ class RoboCasaEnv(RobosuiteEnv):
         if not os.path.isdir(assets):
             raise SimulatorUnavailableError(
                 f"RoboCasa's kitchen assets are missing ({assets!r} does not exist). Download them "
-                f"(~5 GB) with: python -m robocasa.scripts.download_kitchen_assets"
+                f"(about 10 GB, from Box) with: python -m robocasa.scripts.download_kitchen_assets"
             )
         self._env_name = config.task.split("/", 1)[1]
         env = env_utils.create_env(
