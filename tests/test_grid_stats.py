@@ -298,3 +298,15 @@ def test_the_committed_layout_crossed_intervals_are_unchanged(tmp_path):
             if "vs_reference" in a:
                 got = new["arms"][arm]["vs_reference"][key]["layout_crossed_bootstrap"]["ci"]
                 assert a["vs_reference"][key]["ci95"] == got
+
+
+def test_cpu_calibrate_shares_cpu_table1s_jobs_and_names_its_targets(tmp_path):
+    spec = load_spec("cpu-calibrate")
+    assert spec.reference == "blind" and len(spec.seeds) >= 5
+    assert {a.encoder for a in spec.arms} >= {"blind", "frozen-random", "robot-dift", "dinov2", "resnet18-gn"}
+    assert {t.name for t in spec.targets} == {"trained-above-random", "images-used"}
+    calibrate, table1 = GridPlan(spec, tmp_path), GridPlan(load_spec("cpu-table1"), tmp_path)
+    for arm in ("robot-dift", "dino", "resnet18-gn"):  # the same jobs, so cpu-table1's cells restore
+        mine = {j.name for j in calibrate.jobs.values() if j.kind == "eval" and j.cells[0][0] == arm}
+        theirs = {j.name for j in table1.jobs.values() if j.kind == "eval" and j.cells[0][0] == arm}
+        assert theirs and theirs <= mine
