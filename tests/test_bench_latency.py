@@ -209,6 +209,22 @@ def test_a_bf16_row_on_a_cpu_without_native_bf16_is_marked_emulated(monkeypatch)
     assert "bf16*" in table and "bf16 emulated" in table
 
 
+def test_robot_dift_s_rows_inline():
+    config = L.LatencyConfig(
+        preset="tiny", dtypes=("fp32",), views=(1,), repeats=1, warmup=0,
+        models=("robot_dift_s", "robot_dift_s_maps", "robot_dift_s_tiny_latents", "robot_dift_maps"), device="cpu",
+    )  # fmt: skip
+    assert config.jobs() == [("robot_dift", "fp32"), ("robot_dift_s", "fp32")]
+    result = _run_worker_inline(config, "robot_dift_s", "fp32")
+    assert "error" not in result, result.get("error")
+    rows = {r["model"]: r for r in result["records"]}
+    assert set(rows) == {"robot_dift_s", "robot_dift_s_maps", "robot_dift_s_tiny_latents"}
+    assert any("robot-dift-s Student" in n for n in result["job"]["notes"])
+    full = _run_worker_inline(config, "robot_dift", "fp32")["records"]
+    (full_maps,) = [r for r in full if r["model"] == "robot_dift_maps"]
+    assert rows["robot_dift_s_maps"]["weights_mb"] < full_maps["weights_mb"]  # the small Student is smaller
+
+
 def test_resume_skips_finished_jobs(tmp_path, monkeypatch):
     calls = []
 

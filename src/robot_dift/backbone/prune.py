@@ -46,6 +46,11 @@ def pruned_config(config: dict[str, Any], recipe: str = "bk-small") -> dict[str,
     return out
 
 
+def is_pruned(unet: UNet2DConditionModel) -> bool:
+    """Whether `unet` has the bk-small layout (one layer per block, no mid block)."""
+    return unet.mid_block is None and int(unet.config.layers_per_block) == 1
+
+
 def _student_to_teacher(name: str) -> str | None:
     """The Teacher parameter a Student parameter starts from (None: no counterpart)."""
     parts = name.split(".")

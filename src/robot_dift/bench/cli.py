@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import argparse
 
-from robot_dift.bench import eval_speed, latency, report, server_load, sim_speed, train_speed
+from robot_dift.bench import eval_speed, latency, report, server_load, sim_speed, student_cost, train_speed
 
-BENCHMARKS = (latency, eval_speed, report, sim_speed, server_load, train_speed)
+BENCHMARKS = (latency, eval_speed, report, sim_speed, server_load, train_speed, student_cost)
 
 
 def register_cli(subparsers: argparse._SubParsersAction) -> None:

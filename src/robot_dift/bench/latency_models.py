@@ -46,6 +46,9 @@ MODELS: dict[str, tuple[str, str]] = {
     "robot_dift_tiny_latents": ("robot_dift", "robot_dift with the fast latent encoder (TAESD design)"),
     "policy_chunk_tiny_latents": ("robot_dift", "policy_chunk with the fast latent encoder"),
     "robot_dift_no_text_cache": ("robot_dift", "robot_dift, text encoders every call"),
+    "robot_dift_s": ("robot_dift_s", "robot-dift-s: VAE + BK-SDM-Small Student to us8 + S2-FPN + readout"),
+    "robot_dift_s_maps": ("robot_dift_s", "robot-dift-s: VAE + small Student to us8 (maps only)"),
+    "robot_dift_s_tiny_latents": ("robot_dift_s", "robot_dift_s with the fast latent encoder (TAESD design)"),
     "robot_dift_autocast": ("naive", "robot_dift, fp32 weights + autocast per call"),
     "robot_dift_naive": ("naive", "whole U-Net + autocast per call + no text cache"),
     "dift_n1": ("dift", "raw DIFT t=261, 1 noise draw (VAE + U-Net to us8)"),
@@ -68,7 +71,10 @@ MODELS: dict[str, tuple[str, str]] = {
     # prefill and Da greedy tokens; a 7B Llama does not fit a 24 GiB CPU in fp32, so the LLM rows hold
     # 1 and 2 decoder layers (real embeddings / lm_head) and `vla_extrapolate` adds the other layers
     "vla_tower_openvla": ("vla", "VLA tower: DINOv2-reg L/14 + SigLIP SO400M/14 @224 + projector (1 image)"),
-    "vla_tower_dift": ("vla", "VLA tower: Robot-DIFT Student to us8 + S2-FPN -> tokens + projector (1 image)"),
+    "vla_tower_dift": (
+        "vla",
+        "VLA tower: Robot-DIFT Student to us8 + S2-FPN -> tokens + projector (1 image)",
+    ),
     "vla_llm_layers1": ("vla", "VLA LLM pass (prefill + 7 greedy tokens), 1 decoder layer"),
     "vla_llm_layers2": ("vla", "VLA LLM pass (prefill + 7 greedy tokens), 2 decoder layers"),
 }
@@ -570,6 +576,49 @@ def _measures_onnx(config, dtype_name, dtype, device, notes) -> list[_Measure]:
     return measures
 
 
+def _measures_robot_dift_s(config, dtype_name, dtype, device, notes) -> list[_Measure]:
+    """robot-dift-s: the same SD parts as the robot_dift rows, the Student pruned as BK-SDM-Small
+    (`robot_dift.backbone.prune`), with the VAE and with the fast latent encoder."""
+    from robot_dift.encoders.robot_dift import RobotDiftEncoder
+
+    tiny = "robot_dift_s_tiny_latents" in config.models
+    encoders, readout_text = _robot_dift_parts(config, dtype, device, notes, tiny_latents=tiny)
+    small = {}
+    for kind, full in encoders.items():
+        small[kind] = RobotDiftEncoder(
+            full.components(full.student.unet),
+            full.config.replace(name="robot-dift-s", student="bk-small", source=None),
+            full.input_size,
+            float(full.student.timestep.detach()),
+            latent_encoder=full.latents if kind == "tiny" else None,
+        )
+        small[kind].__dict__["teacher_unet"] = None  # deployment: no Teacher
+        cast_module(use_sdpa_attention(small[kind].to(device).eval().requires_grad_(False)), dtype)
+    del encoders
+    gc.collect()
+    report = next(iter(small.values())).prune_report
+    notes.append(
+        f"robot-dift-s Student: {report['student_params'] / 1e6:.0f}M of the U-Net's {report['teacher_params'] / 1e6:.0f}M "
+        "parameters (BK-SDM-Small: no mid block, 1 of 2 down / 2 of 3 up layers)"
+    )
+    measures = []
+    for kind, row in (("vae", "robot_dift_s"), ("tiny", "robot_dift_s_tiny_latents")):
+        if kind not in small:
+            continue  # the worker keeps the rows asked for
+        backbone = small[kind]
+        for v, policy in _policies(config, backbone, readout_text, dtype_name, device).items():
+            size = policy.image_size
+            frames = _frames(1, v, size, device)
+            every = (backbone, readout_text, policy.fpn, policy.readout)
+            fn = lambda p=policy, f=frames: p.encode_frames(f, [TASK_TEXT])
+            measures.append(_Measure(row, v, fn, every, v, size))
+            if kind == "vae":
+                images = _unit_images(v, size, device)
+                fn = lambda x=images, v=v, b=backbone: b(x, [TASK_TEXT] * v)
+                measures.append(_Measure("robot_dift_s_maps", v, fn, (backbone,), v, size))
+    return measures
+
+
 def _measures_vit_onnx(config, dtype_name, dtype, device, notes) -> list[_Measure]:
     """The ViT rows in ONNX Runtime (CPU, fp32): each torch encoder of `_measures_vit` exported (build
     time) with the project's exporter, all its maps as one flat output, run by an InferenceSession."""
@@ -718,5 +767,6 @@ _BUILDERS = {
     "resnet": _measures_resnet,
     "onnx": _measures_onnx,
     "vit_onnx": _measures_vit_onnx,
+    "robot_dift_s": _measures_robot_dift_s,
     "vla": _measures_vla,
 }

@@ -28,6 +28,14 @@ but the targets then move with the tiny encoder's error. With the VAE's latents,
 of a Stage I run yields both latents stacked on channels, so the latent cache holds both.
 
     config = RobotDiftConfig(source=SD21, latent_encoder="tiny", latent_encoder_source="runs/taesd")
+
+`robot-dift-s` (`student="bk-small"`): a smaller Student, the Teacher's U-Net with blocks removed as in
+BK-SDM-Small (`robot_dift.backbone.prune`: one (resnet, attention) pair of two per down stage, two of
+three per up stage, no mid block), its kept blocks initialised from the Teacher. Manifold Distillation
+is unchanged - the same heads and loss against the same frozen, full Teacher - over the maps the
+Student has (us1..us10: no `mid`); S2-FPN reads the same us3 / us6 / us8. Built from SD2.1 / the tiny
+teacher, the encoder holds the full U-Net as the Teacher for Stage I; an export holds the small
+Student only (its Stage I is done).
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from robot_dift.backbone.latents import LATENT_ENCODER_DIR, TinyLatentEncoder, load_tiny_autoencoder
+from robot_dift.backbone.prune import is_pruned, prune_unet
 from robot_dift.backbone.sd import SDComponents
 from robot_dift.backbone.student import StudentUNet
 from robot_dift.backbone.unet_maps import validate_map_names
@@ -53,12 +62,13 @@ from robot_dift.hub import resolve_source
 
 STUDENT_WEIGHTS = "student.safetensors"  # the learned timestep (the U-Net is in unet/)
 LATENT_ENCODERS = ("vae", "tiny")
+STUDENTS = ("copy", "bk-small")  # the Teacher's architecture, or BK-SDM-Small block removal
 TEACHER_LATENTS = ("vae", "student")
 
 
 @dataclass(frozen=True)
 class RobotDiftConfig(EncoderConfig):
-    NAMES = ("robot-dift",)
+    NAMES = ("robot-dift", "robot-dift-s")
 
     name: str = "robot-dift"
     timestep_init: float = 261.0  # the Student's learned scalar timestep, initial value
@@ -68,6 +78,7 @@ class RobotDiftConfig(EncoderConfig):
     latent_encoder: Literal["vae", "tiny"] = "vae"  # what makes z0: the SD VAE or the TAESD-style encoder
     latent_encoder_source: str | None = None  # the tiny encoder's folder / hub id (an export carries its own)
     teacher_latents: Literal["vae", "student"] = "vae"  # Stage I: the Teacher's z0 (matters with "tiny")
+    student: Literal["copy", "bk-small"] = "copy"  # the Student's architecture (robot-dift-s: bk-small)
 
     def __post_init__(self):
         super().__post_init__()
@@ -75,6 +86,8 @@ class RobotDiftConfig(EncoderConfig):
             validate_map_names(self.maps)
         if self.latent_encoder not in LATENT_ENCODERS:
             raise ValueError(f"latent_encoder={self.latent_encoder!r}; allowed: {', '.join(LATENT_ENCODERS)}")
+        if self.student not in STUDENTS:
+            raise ValueError(f"student={self.student!r}; allowed: {', '.join(STUDENTS)}")
         if self.teacher_latents not in TEACHER_LATENTS:
             raise ValueError(
                 f"teacher_latents={self.teacher_latents!r}; allowed: {', '.join(TEACHER_LATENTS)}"
@@ -98,6 +111,9 @@ class RobotDiftEncoder(LatentDiffusionEncoder):
         timestep: float | None = None,
         latent_encoder: TinyLatentEncoder | None = None,
     ):
+        """`components.unet` is the Student's starting point: with student="copy" it becomes the
+        Student; with "bk-small" it is either the full Teacher U-Net (SD2.1, the tiny teacher: it is
+        pruned into the Student and kept as Stage I's Teacher) or an exported small Student."""
         if (latent_encoder is not None) != (config.latent_encoder == "tiny"):
             raise ValueError(
                 f"latent_encoder={config.latent_encoder!r} "
@@ -108,8 +124,19 @@ class RobotDiftEncoder(LatentDiffusionEncoder):
         self.teacher_inputs = (
             False  # Stage I with teacher_latents="vae": z0 of both encoders (make_distiller)
         )
+        unet, teacher, self.prune_report = components.unet, None, None
+        if config.student == "bk-small" and not is_pruned(unet):
+            teacher = unet.requires_grad_(False).eval()  # the full Teacher, frozen
+            unet, self.prune_report = prune_unet(unet)  # kept blocks start from the Teacher's weights
+        # not a submodule: the encoder's weights, exports and checkpoints hold the Student only; Stage I's
+        # distiller registers the Teacher as its own (make_distiller)
+        self.__dict__["teacher_unet"] = teacher
+        if config.student == "copy" and is_pruned(unet):
+            raise ValueError(
+                "this source holds a pruned (bk-small) Student U-Net: load it as encoder 'robot-dift-s'"
+            )
         self.student = StudentUNet(
-            components.unet,
+            unet,
             config.timestep_init if timestep is None else timestep,
             config.learn_timestep,
             config.early_stop,
@@ -216,6 +243,20 @@ class RobotDiftEncoder(LatentDiffusionEncoder):
 
         With the tiny encoder and teacher_latents="vae", the input stage from now on also yields the
         VAE's latents, which the Teacher reads (`EncoderOutput.inputs`)."""
+        if self.config.student == "bk-small":
+            if self.teacher_unet is None:
+                raise ValueError(
+                    "robot-dift-s: Stage I distils the small Student from the full Teacher U-Net; build it from "
+                    "SD2.1 / the tiny teacher (its source), not from an export whose Stage I is done"
+                )
+            missing = [m for m in config.maps if m not in self.student.map_channels()]
+            if missing:
+                raise ValueError(
+                    f"robot-dift-s has no map(s) {missing} (BK-SDM-Small removes the mid block); align "
+                    f"{', '.join(self.student.map_channels())}"
+                )
         if self.config.latent_encoder == "tiny" and self.config.teacher_latents == "vae":
             self.teacher_inputs = True
+        if self.teacher_unet is not None:  # the full Teacher beside the small Student
+            return ManifoldDistillation(self.teacher_unet, self.scheduler, config)
         return ManifoldDistillation.from_student(self.student.unet, self.scheduler, config)
