@@ -61,7 +61,7 @@ def print_plan(plan: GridPlan, lanes: int, assume_done: frozenset[str] = frozens
     print(f"  arms ({len(spec.arms)}): {', '.join(a.name for a in spec.arms)}; reference: {spec.reference}")
     print(f"  tasks ({len(spec.target_tasks)}): {', '.join(spec.target_tasks)}")
     print(f"  seeds: {list(spec.seeds)}; {spec.eval.episodes} episodes per (arm, task, seed)")
-    for kind in ("demos", "teacher", "dino", "latent", "train", "eval"):
+    for kind in ("demos", "teacher", "dino", "latent", "train", "vla", "eval"):
         if kinds[kind]:
             est = sum(j.estimate_s for j in pending if j.kind == kind)
             print(f"  {kind:<8} {kinds[kind]:>4} jobs, {todo[kind]:>4} to run  ~{est / 60:7.1f} lane-min")

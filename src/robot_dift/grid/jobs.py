@@ -14,6 +14,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from robot_dift.grid.vla_jobs import run_vla
+
 
 def run_demos(params: dict[str, Any], out: Path) -> None:
     # lazy: one process per job, which loads only its own kind's stack
@@ -151,6 +153,7 @@ RUNNERS = {
     "latent": run_latent,
     "train": run_train,
     "eval": run_eval,
+    "vla": run_vla,  # robot_dift.grid.vla_jobs
 }
 
 

@@ -34,6 +34,7 @@ from typing import Any
 from robot_dift.backbone.latents import LATENT_ENCODER_DIR
 from robot_dift.encoders import get_spec
 from robot_dift.grid.spec import Arm, GridSpec
+from robot_dift.grid.vla_jobs import VLA_KIND, vla_estimate_s, vla_job_params
 from robot_dift.train.config import DataConfig
 
 # noise draws cached per frame (stochastic encoders)
@@ -77,6 +78,8 @@ class Job:
             return self.out(root) / LATENT_ENCODER_DIR
         if self.kind == "train":
             return self.out(root) / ("backbone_ema" if self.params["export"] == "backbone" else "policy")
+        if self.kind == VLA_KIND:
+            return self.out(root) / "policy"
         return None
 
     def done(self, root: Path) -> bool:
@@ -91,6 +94,8 @@ class Job:
             return (out / "distill_report.json").is_file()  # written after the encoder's export
         if self.kind == "train":
             return (out / ("backbone_ema" if self.params["export"] == "backbone" else "policy")).is_dir()
+        if self.kind == VLA_KIND:
+            return (out / "policy" / "vla_config.json").is_file()
         if self.kind == "eval":
             results = out / "results.json"
             if not results.is_file():
@@ -384,6 +389,19 @@ class GridPlan(_PlanViews):
             train = self._stage1_job(
                 arm, seed, self.demos["target"], f"train/{arm.name}/seed{seed}", target, True
             )
+        elif arm.training == VLA_KIND:  # robot_dift.grid.vla_jobs
+            source, src_deps = self._encoder_source(arm)
+            if arm.stage1 != "none":
+                s1 = self._stage1_job(
+                    arm, seed, self.demos["pretrain"], f"stage1/{stage1_key(arm)}/seed{seed}",
+                    self.demos_job("pretrain"), False,
+                )  # fmt: skip
+                source, src_deps = str(self.path(s1.name) / "backbone_ema"), (s1.name,)
+            params = vla_job_params(self, arm, seed, source)
+            key = params | {"overrides": {**params["overrides"], "run.seed": None}}
+            name = f"train/{arm.name}-{self._hash(key)}/seed{seed}"
+            deps = (*target, *src_deps)
+            train = self._add(Job(name, VLA_KIND, params, deps=deps, estimate_s=vla_estimate_s(self)))
         else:
             deps: tuple[str, ...] = target
             source, src_deps = self._encoder_source(arm)

@@ -283,7 +283,7 @@ def has_partial_work(job: Job, root: Path) -> bool:
     if job.kind == "eval":
         episodes = out / RECORDS
         return episodes.is_file() and episodes.stat().st_size > 0
-    if job.kind in ("train", "latent"):
+    if job.kind in ("train", "latent", "vla"):
         return bool(checkpoint_dirs(out))
     if job.kind in ("teacher", "dino"):
         work = work_dir_of(out)

@@ -49,7 +49,7 @@ from robot_dift.readout.build import READOUT_KINDS
 from robot_dift.sim.suites import check_task, get_suite
 
 STAGE1_MODES = ("none", "anneal", "constant", "no-align")
-TRAININGS = ("stage2", "finetune")
+TRAININGS = ("stage2", "finetune", "vla")  # vla: robot_dift.grid.vla_jobs
 SPECS_DIR = Path(__file__).parent / "specs"
 
 
@@ -86,6 +86,7 @@ class Arm:
     training: str = "stage2"
     encoder_options: dict[str, Any] = field(default_factory=dict)
     description: str = ""
+    tower: tuple[str, ...] = ()  # training "vla": further tower parts "encoder[@source][:map]"
 
     def check(self, where: str) -> None:
         if self.encoder not in ENCODERS:
@@ -121,6 +122,8 @@ class Arm:
             )
         if self.training not in TRAININGS:
             raise SpecError(f"{where}.training: {self.training!r}; allowed: {', '.join(TRAININGS)}")
+        if self.tower and self.training != "vla":
+            raise SpecError(f'{where}.tower: tower parts are for training = "vla"; got {self.training!r}')
         if self.training == "finetune" and not spec.stage1:
             raise SpecError(
                 f"{where}.training: direct fine-tuning trains an encoder with a Teacher; {self.encoder!r} has none"
@@ -218,6 +221,11 @@ class Budgets:
     policy_lr: float = 1e-3
     noise_samples: int = 4
     ddim_steps: int = 8
+    # training = "vla" arms (robot_dift.grid.vla_jobs): OpenVLA's LoRA recipe at CPU scale
+    vla_steps: int = 300
+    vla_batch: int = 16
+    vla_lr: float = 5e-4
+    vla_mode: str = "lora"
 
     def __post_init__(self):
         _none_or_positive(self, ("finetune_steps",), "integer", True)
@@ -332,7 +340,7 @@ def parse_spec(data: dict, where: str = "spec") -> GridSpec:
         w = f"{where}.arms[{i}]"
         if "name" not in raw or "encoder" not in raw:
             raise SpecError(f"{w}: an arm needs 'name' and 'encoder'")
-        arm = _build(Arm, w, _tuple_fields(dict(raw), ("maps",)))
+        arm = _build(Arm, w, _tuple_fields(dict(raw), ("maps", "tower")))
         arm.check(f"{w} ({arm.name})")
         arms.append(arm)
     names = [a.name for a in arms]

@@ -102,6 +102,26 @@ def build_language_model(config: VLAConfig, tokenizer=None):
     return model, tokenizer, base_vocab
 
 
+@torch.no_grad()
+def greedy_decode(language_model, inputs: dict[str, torch.Tensor], n_tokens: int) -> torch.Tensor:
+    """Greedy decoding of `n_tokens` ids after (left-padded) `inputs` (inputs_embeds, attention_mask,
+    position_ids), with the KV cache: one prefill, then one token per step -> (B, n_tokens) ids."""
+    mask, pos = inputs["attention_mask"], inputs["position_ids"]
+    out = language_model(**inputs, use_cache=True, logits_to_keep=1)
+    chosen = []
+    for step in range(n_tokens):
+        nxt = out.logits[:, -1].argmax(-1)  # (B,)
+        chosen.append(nxt)
+        if step == n_tokens - 1:
+            break
+        mask = torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1)
+        pos = pos[:, -1:] + 1
+        out = language_model(
+            input_ids=nxt[:, None], attention_mask=mask, position_ids=pos, cache=out.cache, use_cache=True
+        )
+    return torch.stack(chosen, dim=1)  # (B, n_tokens)
+
+
 class VLAPolicy(nn.Module):
     """Implements `robot_dift.policy.interface.VisuomotorPolicy`: one camera, To = H = Ta = 1."""
 
@@ -313,24 +333,7 @@ class VLAPolicy(nn.Module):
         """Greedy decoding of Da tokens for B rows at once (left-padded, KV cache) -> (B, Da) ids."""
         patches = self.patch_embeddings(images01, tasks, generator)
         inputs = self.assemble(patches, self.prompt_ids(tasks), left_pad=True)
-        mask, pos = inputs["attention_mask"], inputs["position_ids"]
-        out = self.language_model(**inputs, use_cache=True, logits_to_keep=1)
-        chosen = []
-        for step in range(self.action_dim):
-            nxt = out.logits[:, -1].argmax(-1)  # (B,)
-            chosen.append(nxt)
-            if step == self.action_dim - 1:
-                break
-            mask = torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1)
-            pos = pos[:, -1:] + 1
-            out = self.language_model(
-                input_ids=nxt[:, None],
-                attention_mask=mask,
-                position_ids=pos,
-                cache=out.cache,
-                use_cache=True,
-            )
-        return torch.stack(chosen, dim=1)  # (B, Da)
+        return greedy_decode(self.language_model, inputs, self.action_dim)
 
     @torch.no_grad()
     def predict_trajectory(self, obs: Mapping[str, Any], generator=None) -> torch.Tensor:
