@@ -146,6 +146,18 @@ def test_sbatch_parameters_and_the_command_line_errors(tmp_path, monkeypatch):
         require_slurm()
 
 
+def test_a_signalled_job_requeues_the_same_command(tmp_path):
+    """On Slurm's signal (time limit near, preemption) submitit requeues what `checkpoint` returns: the
+    same command, which continues from its own checkpoints on disk."""
+    from robot_dift.launch.submit import TaskCommand
+
+    task = TaskCommand(command=["true"], cwd=str(tmp_path), log=str(tmp_path / "x.log"), label="x")
+    again = task.checkpoint()
+    assert again.function is task and again.args == () and again.kwargs == {}
+    rank1 = task._log_path(1)
+    assert rank1 == tmp_path / "x.task1.log" and task._log_path(0) == tmp_path / "x.log"
+
+
 def test_local_status_lists_every_job(tmp_path, capsys):
     from robot_dift.cli import main
 
@@ -251,6 +263,7 @@ def tiny_roots(tmp_path_factory):
 
 
 @pytest.mark.slurm
+@pytest.mark.xdist_group(name="slurm")  # one worker: one cluster, one shared grid root
 def test_tiny_grid_on_slurm_equals_the_local_executor(tiny_roots):
     local, slurm = tiny_roots["local"], tiny_roots["slurm"]
     assert tiny_roots["seen"] & {"queued", "running"}  # --status showed it on the way
@@ -284,6 +297,7 @@ def _corrupt_checkpoint(out: Path) -> None:
 
 
 @pytest.mark.slurm
+@pytest.mark.xdist_group(name="slurm")  # one worker: one cluster, one shared grid root
 def test_a_failed_job_is_reported_its_dependents_cancelled_its_siblings_run(tiny_roots):
     slurm = tiny_roots["slurm"]
     spec = write_spec(slurm.parent / "seed2.toml", _spec(name="slurm-seed2", seeds=[2]))
@@ -305,18 +319,20 @@ def test_a_failed_job_is_reported_its_dependents_cancelled_its_siblings_run(tiny
 
 
 @pytest.mark.slurm
-def test_a_stage2_job_cancelled_with_scancel_resumes_bit_exact(tiny_roots, tmp_path):
+@pytest.mark.xdist_group(name="slurm")  # one worker: one cluster, one shared grid root
+def test_a_requeued_stage2_job_resumes_by_itself_and_a_cancelled_one_on_rerun_bit_exact(tiny_roots, tmp_path):
     from robot_dift.grid.runner import weights_sha256
 
     slurm = tiny_roots["slurm"]
     data = _spec(name="slurm-resume", seeds=[3], arms=BASE["arms"][:1])
     data["budgets"] = {
         **data["budgets"],
-        "stage2_steps": 260,
-    }  # checkpoints at 250 (the grid's save_every) and 260
+        "stage2_steps": 500,
+    }  # checkpoints at 250 (the grid's save_every), 500
     spec = write_spec(slurm.parent / "resume.toml", data)
     plan = GridPlan(parse_spec(data), slurm)
     train = next(j for j in plan.jobs.values() if j.kind == "train")
+    log = slurm / "logs" / f"{train.name.replace('/', '__')}.log"
     _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm", "--detach")
     job_id = _records(slurm)[train.name]["ids"][-1]
     # the same job uninterrupted, outside the grid and Slurm, on the other core meanwhile
@@ -326,34 +342,39 @@ def test_a_stage2_job_cancelled_with_scancel_resumes_bit_exact(tiny_roots, tmp_p
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "robot_dift.grid.jobs", str(tmp_path / "job.json")]
     reference = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    _wait(
-        lambda: (train.out(slurm) / "checkpoints" / "step_00000250").is_dir(), 600, "the step-250 checkpoint"
-    )
+    step250 = train.out(slurm) / "checkpoints" / "step_00000250"
+    _wait(step250.is_dir, 900, "the step-250 checkpoint")
+    # preempted: Slurm requeues it (same id) and it continues from its checkpoint by itself
+    subprocess.run(["scontrol", "requeue", job_id], check=True, capture_output=True)
+    _wait(lambda: "resumed from" in log.read_text(), 600, "the requeued job to resume")
+    text = log.read_text()
+    assert f"(slurm job {job_id} on " in text and "restart 1)" in text and "at step 250" in text
+    assert _records(slurm)[train.name]["ids"] == [job_id]  # nothing submitted again
+    # cancelled: the re-run submits it again and it continues from its checkpoint
     subprocess.run(["scancel", job_id], check=True)
-    _wait(
-        lambda: (
-            job_id
-            not in subprocess.run(["squeue", "-h", "-o", "%i"], capture_output=True, text=True).stdout.split()
-        ),
-        120,
-        "the cancel",
-    )
+    _wait(lambda: job_id not in _squeue_ids(), 120, "the cancel")
     assert not train.done(slurm)
     status = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
     assert " cancelled " in next(line for line in status.splitlines() if line.startswith(train.name))
     _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm")  # the re-run resumes it
     ids = _records(slurm)[train.name]["ids"]
     assert len(ids) == 2 and ids[0] == job_id
-    log = (slurm / "logs" / f"{train.name.replace('/', '__')}.log").read_text()
-    assert f"slurm job {ids[1]} " in log and "resumed from" in log and "step 250" in log
+    text = log.read_text()
+    assert f"(slurm job {ids[1]} on " in text and text.count("resumed from") == 2
     _, err = reference.communicate(timeout=900)
     assert reference.returncode == 0, err[-3000:]
-    assert weights_sha256(tmp_path / "uninterrupted" / "policy") == weights_sha256(
-        train.out(slurm) / "policy"
-    )
+    got = weights_sha256(train.out(slurm) / "policy")
+    assert weights_sha256(tmp_path / "uninterrupted" / "policy") == got  # bit for bit
+
+
+def _squeue_ids() -> list[str]:
+    return subprocess.run(
+        ["squeue", "-h", "-o", "%i"], capture_output=True, text=True, check=True
+    ).stdout.split()
 
 
 @pytest.mark.slurm
+@pytest.mark.xdist_group(name="slurm")  # one worker: one cluster, one shared grid root
 def test_cancel_stops_the_grids_queued_and_running_jobs(tiny_roots):
     slurm = tiny_roots["slurm"]
     data = _spec(name="slurm-cancel", seeds=[4])
@@ -363,17 +384,14 @@ def test_cancel_stops_the_grids_queued_and_running_jobs(tiny_roots):
     ids = [r["ids"][-1] for n, r in _records(slurm).items() if "/seed4" in n]
     out = _grid("--spec", str(spec), "--out", str(slurm), "--cancel").stdout
     assert "cancelled 4 job(s)" in out
-    _wait(
-        lambda: (
-            not set(ids)
-            & set(subprocess.run(["squeue", "-h", "-o", "%i"], capture_output=True, text=True).stdout.split())
-        ),
-        60,
-        "the jobs to leave the queue",
-    )
+    _wait(lambda: not set(ids) & set(_squeue_ids()), 60, "the jobs to leave the queue")
+    status = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
+    rows = [line for line in status.splitlines() if "/seed4" in line]
+    assert len(rows) == 4 and all(" cancelled " in r or " blocked " in r for r in rows), rows
 
 
 @pytest.mark.slurm
+@pytest.mark.xdist_group(name="slurm")  # one worker: one cluster, one shared grid root
 def test_two_task_gloo_training_through_srun_equals_two_process_accelerate(tmp_path):
     """`robot-dift submit --tasks-per-node 2`: 2 Slurm tasks, each with the distributed environment from
     Slurm's, against `accelerate launch --multi_gpu --num_processes 2` (tests/test_train.py's run)."""

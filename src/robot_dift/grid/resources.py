@@ -24,8 +24,9 @@ import dataclasses
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-# the job kinds a spec may give resources for; a training job is stage1, stage2 or finetune
-RESOURCE_KINDS = ("demos", "teacher", "dino", "latent", "stage1", "stage2", "finetune", "eval")
+# the job kinds a spec may give resources for; a training job is stage1, stage2 or finetune (vla: the
+# VLA arms' training jobs)
+RESOURCE_KINDS = ("demos", "teacher", "dino", "latent", "stage1", "stage2", "finetune", "vla", "eval")
 TRAIN_KINDS = ("stage1", "stage2", "finetune")
 
 
