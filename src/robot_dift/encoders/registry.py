@@ -24,6 +24,7 @@ import torch
 
 from robot_dift.backbone.sd import SD21_UNET_CONFIG
 from robot_dift.backbone.unet_maps import UNetFeatureExtractor
+from robot_dift.constants import UNET_MAP_NAMES
 from robot_dift.encoders.base import READOUTS, Encoder, EncoderConfig, read_encoder_json
 from robot_dift.encoders.dift import DiftConfig, DiftEncoder
 from robot_dift.encoders.reference import BlindConfig, BlindEncoder, FrozenRandomConfig, FrozenRandomEncoder
@@ -69,6 +70,8 @@ class EncoderSpec:
     notes: str = ""
     channels: Callable[[], dict[str, int]] | None = field(default=None, compare=False)
     labeller: Callable[[EncoderConfig], str] | None = field(default=None, compare=False)  # name for a config
+    # the maps Stage I aligns (K) for a config; None: the 11 decoder maps mid, us1..us10
+    align_maps: Callable[[EncoderConfig], tuple[str, ...]] | None = field(default=None, compare=False)
 
     def __post_init__(self):
         bad = [r for r in self.readouts if r not in READOUTS]
@@ -89,6 +92,15 @@ def _sd_channels() -> dict[str, int]:
 
     with torch.device("meta"):
         return UNetFeatureExtractor(UNet2DConditionModel(**SD21_UNET_CONFIG)).map_channels()
+
+
+def _sd_small_channels() -> dict[str, int]:
+    from diffusers import UNet2DConditionModel  # lazy: heavy dependency (diffusers)
+
+    from robot_dift.backbone.prune import pruned_config
+
+    with torch.device("meta"):
+        return UNetFeatureExtractor(UNet2DConditionModel(**pruned_config(SD21_UNET_CONFIG))).map_channels()
 
 
 def _vit_channels(name: str) -> Callable[[], dict[str, int]]:
@@ -116,6 +128,22 @@ ENCODERS: dict[str, EncoderSpec] = {
             reference="this paper (Manifold Distillation of SD2.1)",
             notes="source: SD2.1 / the tiny teacher (Stage I starts from it) or a Stage I export",
             channels=_sd_channels,
+        ),
+        EncoderSpec(
+            "robot-dift-s",
+            "Robot-DIFT-S",
+            "DROID-adapted",
+            RobotDiftEncoder,
+            RobotDiftConfig,
+            input_follows_frames=True,
+            paper={"source": SD21, "input_size": 256, "student": "bk-small"},
+            tiny={"input_size": 64, "student": "bk-small"},
+            stage1=True,
+            needs_sd_source=True,
+            reference="this project: Robot-DIFT with a BK-SDM-Small Student (Kim et al. 2023 block removal)",
+            notes="source: SD2.1 / the tiny teacher (pruned into the Student, kept as the Teacher) or an export",
+            channels=_sd_small_channels,
+            align_maps=lambda config: tuple(m for m in UNET_MAP_NAMES if m != "mid"),  # no mid block
         ),
         EncoderSpec(
             "dift",
