@@ -184,7 +184,9 @@ def _slurm_up() -> None:
 def _grid(*args, check: int | None = 0) -> subprocess.CompletedProcess:
     """`robot-dift grid ...` as its own process (a user's command; the follower polls every 5 s)."""
     cmd = [sys.executable, "-m", "robot_dift.cli", "grid", *args]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    res = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=3600
+    )  # a guard: minutes on an idle machine
     if check is not None:
         assert res.returncode == check, res.stdout[-3000:] + res.stderr[-3000:]
     return res
@@ -248,7 +250,7 @@ def tiny_roots(tmp_path_factory):
         seen.update(line.split()[1] for line in out.splitlines()[1:-1])
         return "9 done" in out.splitlines()[-1] and out
 
-    status = _wait(finished, 900, "the detached grid to finish", poll_s=3.0)
+    status = _wait(finished, 3600, "the detached grid to finish", poll_s=3.0)
     slurm_s = time.perf_counter() - t0
     return {
         "spec": spec,
@@ -320,21 +322,24 @@ def test_a_failed_job_is_reported_its_dependents_cancelled_its_siblings_run(tiny
 
 @pytest.mark.slurm
 @pytest.mark.xdist_group(name="slurm")  # one worker: one cluster, one shared grid root
-def test_a_requeued_stage2_job_resumes_by_itself_and_a_cancelled_one_on_rerun_bit_exact(tiny_roots, tmp_path):
+def test_a_requeued_stage2_job_resumes_by_itself_and_a_cancelled_one_on_rerun_bit_exact(tmp_path):
     from robot_dift.grid.runner import weights_sha256
 
-    slurm = tiny_roots["slurm"]
+    _slurm_up()
+    slurm = tmp_path / "root"
     data = _spec(name="slurm-resume", seeds=[3], arms=BASE["arms"][:1])
     data["budgets"] = {
         **data["budgets"],
         "stage2_steps": 500,
     }  # checkpoints at 250 (the grid's save_every), 500
-    spec = write_spec(slurm.parent / "resume.toml", data)
+    spec = write_spec(tmp_path / "resume.toml", data)
     plan = GridPlan(parse_spec(data), slurm)
     train = next(j for j in plan.jobs.values() if j.kind == "train")
+    demos = next(j for j in plan.jobs.values() if j.kind == "demos")
     log = slurm / "logs" / f"{train.name.replace('/', '__')}.log"
     _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm", "--detach")
     job_id = _records(slurm)[train.name]["ids"][-1]
+    _wait(lambda: demos.done(slurm), 1800, "the demonstrations")
     # the same job uninterrupted, outside the grid and Slurm, on the other core meanwhile
     job = json.loads((slurm / "jobs" / f"{train.name.replace('/', '__')}.json").read_text())
     job["out"] = str(tmp_path / "uninterrupted")
@@ -343,9 +348,14 @@ def test_a_requeued_stage2_job_resumes_by_itself_and_a_cancelled_one_on_rerun_bi
     cmd = [sys.executable, "-m", "robot_dift.grid.jobs", str(tmp_path / "job.json")]
     reference = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     step250 = train.out(slurm) / "checkpoints" / "step_00000250"
-    _wait(step250.is_dir, 900, "the step-250 checkpoint")
+    _wait(step250.is_dir, 1800, "the step-250 checkpoint")
     # preempted: Slurm requeues it (same id) and it continues from its checkpoint by itself
     subprocess.run(["scontrol", "requeue", job_id], check=True, capture_output=True)
+    _wait(lambda: job_id in _squeue_ids(), 60, "the requeued job to be queued")
+    # Slurm holds a requeued job about 2 min (BeginTime) before it may start again: not the test's point
+    subprocess.run(
+        ["scontrol", "update", f"jobid={job_id}", "StartTime=now"], check=True, capture_output=True
+    )
     _wait(lambda: "resumed from" in log.read_text(), 600, "the requeued job to resume")
     text = log.read_text()
     assert f"(slurm job {job_id} on " in text and "restart 1)" in text and "at step 250" in text
@@ -361,7 +371,7 @@ def test_a_requeued_stage2_job_resumes_by_itself_and_a_cancelled_one_on_rerun_bi
     assert len(ids) == 2 and ids[0] == job_id
     text = log.read_text()
     assert f"(slurm job {ids[1]} on " in text and text.count("resumed from") == 2
-    _, err = reference.communicate(timeout=900)
+    _, err = reference.communicate(timeout=3600)
     assert reference.returncode == 0, err[-3000:]
     got = weights_sha256(train.out(slurm) / "policy")
     assert weights_sha256(tmp_path / "uninterrupted" / "policy") == got  # bit for bit
@@ -375,19 +385,20 @@ def _squeue_ids() -> list[str]:
 
 @pytest.mark.slurm
 @pytest.mark.xdist_group(name="slurm")  # one worker: one cluster, one shared grid root
-def test_cancel_stops_the_grids_queued_and_running_jobs(tiny_roots):
-    slurm = tiny_roots["slurm"]
+def test_cancel_stops_the_grids_queued_and_running_jobs(tmp_path):
+    _slurm_up()
+    slurm = tmp_path / "root"
     data = _spec(name="slurm-cancel", seeds=[4])
-    spec = write_spec(slurm.parent / "cancel.toml", data)
+    spec = write_spec(tmp_path / "cancel.toml", data)
     first = _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm", "--detach").stdout
-    assert "submitted 4 job(s)" in first  # two trainings, two evaluations (the demos are done)
-    ids = [r["ids"][-1] for n, r in _records(slurm).items() if "/seed4" in n]
+    assert "submitted 5 job(s)" in first  # the demos, two trainings, two evaluations
+    ids = [r["ids"][-1] for r in _records(slurm).values()]
     out = _grid("--spec", str(spec), "--out", str(slurm), "--cancel").stdout
-    assert "cancelled 4 job(s)" in out
+    assert "cancelled 5 job(s)" in out
     _wait(lambda: not set(ids) & set(_squeue_ids()), 60, "the jobs to leave the queue")
     status = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
-    rows = [line for line in status.splitlines() if "/seed4" in line]
-    assert len(rows) == 4 and all(" cancelled " in r or " blocked " in r for r in rows), rows
+    rows = status.splitlines()[1:-1]
+    assert len(rows) == 5 and all(" cancelled " in r or " blocked " in r for r in rows), rows
 
 
 @pytest.mark.slurm
