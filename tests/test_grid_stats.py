@@ -264,8 +264,11 @@ def test_the_committed_run_re_reports_with_the_same_counts(tmp_path, name):
     restore_cells(plan, ARCHIVE)
     new = collect(plan, resamples=200)
     committed = json.loads((RUN / name / "results.json").read_text())
-    assert new["cells"] == committed["cells"] and new["arm_task"] == committed["arm_task"]
-    assert not new["missing_cells"]
+    ran = set(committed["arms"])
+    assert [c for c in new["cells"] if c["arm"] in ran] == committed["cells"]
+    assert [r for r in new["arm_task"] if r["arm"] in ran] == committed["arm_task"]
+    # every arm of the committed report is complete (an arm a spec has gained since has no cells yet)
+    assert not [m for m in new["missing_cells"] if m["arm"] in committed["arms"]]
     for arm, a in committed["arms"].items():
         b = new["arms"][arm]
         assert (a["average"], a["seed_averages"]) == (b["average"], b["seed_averages"])
