@@ -11,8 +11,9 @@ true by the state it describes, judged by LIBERO's own predicate (`_eval_predica
   range where the predicate holds (found by a sweep of the joint's range);
 * `In A region`: A is placed at the region site's centre (spread along the site's x extent
   when several objects go into one region), at rest;
-* `On A B`: A is dropped from just above B (an object, or a site such as a stove's cook region)
-  and the physics runs with the arm holding still until the predicate holds (it needs contact).
+* `On A B`: A is dropped from just above B (an object, or a site such as a stove's cook region;
+  several objects on one site spread along its diagonal) and the physics runs with the arm
+  holding still until the predicate holds (it needs contact).
 
 LIBERO-10's goals use only these predicates; another one is an error naming it.
 """
@@ -112,14 +113,16 @@ def reach_goal(env) -> None:
         centre = _target_position(inner, target)
         if target in inner.object_sites_dict:
             size = np.abs(np.asarray(inner.object_sites_dict[target].size, dtype=np.float64))
-            half_x, top = size[0], centre[2] + size[2]
+            half_xy, top = size[:2], centre[2] + size[2]
         else:
-            half_x, top = 0.0, centre[2]
+            half_xy, top = np.zeros(2), centre[2]
         for k, name in enumerate(objects):
             body = _target_position(inner, name)
             rest_height = body[2] - _table_height(inner)  # the object's origin above the surface it rests on
-            offset = (k - (len(objects) - 1) / 2) * half_x * 0.9
-            _place(inner, name, np.array([centre[0] + offset, centre[1], top + rest_height + 0.03]))
+            # several objects on one site: spread along its diagonal, as far apart as it allows
+            t = 0.0 if len(objects) == 1 else 2 * k / (len(objects) - 1) - 1
+            xy = centre[:2] + t * 0.8 * half_xy
+            _place(inner, name, np.array([xy[0], xy[1], top + rest_height + 0.03]))
     env.set_render(False)
     for _ in range(SETTLE_LIMIT):
         env.step(NOOP_ACTION)
