@@ -20,9 +20,48 @@ _spec.loader.exec_module(netguard)
 # marked `heavy`. Heavy = an end-to-end path (build, train, export, evaluate, serve a tiny policy, a
 # real subprocess) that costs seconds to tens of seconds, whose parts the fast tier checks one by
 # one. Tests can carry @pytest.mark.heavy themselves; these node-id prefixes (chosen from
-# `--durations`, see docs/measured/test_suite.md) mark the rest. A whole module listed here is not
+# measured durations, docs/measured/test_suite.md) mark the rest. A whole module listed here is not
 # even imported by --fast.
-HEAVY = ()
+HEAVY = (
+    # whole modules: each test drives a path end to end (MetaWorld episodes, training runs, ONNX
+    # export, subprocess commands, servers with real policies)
+    "tests/test_bench_eval.py",
+    "tests/test_demos.py",
+    "tests/test_diagnose_groundtruth.py",
+    "tests/test_diagnose_kinds.py",
+    "tests/test_encoders_pipeline.py",
+    "tests/test_eval_rollout.py",
+    "tests/test_export_onnx.py",
+    "tests/test_latent_tiny.py",
+    "tests/test_meta_device.py",
+    "tests/test_quickstart.py",
+    "tests/test_serve_cli.py",
+    "tests/test_serve_metaworld.py",
+    "tests/test_sim_speed.py",
+    "tests/test_teacher_phases.py",
+    "tests/test_train.py",
+    # single tests of 3 s and more (under load ~20) in modules whose other tests are fast
+    "tests/test_backbone_io.py::test_extract_cli",
+    "tests/test_backbone_io.py::test_extract_gives_byte_identical_files",
+    "tests/test_backbone_io.py::test_save_pretrained_folder_loads_through_the_paper_path",
+    "tests/test_bench_latency.py::test_worker_measures_the_requested_rows_inline",
+    "tests/test_bench_latency.py::test_config_validation_and_jobs",
+    "tests/test_bench_report.py::test_report_joins_every_source_by_policy",
+    "tests/test_bench_report.py::test_report_errors_and_cli",
+    "tests/test_cli_errors.py::test_a_real_process_prints_what_the_in_process_run_prints",
+    "tests/test_diagnose_grid.py::test_every_grid_backbone_runs_through_the_cli",
+    "tests/test_encoders_registry.py::test_bf16_weights_take_fp32_images",
+    "tests/test_inference.py::test_bf16_error_of_features_and_actions_is_bounded",
+    "tests/test_inference.py::test_session_equals_predict_trajectory",
+    "tests/test_serve_access.py::test_cli_reads_the_key_file_and_refuses_a_bad_one",
+    "tests/test_serve_batching.py::test_batched_serving_gives_each_robot_its_unbatched_actions",
+    "tests/test_serve_fuzz.py::test_fuzz_thousands_of_messages_then_a_valid_request_is_served",
+    "tests/test_serve_limits.py::test_hostile_in_limit_messages_stall_no_other_client_and_grow_no_memory",
+    "tests/test_serve_load.py::test_tiny_policy_is_served_through_the_deployed_path",
+    "tests/test_serve_load.py::test_dummy_run_compares_batched_with_unbatched",
+    "tests/test_sim_env.py::test_reset_frame_shows_the_new_layout",
+    "tests/test_teacher_pretrain.py::test_interrupted_run_resumes_and_continues_to_more_steps",
+)
 
 
 def pytest_addoption(parser):
@@ -105,6 +144,15 @@ def pytest_runtest_teardown(item, nextitem):
             "this machine; a test that needs the network is marked @pytest.mark.network",
             pytrace=False,
         )
+
+
+def pytest_runtest_logreport(report):
+    # ROBOT_DIFT_TEST_TIMES=FILE: each phase's seconds as it ends (an interrupted run still tells
+    # where its time went; --durations prints only at the end)
+    path = os.environ.get("ROBOT_DIFT_TEST_TIMES")
+    if path and not os.environ.get("PYTEST_XDIST_WORKER"):
+        with open(path, "a") as f:
+            f.write(f"{report.duration:.2f}\t{report.when}\t{report.outcome}\t{report.nodeid}\n")
 
 
 @pytest.fixture(autouse=True)
