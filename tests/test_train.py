@@ -256,7 +256,7 @@ def test_robot_dino_stage1_trains_the_student_heads_readout_and_policy_only(demo
 
 
 def test_no_alignment_runs_no_teacher(demo_file, tmp_path):
-    cfg = _cfg(demo_file, tmp_path / "na", overrides={"run.steps": 1, "distill.lambda_mode": "none"})
+    cfg = _cfg(demo_file, tmp_path / "na", overrides={"run.steps": 1, "distill.lambda_mode": "no-align"})
     from robot_dift.train.stages import TrainJob
 
     job = TrainJob(cfg, progress=False)

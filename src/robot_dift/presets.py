@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from robot_dift.backbone.sd import cache_dir, tiny_random_folder  # noqa: F401  (re-exported)
-from robot_dift.config import apply_overrides
+from robot_dift.config import Config, apply_overrides, set_frozen
 from robot_dift.distill.manifold import DistillConfig
 from robot_dift.encoders import EncoderConfig, export_config, export_extras, get_spec
 from robot_dift.policy.head import HeadConfig
@@ -156,7 +156,11 @@ def resolve_encoder(
 
 def align_maps(encoder: EncoderConfig) -> tuple[str, ...]:
     """The maps Stage I aligns (K): Robot-DIFT the 11 decoder maps mid, us1..us10; Robot-DINO every
-    transformer block (its depth read from the weights' config.json, or the random `arch`)."""
+    transformer block (its depth read from the weights' config.json, or the random `arch`); an encoder
+    whose spec declares `align_maps` (robot-dift-s: no mid block) its own."""
+    spec = get_spec(encoder.name)
+    if spec.align_maps is not None:
+        return spec.align_maps(encoder)
     if encoder.name != "robot-dino":
         return DistillConfig().maps
     if encoder.source is None:
@@ -266,3 +270,47 @@ def resolve_train(
     )
     recipe = preset.stage1 if stage == "stage1" else preset.stage2
     return apply_overrides(config, {**recipe, **(overrides or {})})
+
+
+@dataclass(frozen=True)
+class TrainRecipe(Config):
+    """What a training run is asked for, before it is resolved: `robot-dift train` builds one from its
+    options and a grid job carries one (serialised), and both resolve it here into a `TrainConfig`.
+
+    `encoder` None: the `encoder_source` export's own, else robot-dift. `init_fpn_from_export`
+    (Stage II): continue the export's Stage I S2-FPN; None: yes. `overrides`: dotted TrainConfig
+    fields on top of the preset's recipe ("optim.lr", "policy.head.num_inference_steps")."""
+
+    stage: str
+    data: tuple[str, ...]
+    preset: str = "tiny"
+    encoder: str | None = None
+    encoder_source: str | None = None
+    encoder_fields: dict[str, Any] = field(default_factory=dict)
+    readout_kind: str = "s2fpn"
+    fpn_maps: tuple[str, ...] | None = None
+    init_fpn_from_export: bool | None = None
+    clip_text: str | None = None
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        set_frozen(self, "data", tuple(str(p) for p in self.data))
+        if self.fpn_maps is not None:
+            set_frozen(self, "fpn_maps", tuple(self.fpn_maps))
+        get_preset(self.preset)  # an unknown preset fails here, naming the known ones
+
+    def resolve(self, out: str | Path) -> TrainConfig:
+        return resolve_train(
+            self.stage,
+            self.preset,
+            data=self.data,
+            out=str(out),
+            encoder=self.encoder,
+            encoder_source=self.encoder_source,
+            encoder_fields=dict(self.encoder_fields),
+            readout_kind=self.readout_kind,
+            fpn_maps=self.fpn_maps,
+            init_fpn_from_export=self.init_fpn_from_export is not False,
+            clip_text=self.clip_text,
+            overrides=dict(self.overrides),
+        )

@@ -49,8 +49,23 @@ def alignment_loss(
     return total, terms
 
 
-LambdaMode = Literal["anneal", "constant", "none"]
-LAMBDA_MODES: tuple[str, ...] = ("anneal", "constant", "none")
+LambdaMode = Literal["anneal", "constant", "no-align"]
+LAMBDA_MODES: tuple[str, ...] = ("anneal", "constant", "no-align")
+# spellings that meant something else once: Stage I without alignment was lambda_mode "none", which
+# read like a grid spec's stage1 = "none" (no Stage I at all)
+RENAMED_LAMBDA_MODES = {"none": "no-align"}
+
+
+def check_lambda_mode(mode: str) -> str:
+    """`mode` if it is a lambda mode; else one clear error (an old spelling names its new one)."""
+    if mode in RENAMED_LAMBDA_MODES:
+        raise ValueError(
+            f"lambda_mode={mode!r} is now {RENAMED_LAMBDA_MODES[mode]!r} (Stage I without alignment; "
+            f'"none" read like no Stage I at all)'
+        )
+    if mode not in LAMBDA_MODES:
+        raise ValueError(f"lambda_mode={mode!r}; allowed: {', '.join(map(repr, LAMBDA_MODES))}")
+    return mode
 
 
 def alignment_weight(
@@ -64,15 +79,14 @@ def alignment_weight(
     """lambda(t) = lambda_min + (lambda_0 - lambda_min) * max(0, 1 - t / T_decay) (Eq. 4).
 
     t is the absolute optimiser step (it continues across resume), T_decay = floor(decay_fraction * T).
-    mode="constant" returns lambda_0 at every step (the NoAnneal ablation); "none" returns 0 (no
+    mode="constant" returns lambda_0 at every step (the NoAnneal ablation); "no-align" returns 0 (no
     alignment: the training job then builds no Teacher at all).
     """
+    check_lambda_mode(mode)
     if mode == "constant":
         return float(lambda_0)
-    if mode == "none":
+    if mode == "no-align":
         return 0.0
-    if mode != "anneal":
-        raise ValueError(f"mode={mode!r}; allowed: 'anneal', 'constant', 'none'")
     if step < 0 or total_steps <= 0:
         raise ValueError(f"need step >= 0 and total_steps > 0; got step={step}, total_steps={total_steps}")
     t_decay = max(1, int(decay_fraction * total_steps))

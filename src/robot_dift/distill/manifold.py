@@ -21,10 +21,10 @@ from robot_dift.backbone.teacher import TeacherUNet
 from robot_dift.config import Config, set_frozen
 from robot_dift.constants import UNET_MAP_NAMES
 from robot_dift.distill.alignment import (
-    LAMBDA_MODES,
     LambdaMode,
     alignment_loss,
     alignment_weight,
+    check_lambda_mode,
     cosine_alignment_terms,
 )
 from robot_dift.distill.heads import ProjectionHeads
@@ -40,7 +40,9 @@ class DistillConfig(Config):
     lambda_0: float = 0.1
     lambda_min: float = 0.001
     decay_fraction: float = 0.5  # T_decay = floor(0.5 T)
-    lambda_mode: LambdaMode = "anneal"  # "constant": NoAnneal; "none": no alignment, the Teacher never runs
+    lambda_mode: LambdaMode = (
+        "anneal"  # "constant": NoAnneal; "no-align": no alignment, the Teacher never runs
+    )
     head_cond_dim: int = 256
     head_blocks: int = 3
 
@@ -51,8 +53,7 @@ class DistillConfig(Config):
             raise ValueError(f"maps={self.maps} must be non-empty and distinct")
         if not 0 < self.tau_low <= self.tau_high:
             raise ValueError(f"need 0 < tau_low <= tau_high; got {self.tau_low=}, {self.tau_high=}")
-        if self.lambda_mode not in LAMBDA_MODES:
-            raise ValueError(f"{self.lambda_mode=}; allowed: {', '.join(map(repr, LAMBDA_MODES))}")
+        check_lambda_mode(self.lambda_mode)
         if not 0 < self.decay_fraction <= 1:
             raise ValueError(f"{self.decay_fraction=} must be in (0, 1]")
         if self.lambda_0 < 0 or self.lambda_min < 0:
@@ -60,7 +61,7 @@ class DistillConfig(Config):
 
     @property
     def enabled(self) -> bool:
-        return self.lambda_mode != "none"
+        return self.lambda_mode != "no-align"
 
     def weight(self, step: int, total_steps: int) -> float:
         """lambda(t) of Eq. 4 at optimiser step `step` of `total_steps`."""

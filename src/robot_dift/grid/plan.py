@@ -14,8 +14,9 @@ Jobs, in dependency order (each writes one folder under the grid's root):
 its inputs), so specs sharing one root share exactly the jobs that are the same, and never a job
 that only has the same name.
 
-Every training job is a complete `TrainConfig` (resolved here, once, from the spec and the
-preset); every arm trains on the same demonstrations, inputs and budget and is evaluated on the
+Every job's parameters are the config its command resolves (`grid.jobs.KINDS`): a training job
+carries a `TrainRecipe` (resolved into its `TrainConfig` when it runs, once the export it starts from
+exists), a stand-in its `TeacherConfig` / `EncoderPretrainConfig` / `LatentDistillConfig`; every arm trains on the same demonstrations, inputs and budget and is evaluated on the
 same held-out layouts (`eval.seed`), so a difference between arms comes from the arm. A job is
 done when its output is complete (`Job.done`), so a re-run recomputes nothing and deleting one
 cell's folder recomputes only that cell (and the training it needs, if its checkpoint is gone). A
@@ -25,6 +26,7 @@ may lose every checkpoint and still resume.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass, field, fields
@@ -33,9 +35,17 @@ from typing import Any
 
 from robot_dift.backbone.latents import LATENT_ENCODER_DIR
 from robot_dift.encoders import get_spec
+from robot_dift.grid.jobs import EvalJob, job_hash_material
 from robot_dift.grid.spec import Arm, GridSpec
 from robot_dift.grid.vla_jobs import VLA_KIND, vla_estimate_s, vla_job_params
+from robot_dift.latent.distill import LatentDistillConfig
+from robot_dift.presets import TrainRecipe
+from robot_dift.sim.demos import DemoConfig
+from robot_dift.teacher.diffusion import TeacherConfig
+from robot_dift.teacher.dino import DinoConfig
+from robot_dift.teacher.encoder import EncoderPretrainConfig
 from robot_dift.train.config import DataConfig
+from robot_dift.train.runner import RunConfig
 
 # noise draws cached per frame (stochastic encoders)
 _NOISE_DRAWS = {f.name: f.default for f in fields(DataConfig)}["noise_draws"]
@@ -55,6 +65,12 @@ _EST_STANDIN_STEP_S = {
     "latent.steps": 2.3,  # 264 in 600 s under load (2026-12-16)
 }
 _EST_STANDIN_SETUP_S = 60.0  # frames, evaluation, export
+
+# the stand-ins' recipe at grid scale, beside the spec's [standins] fields: fields of each job's config,
+# so of its name (a step count left to the time budget is a cap that the budget stops first)
+TEACHER_RECIPE = {"vae_batch_size": 8, "vae_time_fraction": 0.3, "warmup_steps": 5, "frame_stride": 2}
+LATENT_RUN = {"save_every": 200, "tracker": "none", "num_threads": 1}
+UNCAPPED_STEPS = 100_000  # the step count of a stand-in that its time budget decides
 
 
 @dataclass
@@ -176,6 +192,11 @@ class GridPlan(_PlanViews):
         job has one name under any --out (an archive of cells restores into any root)."""
         return _hash(_relative_to(params, f"{self.root}/"))
 
+    def _name_hash(self, kind: str, params: dict[str, Any], **tweaks: Any) -> str:
+        """The hash of a job's parameters as `grid.jobs.job_hash_material` selects them (`tweaks`:
+        keys of that material replaced, e.g. a seed that the job's folder names instead)."""
+        return self._hash(job_hash_material(kind, params) | tweaks)
+
     def demos_job(self, split: str) -> tuple[str, ...]:
         """The job that makes a split's demonstrations (none for a dataset the spec names)."""
         name = self._demo_names[split]
@@ -216,17 +237,14 @@ class GridPlan(_PlanViews):
                 continue
             if split == "pretrain" and not (needs_pretrain and tasks):
                 continue
-            params = {
-                "tasks": list(tasks),
-                "episodes": n,
-                "image_size": d.image_size,
-                "cameras": list(d.cameras),
-                "seed": seed,
-            }
-            name = f"demos/{split}-{self._hash(params)}"
+            config = DemoConfig(
+                tasks=tuple(tasks), episodes=n, out="demos.hdf5", image_size=d.image_size, cameras=tuple(d.cameras),
+                seed=seed, workers=2,
+            )  # fmt: skip
+            name = f"demos/{split}-{self._name_hash('demos', dataclasses.asdict(config))}"
             self._demo_names[split] = name
             self.demos[split] = self.path(name) / "demos.hdf5"
-            params = {**params, "out": str(self.demos[split]), "workers": 2}
+            params = dataclasses.asdict(dataclasses.replace(config, out=str(self.demos[split])))
             self._add(Job(name, "demos", params, lanes=2, estimate_s=len(tasks) * n * _EST_DEMO_S))
         self._standins: dict[str, str] = {}
         for kind, needed, budget in (
@@ -243,30 +261,29 @@ class GridPlan(_PlanViews):
                 if kind == "teacher"
                 else {"steps": st.dino_steps}
             )
-            params = {
-                "datasets": [str(self.demos["pretrain"])],
-                "image_size": d.image_size,
-                "random_layout_frames": st.random_frames,
-                "time_budget_s": budget,
-                **steps,
-                "seed": 0,
-            }
-            name = f"standins/{kind}-{self._hash(params)}"
+            params = {"datasets": [str(self.demos["pretrain"])], **self._standin_config(kind, steps, budget)}
+            name = f"standins/{kind}-{self._name_hash(kind, params)}"
             self._standins[kind] = name
             est = _standin_estimate(kind, steps, budget)
             self._add(Job(name, kind, params, deps=self.demos_job("pretrain"), estimate_s=est))
         if needs_latent and spec.standins.latent_source is None:
             sd, sd_deps = self.sd_source()
-            params = {
-                "sd_source": sd,
-                "datasets": [str(self.demos["pretrain"])],
-                "image_size": d.image_size,
-                "random_frames": spec.standins.random_frames,
-                "time_budget_s": spec.standins.latent_budget_s,
-                "steps": spec.standins.latent_steps,
-                "seed": 0,
-            }
-            name = f"standins/latent-{self._hash(params)}"
+            run = RunConfig(
+                out="",  # the job's folder (not hashed: the name makes it)
+                steps=spec.standins.latent_steps or UNCAPPED_STEPS,
+                seed=0,
+                time_budget_s=spec.standins.latent_budget_s,
+                **LATENT_RUN,
+            )
+            config = LatentDistillConfig(
+                sd_source=sd,
+                run=run,
+                data=(str(self.demos["pretrain"]),),
+                random_frames=spec.standins.random_frames,
+                image_size=d.image_size,
+            )
+            name = f"standins/latent-{self._name_hash('latent', config.to_dict())}"
+            params = config.replace(run=run.replace(out=str(self.path(name)))).to_dict()
             self._standins["latent"] = name
             deps = (*self.demos_job("pretrain"), *sd_deps)
             est = _standin_estimate(
@@ -276,6 +293,25 @@ class GridPlan(_PlanViews):
         for seed in spec.seeds:  # seed-major: a complete seed lands before the next starts
             for arm in spec.arms:
                 self._arm_jobs(arm, seed)
+
+    def _standin_config(
+        self, kind: str, steps: dict[str, int | None], budget: float | None
+    ) -> dict[str, Any]:
+        """The teacher's `TeacherConfig` / the DINO stand-in's `EncoderPretrainConfig`, as a dict."""
+        d, st = self.spec.data, self.spec.standins
+        common = {
+            "image_size": d.image_size,
+            "random_layout_frames": st.random_frames,
+            "time_budget_s": budget,
+        }
+        uncapped = {k: UNCAPPED_STEPS if v is None else v for k, v in steps.items()}
+        if kind == "teacher":
+            return TeacherConfig(**common, **uncapped, seed=0, **TEACHER_RECIPE).to_dict()
+        crops = DinoConfig().crops.replace(global_size=d.image_size)  # as `robot-dift pretrain-encoder`
+        config = EncoderPretrainConfig(
+            objective="dino", **common, **steps, seed=0, dino=DinoConfig(crops=crops)
+        )
+        return config.to_dict()
 
     def sd_source(self) -> tuple[str, tuple[str, ...]]:
         if self.spec.standins.sd_source is not None:
@@ -342,29 +378,29 @@ class GridPlan(_PlanViews):
         source, src_deps = self._encoder_source(arm)
         overrides = self._common_overrides(stage1=not finetune)
         overrides["run.seed"] = seed
-        overrides["distill.lambda_mode"] = {"no-align": "none"}.get(arm.stage1, arm.stage1)
+        overrides["distill.lambda_mode"] = arm.stage1  # anneal | constant | no-align
         b = self.spec.budgets
         if finetune:  # the Stage I recipe on the target data, its own step count (default Stage II's)
             overrides["run.steps"] = b.finetune_steps or b.stage2_steps
             overrides["run.time_budget_s"] = b.finetune_budget_s
             overrides["optim.lr"] = b.policy_lr
             overrides["policy.head.noise_samples_per_obs"] = b.noise_samples
-        params = {
-            "stage": "stage1",
-            "preset": self.spec.preset,
-            "data": [str(data)],
-            "encoder": arm.encoder,
-            "encoder_source": source,
-            "encoder_fields": self._encoder_fields(arm),
-            "readout_kind": arm.readout if finetune else "s2fpn",
-            "fpn_maps": list(arm.maps) if (finetune and arm.maps) else None,
-            "overrides": overrides,
-            "export": "policy" if finetune else "backbone",
-        }
+        recipe = TrainRecipe(
+            stage="stage1",
+            preset=self.spec.preset,
+            data=(str(data),),
+            encoder=arm.encoder,
+            encoder_source=source,
+            encoder_fields=self._encoder_fields(arm),
+            readout_kind=arm.readout if finetune else "s2fpn",
+            fpn_maps=arm.maps if (finetune and arm.maps) else None,
+            overrides=overrides,
+        )
+        params = {**recipe.to_dict(), "export": "policy" if finetune else "backbone"}
         steps = overrides["run.steps"]
         est = (overrides["run.time_budget_s"] or steps * 2.0) + 80.0
         head, _, seed_part = name.rpartition("/")
-        name = f"{head}-{self._hash({k: v for k, v in params.items()} | {'seed': None})}/{seed_part}"
+        name = f"{head}-{self._name_hash('train', params, seed=None)}/{seed_part}"
         return self._add(Job(name, "train", params, deps=(*deps, *src_deps), estimate_s=est))
 
     def _passes(self, arm: Arm, draws: int) -> int:
@@ -418,41 +454,43 @@ class GridPlan(_PlanViews):
                 source, src_deps = str(self.path(s1.name) / "backbone_ema"), (s1.name,)
                 init_fpn = arm.readout == "s2fpn" and arm.maps is None  # continue Stage I's S2-FPN as built
             overrides = {**self._common_overrides(stage1=False), "run.seed": seed}
-            params = {
-                "stage": "stage2",
-                "preset": spec.preset,
-                "data": [str(self.demos["target"])],
-                "encoder": arm.encoder,
-                "encoder_source": source,
-                "encoder_fields": {} if arm.stage1 != "none" else self._encoder_fields(arm),
-                "readout_kind": arm.readout,
-                "fpn_maps": list(arm.maps) if arm.maps else None,
-                "init_fpn_from_export": init_fpn,
-                "overrides": overrides,
-                "export": "policy",
-            }
+            recipe = TrainRecipe(
+                stage="stage2",
+                preset=spec.preset,
+                data=(str(self.demos["target"]),),
+                encoder=arm.encoder,
+                encoder_source=source,
+                encoder_fields={} if arm.stage1 != "none" else self._encoder_fields(arm),
+                readout_kind=arm.readout,
+                fpn_maps=arm.maps,
+                init_fpn_from_export=init_fpn,
+                overrides=overrides,
+            )
+            params = {**recipe.to_dict(), "export": "policy"}
             est = (
                 spec.budgets.stage2_budget_s
                 or spec.budgets.stage2_steps * _EST_STEP_S[get_spec(arm.encoder).stage2]
             )
             if get_spec(arm.encoder).stage2 == "frozen" and (arm.stage1 != "none" or seed == spec.seeds[0]):
                 est += self._cache_estimate(arm)  # a source-frozen encoder's cache is shared by its seeds
-            name = f"train/{arm.name}-{self._hash(params | {'overrides': {**overrides, 'run.seed': None}})}/seed{seed}"
+            material = job_hash_material("train", params)
+            unseeded = {**material["overrides"], "run.seed": None}  # the folder names the seed
+            name = f"train/{arm.name}-{self._hash(material | {'overrides': unseeded})}/seed{seed}"
             train = self._add(Job(name, "train", params, deps=(*deps, *src_deps), estimate_s=est))
         for task in spec.target_tasks:
             self._add(
                 Job(
                     "eval/" + train.name.removeprefix("train/") + f"/{task}",
                     "eval",
-                    {
-                        "policy": str(self.path(train.name) / "policy"),
-                        "task": task,
-                        "episodes": spec.eval.episodes,
-                        "seed": spec.eval.seed,
-                        "max_steps": spec.eval.max_steps,
-                        "batch_episodes": spec.eval.batch_episodes,
-                        "policy_name": arm.name,
-                    },
+                    EvalJob(
+                        policy=str(self.path(train.name) / "policy"),
+                        task=task,
+                        episodes=spec.eval.episodes,
+                        seed=spec.eval.seed,
+                        max_steps=spec.eval.max_steps,
+                        batch_episodes=spec.eval.batch_episodes,
+                        policy_name=arm.name,
+                    ).to_dict(),
                     deps=(train.name,),
                     estimate_s=spec.eval.episodes * _EST_EPISODE_S * self._passes(arm, draws=1),
                     cells=((arm.name, task, seed),),

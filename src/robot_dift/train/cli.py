@@ -26,8 +26,9 @@ import json
 from typing import Any
 
 from robot_dift.config import apply_overrides, load_config
+from robot_dift.distill.alignment import LAMBDA_MODES, check_lambda_mode
 from robot_dift.encoders import ENCODERS, export_config, get_spec
-from robot_dift.presets import PRESETS, resolve_train
+from robot_dift.presets import PRESETS, TrainRecipe
 from robot_dift.readout.build import READOUT_KINDS
 from robot_dift.train.config import TrainConfig
 
@@ -67,6 +68,13 @@ def _value(text: str) -> Any:
         return json.loads(text)
     except json.JSONDecodeError:
         return text
+
+
+def _lambda_mode(text: str) -> str:
+    try:
+        return check_lambda_mode(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def _pairs(items: list[str] | None, flag: str) -> dict[str, Any]:
@@ -122,20 +130,20 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     stage1_only = sorted(path.split(".", 1)[1] for path in overrides if path.startswith("distill."))
     if args.stage == "stage2" and stage1_only:
         raise ValueError(f"{', '.join(stage1_only)}: alignment options of stage1; stage2 has no alignment")
-    return resolve_train(
-        args.stage,
-        args.preset,
+    recipe = TrainRecipe(
+        stage=args.stage,
+        preset=args.preset,
         data=tuple(args.data),
-        out=args.out,
         encoder=encoder,
         encoder_source=source,
         encoder_fields=fields,
         readout_kind=args.readout,
         fpn_maps=tuple(args.fpn_maps.split(",")) if args.fpn_maps else None,
-        init_fpn_from_export=not args.fresh_fpn,
+        init_fpn_from_export=False if args.fresh_fpn else None,
         clip_text=args.clip_text,
         overrides=overrides,
     )
+    return recipe.resolve(args.out)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -224,8 +232,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--decay-fraction", type=float, help="stage1: T_decay = floor(fraction x T)")
     p.add_argument(
         "--lambda-mode",
-        choices=["anneal", "constant", "none"],
-        help="stage1: anneal (Eq. 4), constant (NoAnneal), none (no alignment: the Teacher never runs)",
+        type=_lambda_mode,
+        metavar="{" + ",".join(LAMBDA_MODES) + "}",
+        help="stage1: anneal (Eq. 4), constant (NoAnneal), no-align (no alignment: the Teacher never runs)",
     )
     p.add_argument("--align-maps", help="stage1: comma-separated aligned maps (default: all the encoder's)")
     p.add_argument("--ddim-steps", type=int, help="DDIM inference steps of the exported policy")

@@ -81,7 +81,7 @@ class TrainConfig(Config):
     data: DataConfig
     run: RunConfig
     optim: OptimConfig = OptimConfig()
-    distill: DistillConfig | None = None  # Stage I only; lambda_mode "none": no alignment
+    distill: DistillConfig | None = None  # Stage I only; lambda_mode "no-align": no alignment
 
     def __post_init__(self):
         if self.stage not in ("stage1", "stage2"):
@@ -94,7 +94,7 @@ class TrainConfig(Config):
                     f"{', '.join(n for n, s in ENCODERS.items() if s.stage1)})"
                 )
             if self.distill is None:
-                raise ValueError("stage1 needs a distill config (lambda_mode 'none' for no alignment)")
+                raise ValueError("stage1 needs a distill config (lambda_mode 'no-align' for no alignment)")
             if self.policy.freeze_encoder:
                 raise ValueError("stage1 trains the encoder: policy.freeze_encoder must be False")
         elif self.distill is not None:
