@@ -234,7 +234,7 @@ def test_long_dtypes_are_refused_in_milliseconds_while_another_client_is_served(
                         assert wall_ms < 250, (
                             name,
                             wall_ms,
-                        )  # np.dtype alone: 400 ms at 64 KiB, 30 s at 16 MiB
+                        )  # np.dtype alone: ~0.4 s at 64 KiB, minutes at 16 MiB
                         overlapping = [e - s for s, e in probe_log if e >= t0 and s <= t1]
                         assert max(overlapping, default=0) < 1.0, (
                             name,

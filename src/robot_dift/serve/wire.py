@@ -17,8 +17,8 @@ Dtype strings. A dtype is a short plain string (`dtype.str`, or a name such as "
 `MAX_DTYPE_CHARS` characters matching `[<>|=]?letter alnum*` with an optional `[unit]`, checked
 before NumPy sees it (a longer one already by `scan`, before msgpack copies it). NumPy also parses
 shapes, tuples and field lists in a dtype string ("(1,1)u1", "u1,u1"), in time that grows with
-the string and holding the GIL (0.9-1.7 s for 64 KiB, minutes for 16 MiB here:
-docs/measured/server_hardening.md); those are refused by their length and form, in microseconds.
+the string and holding the GIL (1-2 s for 64 KiB and minutes for 16 MiB on a loaded 2-core
+machine: docs/measured/server_hardening.md); those are refused by their length and form, in ~0.1 ms.
 
 Structural limits (`WireLimits`). A message's byte size says little about what decoding it costs:
 16 MiB of 1-byte empty arrays decode into 16M Python lists (~5 s and ~1.2 GB here), and msgpack
