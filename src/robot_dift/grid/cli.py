@@ -273,6 +273,7 @@ def register_cli(subparsers) -> None:
             f"--slurm-{f.replace('_', '-')}",
             dest=f"slurm_{f}",
             type=types.get(f, str),
+            metavar={"mem_gb": "GB", "time_min": "MIN"}.get(f, "N" if f in types else "NAME"),
             help=f"every job's {f}, over the spec's [resources.<kind>]",
         )
     p.add_argument(

@@ -288,6 +288,7 @@ class SlurmExecutor:
 
     # -- status and cancel ------------------------------------------------------------------------
     def status(self) -> list[JobStatus]:
+        require_slurm()
         records = self._records()
         jobs = self.plan.jobs
         ids = {name: records[name]["ids"][-1] for name in jobs if records.get(name, {}).get("ids")}
