@@ -245,6 +245,13 @@ def test_targets_are_checked_and_printed(tmp_path):
     assert result["targets"][0]["family"] == 2  # dino - resnet18-gn and robot-dift - resnet18-gn, once each
     text = markdown(result)
     assert "**big: MET**" in text and "**every: NOT MET**" in text
+    assert [t["status"] for t in result["targets"]] == ["met", "met", "not met"]
+    # with one seed nothing is decided yet: the targets say so instead of "not met"
+    one = GridPlan(parse_spec(data), tmp_path / "one")
+    _fill(one, tmp_path / "one", {k: v for k, v in made.items() if k[1] == 0})
+    early = collect(one, resamples=200)
+    assert [t["status"] for t in early["targets"]] == ["pending"] * 3
+    assert "**big: NOT YET DECIDED**" in markdown(early)
     bad = {**data, "targets": [{"name": "x", "arms": ["dinov3"], "minus": "dino"}]}
     with pytest.raises(SpecError, match="'dinov3' is not an arm"):
         parse_spec(bad)

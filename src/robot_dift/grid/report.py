@@ -22,7 +22,8 @@ results.json:
     statistics  the family: alpha, the number of comparisons, the spec's seeds, the pooled seed-level
               sd and the spec's MDD at 80% power on each average
     targets   the spec's [[targets]]: each comparison (Holm over the targets), resolved or not, and
-              whether the target is met
+              whether the target is met (`status`: "met", "not met", or "pending" while a comparison
+              it needs has < 2 paired seeds)
 results.md: the Table 1 layout (arms as columns, tasks / categories as rows), the Table 2 layout
 (arms as rows, the difference from the reference with its headline interval and the layout-crossed
 bootstrap beside it; ** marks a marked difference), the seed-level statistics, the targets, and a
@@ -307,6 +308,9 @@ def _targets(spec, success, tasks, contact_tasks, resamples: int) -> list[dict]:
             ok = bool(e and e.get("marked") and e["diff"] >= t.at_least)
             rows.append({"comparison": label, "seeds": comparisons[label]["seeds"], **(e or {}), "met": ok})
         met = all(r["met"] for r in rows) if t.every else any(r["met"] for r in rows)
+        # not met yet but still open: a comparison without a headline (< 2 paired seeds) may decide it
+        open_ = [r["comparison"] for r in rows if not r.get("headline")]
+        status = "met" if met else ("pending" if open_ else "not met")
         out.append(
             {
                 "name": t.name,
@@ -315,6 +319,8 @@ def _targets(spec, success, tasks, contact_tasks, resamples: int) -> list[dict]:
                 "at_least": t.at_least,
                 "every": t.every,
                 "met": met,
+                "status": status,
+                "pending": open_,
                 "comparisons": rows,
                 "family": len(pairs),
             }
@@ -508,9 +514,15 @@ def targets_table(result: dict) -> list[str]:
     lines.append("")
     for t in targets:
         need = "every" if t["every"] else "at least one"
+        status = {"met": "MET", "not met": "NOT MET"}.get(t["status"], "NOT YET DECIDED")
+        wait = (
+            f"; waiting for >= 2 paired seeds of {', '.join(t['pending'])}"
+            if t["status"] == "pending"
+            else ""
+        )
         lines.append(
-            f"- **{t['name']}: {'MET' if t['met'] else 'NOT MET'}** ({need} comparison resolved and >= "
-            f"{t['at_least']:+.2f}){': ' + t['description'] if t['description'] else ''}"
+            f"- **{t['name']}: {status}** ({need} comparison resolved and >= {t['at_least']:+.2f}{wait})"
+            f"{': ' + t['description'] if t['description'] else ''}"
         )
     return lines
 
