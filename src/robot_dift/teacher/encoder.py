@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -41,19 +40,15 @@ from robot_dift.config import Config, set_frozen
 from robot_dift.encoders.base import write_encoder_json
 from robot_dift.encoders.registry import TINY_DINO
 from robot_dift.encoders.vit import DINOV2, ViTConfig, ViTEncoder
-from robot_dift.io_utils import atomic_dir, write_json_atomic
+from robot_dift.io_utils import write_json_atomic
 from robot_dift.sim.random_layouts import DEFAULT_RANDOM_LAYOUT_TASKS, check_random_layout_tasks
 from robot_dift.teacher.dino import DinoConfig, DinoObjective, lr_warmup_cosine
-from robot_dift.teacher.frames import FrameSet, load_or_build_frame_set
+from robot_dift.teacher.frames import FrameSet
 from robot_dift.teacher.phase import PhaseResult, global_batch_indices, run_phase
+from robot_dift.teacher.standin import StandInRun, standin_config
 from robot_dift.teacher.workdir import (
     TimeBudget,
-    check_datasets,
-    check_out_dir,
-    check_overrides,
     dataset_fingerprint,
-    prepare_work_dir,
-    work_dir_of,
 )
 
 Objective = Literal["dino"]
@@ -336,44 +331,31 @@ def pretrain_encoder(
     `overrides` are EncoderPretrainConfig fields (objective="dino", steps=..., time_budget_s=...,
     random_layout_frames=...). An existing `out_dir` is only replaced with `overwrite=True`, or
     when `<out_dir>.partial/` holds a run being resumed."""
-    check_overrides(EncoderPretrainConfig, overrides, "pretrain_encoder")
-    config = (config or EncoderPretrainConfig()).replace(**overrides)
+    config = standin_config(EncoderPretrainConfig, config, overrides, "pretrain_encoder")
     if config.steps is None and config.time_budget_s is None:
         raise ValueError(
             "give steps or time_budget_s (--steps / --time-budget): the schedules need the run's length"
         )
-    budget = TimeBudget(config.time_budget_s)
-    datasets = check_datasets(datasets)
-    out_dir = Path(out_dir)
-    work = work_dir_of(out_dir)
-    check_out_dir(out_dir, resume, overwrite, "stand-in encoder", is_encoder_stand_in(out_dir))
-    prepare_work_dir(work, encoder_manifest(config, datasets), resume)
+    run = StandInRun.start(
+        config, datasets, out_dir, encoder_manifest, what="stand-in encoder", is_done=is_encoder_stand_in,
+        resume=resume, overwrite=overwrite, progress=progress,
+    )  # fmt: skip
     objective_class = OBJECTIVES[config.objective]
     normalize, mean, std = _normalizer()
-    wall: dict[str, float] = {}
 
-    t = time.monotonic()
-    frame_set = load_or_build_frame_set(work / "frames.npz", datasets, config, progress)
+    frame_set = run.frames()
     train_frames, _ = frame_set.split(val=False)
     val_frames, _ = frame_set.split(val=True)
     eval_idx = torch.randperm(len(val_frames), generator=torch.Generator().manual_seed(config.seed + 1))
     eval_images = val_frames[eval_idx[: config.eval_frames]].float() / 255.0  # (n, 3, S, S)
-    wall["data"] = time.monotonic() - t
 
     # the horizon: given, kept from the run being resumed, or what the budget allows at the measured speed
-    t = time.monotonic()
-    end = budget.deadline(reserve_s=max(5.0, 0.02 * config.time_budget_s) if config.time_budget_s else 0.0)
-    steps, step_s, n_final = _horizon(
-        config,
-        objective_class,
-        normalize,
-        work / HORIZON_FILE,
-        end,
-        train_frames,
-        len(val_frames),
-        len(eval_images),
-    )
-    wall["calibrate"] = time.monotonic() - t
+    end = run.deadline()
+    with run.phase("calibrate"):
+        steps, step_s, n_final = _horizon(
+            config, objective_class, normalize, run.work / HORIZON_FILE, end, train_frames, len(val_frames),
+            len(eval_images),
+        )  # fmt: skip
 
     t = time.monotonic()
     objective = build_objective(objective_class, config, steps, normalize)
@@ -390,13 +372,13 @@ def pretrain_encoder(
         return loss, {**batch_logs, **logs}
 
     result: PhaseResult = run_phase(
-        config.objective, work / config.objective, objective.model, step_fn, steps=steps, lr=config.lr,
+        config.objective, run.work / config.objective, objective.model, step_fn, steps=steps, lr=config.lr,
         lr_lambda=lambda s: lr_warmup_cosine(s, steps, warmup, config.min_lr_ratio), seed=config.seed,
         weight_decay=config.weight_decay, decay_1d=False, grad_clip=config.grad_clip, budget_s=TimeBudget.left(end),
         reserve_steps=n_final, ema=objective.ema, extra_state={"steps": steps},
         save_every_s=config.checkpoint_every_s, config=config, progress=progress,
     )  # fmt: skip
-    wall["train"] = time.monotonic() - t
+    run.wall["train"] = time.monotonic() - t
 
     t = time.monotonic()
     held_out_curve = [
@@ -406,15 +388,14 @@ def pretrain_encoder(
     held_out_curve.append([result.steps, round(final_loss, 5)])
     evaluation = evaluate_encoder(objective, frame_set, config, normalize)
     last = result.rows[-1] if result.rows else {}
-    wall["eval"] = time.monotonic() - t
+    run.wall["eval"] = time.monotonic() - t
 
-    t = time.monotonic()
     backbone = objective.export_backbone()
     report = {
         "kind": REPORT_KIND,
         "objective": config.objective,
         "note": "a CPU stand-in trained on simulator frames: no evidence of DINOv2's semantics",
-        "out_dir": str(out_dir.resolve()),
+        "out_dir": str(run.out_dir.resolve()),
         "encoder": {"registry_name": "dinov2", "input_size": config.image_size, "exported": "teacher (EMA) backbone",
                     "arch": dict(backbone.config.to_diff_dict()), "params": int(sum(p.numel() for p in backbone.parameters()))},
         "data": {"train_frames": int((~frame_set.is_val).sum()), "held_out_frames": int(frame_set.is_val.sum()),
@@ -439,16 +420,10 @@ def pretrain_encoder(
     }  # fmt: skip
 
     export_config = ViTConfig(name="dinov2", input_size=config.image_size, source=None)
-    with atomic_dir(out_dir) as tmp:
+    with run.export(report, REPORT_FILE) as tmp:
         ViTEncoder(backbone, export_config, mean, std).save_weights(tmp)
         write_encoder_json(tmp, export_config)
-        wall["export"] = time.monotonic() - t
-        wall["total"] = time.monotonic() - budget.start
-        report["wall_time_s"] = {k: round(v, 2) for k, v in wall.items()}
-        write_json_atomic(tmp / REPORT_FILE, report)
-    if result.stopped_by == "steps" and not config.keep_checkpoints:
-        shutil.rmtree(work, ignore_errors=True)
-    return out_dir
+    return run.finish(done=result.stopped_by == "steps")
 
 
 def format_encoder_report(report: dict) -> str:

@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 
 from robot_dift.backbone.text import CachedTextEncoder
-from robot_dift.io_utils import atomic_dir, save_torch_atomic, write_json_atomic
+from robot_dift.io_utils import save_torch_atomic, write_json_atomic
 from robot_dift.teacher.diffusion import (
     CONTENT_FIELDS,
     TeacherConfig,
@@ -41,17 +41,12 @@ from robot_dift.teacher.diffusion import (
     vae_precision,
 )
 from robot_dift.teacher.evaluate import evaluate_teacher
-from robot_dift.teacher.frames import load_or_build_frame_set
 from robot_dift.teacher.phase import checkpoint_extra
 from robot_dift.teacher.report import save_samples_png, to_uint8_hwc
+from robot_dift.teacher.standin import StandInRun, standin_config
 from robot_dift.teacher.workdir import (
     TimeBudget,
-    check_datasets,
-    check_out_dir,
-    check_overrides,
     dataset_fingerprint,
-    prepare_work_dir,
-    work_dir_of,
 )
 
 SOURCE_FILE = "robot_dift_source.json"
@@ -158,6 +153,28 @@ def _source_and_report(
     return source, report
 
 
+def _unet_run_dir(work: Path, vae_steps: int) -> tuple[Path, dict]:
+    """The U-Net's step-runner folder and its checkpoint's extra; a VAE trained further since that
+    checkpoint restarts the U-Net."""
+    unet_dir, extra = work / "unet", {"vae_step": vae_steps}
+    if checkpoint_extra(unet_dir) not in (None, extra):
+        print(
+            "pretrain-teacher: the VAE was trained further since the U-Net checkpoint; the U-Net restarts",
+            file=sys.stderr,
+        )
+        shutil.rmtree(unet_dir)
+    return unet_dir, extra
+
+
+def _eval_reserve_steps(config: TeacherConfig) -> float:
+    """The evaluation's U-Net forwards (4 models x timesteps x frames, CFG sampling) in training steps
+    (a forward costs ~1/3 of a training step; 1/2 leaves a margin), kept at the end of the budget."""
+    forwards = (
+        4 * len(config.eval_timesteps) * config.eval_frames + 2 * config.num_samples * config.sample_steps
+    )
+    return forwards / (2 * config.unet_batch_size)
+
+
 def pretrain_teacher(
     datasets: Sequence[str | os.PathLike],
     out_dir: str | os.PathLike,
@@ -174,13 +191,12 @@ def pretrain_teacher(
     random_layout_frames=..., seed=..., time_budget_s=...). An existing `out_dir` is only replaced
     with `overwrite=True`, or when `<out_dir>.partial/` holds a run being resumed.
     """
-    check_overrides(TeacherConfig, overrides, "pretrain_teacher")
-    config = (config or TeacherConfig()).replace(**overrides)
-    budget = TimeBudget(config.time_budget_s)
-    datasets = check_datasets(datasets)
-    out_dir = Path(out_dir)
-    work = work_dir_of(out_dir)
-    check_out_dir(out_dir, resume, overwrite, "tiny teacher", is_teacher_folder(out_dir))
+    config = standin_config(TeacherConfig, config, overrides, "pretrain_teacher")
+    run = StandInRun.start(
+        config, datasets, out_dir, teacher_manifest, what="tiny teacher", is_done=is_teacher_folder,
+        resume=resume, overwrite=overwrite, progress=progress,
+    )  # fmt: skip
+    work, out_dir = run.work, run.out_dir
 
     from diffusers import UNet2DConditionModel  # lazy: heavy dependency (diffusers)
 
@@ -188,19 +204,14 @@ def pretrain_teacher(
     from robot_dift.backbone.sd import SDComponents, build_tiny_clip_text, build_tiny_components
     from robot_dift.policy.ema import make_ema
 
-    prepare_work_dir(work, teacher_manifest(config, datasets), resume)
-    wall: dict[str, float] = {}
-
     # 0. frames --------------------------------------------------------------------------------
-    t = time.monotonic()
-    frame_set = load_or_build_frame_set(work / "frames.npz", datasets, config, progress)
-    wall["data"] = time.monotonic() - t
+    frame_set = run.frames()
     train_frames, train_caps = frame_set.split(val=False)
     val_frames, val_caps = frame_set.split(val=True)
     train_mask = ~frame_set.is_val
 
     # the VAE gets vae_time_fraction of what is left after the data and before a final reserve
-    end = budget.deadline(reserve_s=max(5.0, 0.02 * config.time_budget_s) if config.time_budget_s else 0.0)
+    end = run.deadline()
     vae_deadline = None if end is None else time.monotonic() + config.vae_time_fraction * TimeBudget.left(end)
 
     # models: SD2.1 block types at CPU widths, all seeded (text encoder and tokenizer ship as built)
@@ -217,46 +228,36 @@ def pretrain_teacher(
     text = CachedTextEncoder(components.tokenizer, components.text_encoder)  # frozen, as SD's is
 
     # 1. VAE -----------------------------------------------------------------------------------
-    t = time.monotonic()
-    vae_result = train_vae(vae, train_frames, config, work / "vae", TimeBudget.left(vae_deadline), progress)
-    vae.requires_grad_(False).eval()
-    wall["vae"] = time.monotonic() - t
+    with run.phase("vae"):
+        vae_result = train_vae(
+            vae, train_frames, config, work / "vae", TimeBudget.left(vae_deadline), progress
+        )
+        vae.requires_grad_(False).eval()
 
     # 2. latents -------------------------------------------------------------------------------
-    t = time.monotonic()
-    raw_latents = _raw_latents(work / "latents.pt", vae, frame_set.frames, vae_result.steps, config, progress)
-    scaling_factor = latent_scaling_factor(raw_latents[train_mask])
-    vae.register_to_config(scaling_factor=scaling_factor)
-    latents = raw_latents * scaling_factor  # z0 = mode(q(z|x)) * scaling_factor, (N, 4, s, s)
-    wall["latents"] = time.monotonic() - t
+    with run.phase("latents"):
+        raw_latents = _raw_latents(
+            work / "latents.pt", vae, frame_set.frames, vae_result.steps, config, progress
+        )
+        scaling_factor = latent_scaling_factor(raw_latents[train_mask])
+        vae.register_to_config(scaling_factor=scaling_factor)
+        latents = raw_latents * scaling_factor  # z0 = mode(q(z|x)) * scaling_factor, (N, 4, s, s)
 
     # 3. U-Net ---------------------------------------------------------------------------------
     t = time.monotonic()
     text_emb = text(frame_set.captions).float()  # (n_captions, 77, D)
     empty_emb = text([""]).float()  # (1, 77, D)
-    unet_dir, unet_extra = work / "unet", {"vae_step": vae_result.steps}
-    if checkpoint_extra(unet_dir) not in (None, unet_extra):
-        print(
-            "pretrain-teacher: the VAE was trained further since the U-Net checkpoint; the U-Net restarts",
-            file=sys.stderr,
-        )
-        shutil.rmtree(unet_dir)
+    unet_dir, unet_extra = _unet_run_dir(work, vae_result.steps)
     ema = make_ema(unet.parameters(), power=config.ema_power, max_decay=config.ema_max_decay)
-    # the evaluation's U-Net forwards (4 models x timesteps x frames, CFG sampling), in training steps
-    # (a forward costs ~1/3 of a training step; 1/2 leaves a margin)
-    eval_forwards = (
-        4 * len(config.eval_timesteps) * config.eval_frames + 2 * config.num_samples * config.sample_steps
-    )
     unet_result = train_unet(
         unet, scheduler, latents[train_mask], train_caps, text_emb, empty_emb, config, unet_dir,
-        TimeBudget.left(end), progress, ema, unet_extra,
-        reserve_steps=eval_forwards / (2 * config.unet_batch_size),
+        TimeBudget.left(end), progress, ema, unet_extra, reserve_steps=_eval_reserve_steps(config),
     )  # fmt: skip
     unet.requires_grad_(False).eval()
     ema_unet = UNet2DConditionModel.from_config(unet.config).requires_grad_(False).eval()
     ema_unet.load_state_dict(unet.state_dict())
     ema.copy_to(ema_unet.parameters())
-    wall["unet"] = time.monotonic() - t
+    run.wall["unet"] = time.monotonic() - t
 
     # 4. evaluation on held-out frames ---------------------------------------------------------
     t = time.monotonic()
@@ -271,16 +272,15 @@ def pretrain_teacher(
     )  # fmt: skip
     del random_unet
     shipped_unet = ema_unet if ev.shipped == "ema" else unet
-    wall["eval"] = time.monotonic() - t
+    run.wall["eval"] = time.monotonic() - t
 
     # 5. the folder ----------------------------------------------------------------------------
-    t = time.monotonic()
     source, report = _source_and_report(
         config, out_dir, frame_set, train_mask, latents, raw_latents, scaling_factor,
         vae, unet, vae_result, unet_result, ev,
     )  # fmt: skip
     sample_captions = report["samples"]["captions"]
-    with atomic_dir(out_dir) as tmp:
+    with run.export(report, REPORT_FILE) as tmp:
         SDComponents(
             shipped_unet, vae, components.text_encoder, components.tokenizer, scheduler
         ).save_pretrained(tmp)
@@ -294,11 +294,4 @@ def pretrain_teacher(
             f"tiny teacher: VAE {vae_result.steps} steps, U-Net {unet_result.steps} steps; "
             f"held-out recon MSE {ev.recon_mse:.4f}",
         )  # fmt: skip
-        wall["export"] = time.monotonic() - t
-        wall["total"] = time.monotonic() - budget.start
-        report["wall_time_s"] = {k: round(v, 2) for k, v in wall.items()}
-        write_json_atomic(tmp / REPORT_FILE, report)
-    done = vae_result.stopped_by == "steps" and unet_result.stopped_by == "steps"
-    if done and not config.keep_checkpoints:
-        shutil.rmtree(work, ignore_errors=True)
-    return out_dir
+    return run.finish(done=vae_result.stopped_by == "steps" and unet_result.stopped_by == "steps")
