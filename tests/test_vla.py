@@ -295,3 +295,32 @@ def test_action_dim_that_does_not_match_the_data_gets_one_line(demo_file, tmp_pa
         "vla.action_dim=7 does not match the data's action dimension 4" in err
         and len(err.strip().splitlines()) == 1
     )
+
+
+def test_dift_vla_reads_a_stage1_exports_s2fpn_and_round_trips_through_its_folder(tmp_path):
+    from robot_dift.encoders import build_encoder
+    from robot_dift.policy import load_policy
+    from robot_dift.presets import get_preset, resolve_encoder
+    from robot_dift.readout.s2fpn import S2FPN
+
+    encoder = build_encoder(resolve_encoder("tiny", "robot-dift"))
+    fpn = S2FPN(get_preset("tiny").fpn, encoder.map_channels())
+    export = tmp_path / "backbone_ema"  # the layout of a Stage I export (encoder + its S2-FPN)
+    encoder.save_pretrained(export, extras={"fpn": fpn.config.to_dict()}, tensors={"fpn": fpn.state_dict()})
+    cfg = resolve_vla("tiny", [f"robot-dift@{export}"], action_dim=4, mode="projector")
+    assert cfg.tower.parts[0].map == "s2fpn"  # an export carrying an S2-FPN: its map by default
+    vla = VLAPolicy(cfg, IDENTITY)
+    images = torch.rand(2, 3, 64, 64)
+    tokens = vla.tower(images, ["press the button"] * 2)
+    maps = encoder.forward_inputs(
+        encoder.encode_inputs(images), ["press the button"] * 2, fpn.config.maps
+    ).maps
+    with torch.no_grad():
+        expected = fpn(maps).flatten(2).transpose(1, 2)  # (N, h*w, C), row-major
+    torch.testing.assert_close(tokens, expected)
+    assert tokens.shape == (2, 64, fpn.out_channels)  # 64 px frames -> the tiny U-Net's us8 at 8 x 8
+    vla.save_pretrained(tmp_path / "policy")
+    again = load_policy(tmp_path / "policy")
+    assert isinstance(again, VLAPolicy) and again.tower.kind == "registry"
+    obs = {OBS_IMAGES: torch.randint(0, 256, (2, 1, 1, 3, 64, 64), dtype=torch.uint8), TASK: ["push", "pull"]}
+    torch.testing.assert_close(again.predict_action_chunk(obs), vla.eval().predict_action_chunk(obs))

@@ -12,7 +12,7 @@
 
 DIFT-VLA's tower: the Robot-DIFT Student (Stage I export) + its S2-FPN over us3/us6/us8. At
 256 px the S2-FPN map is 256 x 16 x 16 (us8's grid), i.e. 256 tokens of width 256 - OpenVLA's
-token count; at the tiny preset's 64 px it is 4 x 4 = 16 tokens (docs/vla.md).
+token count; at the tiny preset's 64 px it is 8 x 8 = 64 tokens (docs/vla.md).
 """
 
 from __future__ import annotations
