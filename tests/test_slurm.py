@@ -351,7 +351,7 @@ def test_a_requeued_stage2_job_resumes_by_itself_and_a_cancelled_one_on_rerun_bi
     _wait(step250.is_dir, 1800, "the step-250 checkpoint")
     # preempted: Slurm requeues it (same id) and it continues from its checkpoint by itself
     subprocess.run(["scontrol", "requeue", job_id], check=True, capture_output=True)
-    _wait(lambda: job_id in _squeue_ids(), 60, "the requeued job to be queued")
+    _wait(lambda: _squeue_state(job_id) == "PENDING", 120, "the requeued job to be queued")
     # Slurm holds a requeued job about 2 min (BeginTime) before it may start again: not the test's point
     subprocess.run(
         ["scontrol", "update", f"jobid={job_id}", "StartTime=now"], check=True, capture_output=True
@@ -375,6 +375,11 @@ def test_a_requeued_stage2_job_resumes_by_itself_and_a_cancelled_one_on_rerun_bi
     assert reference.returncode == 0, err[-3000:]
     got = weights_sha256(train.out(slurm) / "policy")
     assert weights_sha256(tmp_path / "uninterrupted" / "policy") == got  # bit for bit
+
+
+def _squeue_state(job_id: str) -> str:
+    res = subprocess.run(["squeue", "-h", "-j", job_id, "-o", "%T"], capture_output=True, text=True)
+    return res.stdout.strip()
 
 
 def _squeue_ids() -> list[str]:
