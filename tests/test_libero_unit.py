@@ -163,3 +163,15 @@ def test_table3a_layout():
     assert "Table 3a" in md and "A subset (2 tasks, 4 episodes)" in md
     mw = summarize([], ["drawer-open-v3"], 1)
     assert "Table 1" in results_markdown_for(mw, "mine")
+
+
+def test_instruction_space_admits_libero10_instructions():
+    import gymnasium as gym
+
+    from robot_dift.sim.robosuite_base import _INSTRUCTION_CHARSET
+
+    space = gym.spaces.Text(max_length=512, charset=_INSTRUCTION_CHARSET)
+    for task in LIBERO10_TASKS:  # the BDDL language is the task name after its scene, spaced
+        words = task.split("/")[1].split("_")
+        instruction = " ".join(words[next(i for i, w in enumerate(words) if w.startswith("SCENE")) + 1 :])
+        assert space.contains(instruction), instruction

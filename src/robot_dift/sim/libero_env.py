@@ -91,6 +91,8 @@ class LiberoEnv(RobosuiteEnv):
             camera_names=list(config.cameras),
             camera_heights=config.image_size,
             camera_widths=config.image_size,
+            # robosuite refuses steps past its horizon (LIBERO's default 1000): room for any cap
+            horizon=max(1000, config.max_steps + SETTLE_STEPS + 1),
         )
         unknown = [c for c in config.cameras if f"{c}_image" not in env.env._observables]
         if unknown:

@@ -14,6 +14,7 @@ steps whose frames no policy reads skip rendering (`images` is then empty), as M
 
 from __future__ import annotations
 
+import string
 from typing import Any
 
 import gymnasium as gym
@@ -22,6 +23,7 @@ import numpy as np
 from robot_dift.sim.base import EnvConfig
 
 STATE_DIM = 9
+_INSTRUCTION_CHARSET = string.ascii_letters + string.digits + " ,.;:'\"-_()/&!?"
 
 
 class RobosuiteEnv(gym.Env):
@@ -46,7 +48,8 @@ class RobosuiteEnv(gym.Env):
                     {cam: gym.spaces.Box(0, 255, (s, s, 3), np.uint8) for cam in self.camera_names}
                 ),
                 "state": gym.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
-                "instruction": gym.spaces.Text(max_length=512),
+                # gymnasium's default Text charset is alphanumeric only: instructions have spaces
+                "instruction": gym.spaces.Text(max_length=512, charset=_INSTRUCTION_CHARSET),
             }
         )
         self.action_space = gym.spaces.Box(
