@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import subprocess
 import sys
@@ -40,7 +41,11 @@ def test_plan_is_what_dry_run_prints_and_marks_done_steps(capsys, tmp_path):
         "demos", "teacher", "stage1", "stage2", "reference", "eval_reference", "eval_robot_dift", "report",
     ]  # fmt: skip
     assert not any(s.done for s in steps)
-    assert plan_total_s(steps) < 32 * 60  # the default counts fit the ~30-minute idle budget
+    # the estimate is the critical path of the step counts: 100 more Stage II steps (lane A) add their cost
+    from robot_dift.quickstart import _EST
+
+    longer = plan_total_s(plan(dataclasses.replace(cfg, stage2_steps=cfg.stage2_steps + 100)))
+    assert longer - plan_total_s(steps) == pytest.approx(100 * _EST["stage2_step_s"])
     assert run_quickstart(cfg, dry_run=True) is None
     out = capsys.readouterr().out
     assert out.strip() == format_plan(cfg)
@@ -108,7 +113,7 @@ def test_config_errors(tmp_path):
     )
     from robot_dift.quickstart import _check_resume
 
-    with pytest.raises(ValueError, match="stage1_steps: 5 -> 130"):
+    with pytest.raises(ValueError, match=f"stage1_steps: 5 -> {QuickstartConfig().stage1_steps}"):
         _check_resume(QuickstartConfig(out=str(out)))
     _check_resume(QuickstartConfig(out=str(out), stage1_steps=5, workers=1))  # workers do not matter
 
