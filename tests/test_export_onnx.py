@@ -72,7 +72,7 @@ def test_onnx_policy_plans_what_torch_plans(exported, sampler):
     from robot_dift.policy import load_policy
     from robot_dift.policy.history import ObservationHistory
     from robot_dift.policy.inference import plan_trajectories
-    from robot_dift.policy.onnx_runtime import load_onnx_policy
+    from robot_dift.export.onnx_runtime import load_onnx_policy
 
     root, _ = exported
     ref = load_policy(root / "policy")
@@ -122,7 +122,7 @@ def test_export_cli_and_errors(exported, tmp_path, capsys):
     with pytest.raises(ValueError, match="exports Robot-DIFT policies"):
         export_policy_onnx(tiny_policy("dinov2"), tmp_path / "d")
     with pytest.raises(FileNotFoundError, match="not an ONNX policy export"):
-        from robot_dift.policy.onnx_runtime import load_onnx_policy
+        from robot_dift.export.onnx_runtime import load_onnx_policy
 
         load_onnx_policy(tmp_path)
 

@@ -470,20 +470,20 @@ def _measures_vit(family: str):
         import torch  # lazy: heavy dependency (torch)
 
         # lazy: keeps 'bench --help' free of transformers/diffusers
-        from robot_dift.encoders import build_encoder, get_spec
+        from robot_dift.encoders import build_encoder
         from robot_dift.encoders.vit import FAMILIES
+        from robot_dift.presets import resolve_encoder
 
         name = {"dinov2": "dinov2_b14", "siglip": "siglip_b16", "clip": "clip_b16"}[family]
-        spec = get_spec(family)
         torch.manual_seed(config.seed)
         if config.preset == "tiny":
             size = TINY_VIT_SIZE
-            enc_config = spec.config("tiny", input_size=size)
+            enc_config = resolve_encoder("tiny", family, input_size=size)
             notes.append(f"tiny {family} config, random weights")
         else:
             size = PAPER_VIT_SIZE
             local = _local_weights(FAMILIES[family].default_source, config.weights, family)
-            enc_config = spec.config("paper", source=local, input_size=size)
+            enc_config = resolve_encoder("paper", family, local, input_size=size).replace(source=local)
             notes.append(
                 f"{family} weights from {local}" if local else f"{family} B-size config, random weights"
             )
@@ -520,7 +520,7 @@ def _measures_onnx(config, dtype_name, dtype, device, notes) -> list[_Measure]:
 
     # lazy: keeps 'bench --help' free of transformers/diffusers
     from robot_dift.export.onnx import export_policy_onnx
-    from robot_dift.policy.onnx_runtime import OnnxPolicy
+    from robot_dift.export.onnx_runtime import OnnxPolicy
 
     encoders, readout_text = _robot_dift_parts(config, torch.float32, device, notes, tiny_latents=True)
     policies = _policies(config, encoders["tiny"], readout_text, "fp32", device)

@@ -1,7 +1,7 @@
 """`robot-dift export-onnx`: a saved Robot-DIFT policy's deployed path as ONNX graphs.
 
     robot-dift export-onnx --policy runs/stage2/policy --out runs/stage2/policy_onnx
-    python -c "from robot_dift.policy.onnx_runtime import OnnxPolicy; OnnxPolicy('runs/stage2/policy_onnx')"
+    python -c "from robot_dift.export.onnx_runtime import OnnxPolicy; OnnxPolicy('runs/stage2/policy_onnx')"
 
 Needs the `onnx` extra (pip install 'robot-dift[onnx]': onnx, onnxruntime, onnxscript). See
 robot_dift.export.onnx for the graphs and docs/deployment.md for measured times.

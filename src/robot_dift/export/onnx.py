@@ -1,7 +1,7 @@
 """ONNX export of a saved policy's deployed path (`robot-dift export-onnx`).
 
     export_onnx("runs/stage2/policy", "runs/stage2/policy_onnx")    # -> the folder below
-    policy = OnnxPolicy.from_export("runs/stage2/policy_onnx")       # robot_dift.policy.onnx_runtime
+    policy = OnnxPolicy.from_export("runs/stage2/policy_onnx")       # robot_dift.export.onnx_runtime
 
 Writes, in fp32 (what ONNX Runtime's CPU provider runs fastest):
 

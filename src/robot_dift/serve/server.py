@@ -579,7 +579,7 @@ def load_served_policy(
         if dtype not in (None, "auto", "fp32") or device not in (None, "cpu"):
             raise ValueError("--runtime onnx runs fp32 on the CPU (ONNX Runtime); drop --dtype / --device")
         # lazy: keeps 'serve --help' free of transformers/diffusers
-        from robot_dift.policy.onnx_runtime import load_onnx_policy
+        from robot_dift.export.onnx_runtime import load_onnx_policy
 
         return load_onnx_policy(path, threads=threads)
     if runtime != "torch":
