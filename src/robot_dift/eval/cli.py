@@ -25,7 +25,9 @@ def register_cli(subparsers) -> None:
     )
     which = p.add_mutually_exclusive_group()
     which.add_argument(
-        "--suite", help=f"a named suite (default {DEFAULT_SUITE} when --tasks is not given), e.g. mw-24"
+        "--suite",
+        help=f"a named suite (default {DEFAULT_SUITE} when --tasks is not given), e.g. mw-24, or "
+        "libero-10 (pip install -e '.[libero]'; docs/benchmarks.md)",
     )
     which.add_argument("--tasks", help="comma-separated tasks, e.g. drawer-open-v3,peg-insert-side-v3")
     p.add_argument(
