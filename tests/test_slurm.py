@@ -399,11 +399,14 @@ def test_cancel_stops_the_grids_queued_and_running_jobs(tmp_path):
     assert "submitted 5 job(s)" in first  # the demos, two trainings, two evaluations
     ids = [r["ids"][-1] for r in _records(slurm).values()]
     out = _grid("--spec", str(spec), "--out", str(slurm), "--cancel").stdout
-    assert "cancelled 5 job(s)" in out
+    waiting = [n for n in _records(slurm) if not n.startswith("demos/")]  # the demos may have finished
+    assert len(waiting) == 4 and all(f"{n} (slurm job" in out for n in waiting), out
     _wait(lambda: not set(ids) & set(_squeue_ids()), 60, "the jobs to leave the queue")
     status = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
     rows = status.splitlines()[1:-1]
-    assert len(rows) == 5 and all(" cancelled " in r or " blocked " in r for r in rows), rows
+    assert len(rows) == 5 and all(
+        " cancelled " in r or " blocked " in r or (r.startswith("demos/") and " done " in r) for r in rows
+    ), rows
 
 
 @pytest.mark.slurm
