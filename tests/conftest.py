@@ -46,6 +46,10 @@ HEAVY = (
     "tests/test_backbone_io.py::test_save_pretrained_folder_loads_through_the_paper_path",
     "tests/test_bench_latency.py::test_worker_measures_the_requested_rows_inline",
     "tests/test_bench_latency.py::test_config_validation_and_jobs",
+    "tests/test_bench_latency.py::test_vit_onnx_rows_inline",
+    "tests/test_bench_latency.py::test_robot_dift_s_rows_inline",
+    "tests/test_bench_latency.py::test_vit_worker_rows_and_error_reporting",
+    "tests/test_bench_latency.py::test_a_bf16_row_on_a_cpu_without_native_bf16_is_marked_emulated",
     "tests/test_bench_report.py::test_report_joins_every_source_by_policy",
     "tests/test_bench_report.py::test_report_errors_and_cli",
     "tests/test_cli_errors.py::test_a_real_process_prints_what_the_in_process_run_prints",
@@ -59,7 +63,9 @@ HEAVY = (
     "tests/test_serve_limits.py::test_hostile_in_limit_messages_stall_no_other_client_and_grow_no_memory",
     "tests/test_serve_load.py::test_tiny_policy_is_served_through_the_deployed_path",
     "tests/test_serve_load.py::test_dummy_run_compares_batched_with_unbatched",
+    "tests/test_grid_stats.py::test_the_committed_run_re_reports_with_the_same_counts",
     "tests/test_sim_env.py::test_reset_frame_shows_the_new_layout",
+    "tests/test_sim_env.py::test_rendered_geoms_land_where_the_camera_model_projects_them",
     "tests/test_teacher_pretrain.py::test_interrupted_run_resumes_and_continues_to_more_steps",
 )
 
