@@ -35,31 +35,35 @@ class LiveBytes:
     """Peak bytes of tensors created inside the context and still alive (a TorchDispatchMode)."""
 
     def __init__(self) -> None:
-        from torch.utils._python_dispatch import TorchDispatchMode  # lazy: heavy (torch)
+        import torch  # lazy: heavy (torch)
+        from torch.utils._python_dispatch import TorchDispatchMode
+        from torch.utils._pytree import tree_leaves
 
         tracker = self
 
         class _Mode(TorchDispatchMode):
             def __torch_dispatch__(self, func, types, args=(), kwargs=None):
                 out = func(*args, **(kwargs or {}))
-                tracker._track(out)
+                inputs = {id(t) for t in tree_leaves((args, kwargs or {})) if isinstance(t, torch.Tensor)}
+                tracker._track(out, inputs)
                 return out
 
         self.mode, self.live, self.peak, self._seen = _Mode(), 0, 0, {}
 
-    def _track(self, out: Any) -> None:
+    def _track(self, out: Any, inputs: set[int]) -> None:
+        """Count each new, non-view output tensor until it is freed (works on the meta device too:
+        sizes need no data). In-place and out= results (an input returned) and views are not new."""
         import torch  # lazy: heavy (torch)
 
         tensors = out if isinstance(out, (tuple, list)) else [out]
         for t in tensors:
-            if not isinstance(t, torch.Tensor) or t.device.type == "meta":
+            if not isinstance(t, torch.Tensor) or id(t) in inputs or t._base is not None:
                 continue
-            storage = t.untyped_storage()
-            key = storage.data_ptr()
-            if key in self._seen or storage.nbytes() == 0:
+            key, nbytes = id(t), t.untyped_storage().nbytes()
+            if key in self._seen or nbytes == 0:
                 continue
-            self._seen[key] = storage.nbytes()
-            self.live += storage.nbytes()
+            self._seen[key] = nbytes
+            self.live += nbytes
             self.peak = max(self.peak, self.live)
             weakref.finalize(t, self._free, key)
 
@@ -75,43 +79,49 @@ class LiveBytes:
 
 
 def _macs(fn: Callable[[], Any]) -> int:
-    from torch.utils.flop_counter import FlopCounterMode  # lazy: heavy (torch)
+    """Multiply-accumulates of `fn()`; attention through SDPA's math path, whose matmuls the counter
+    sees on every device (a fused CPU kernel would go uncounted)."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel  # lazy: heavy (torch)
+    from torch.utils.flop_counter import FlopCounterMode
 
-    with FlopCounterMode(display=False) as counter:
+    with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
         fn()
     return int(counter.get_total_flops()) // 2
 
 
 def _peak_mb(fn: Callable[[], Any]) -> float:
-    with LiveBytes() as tracker:
+    """Peak live activation MB of `fn()`, attention through the math path (its scores materialised:
+    an upper bound of what a flash-attention GPU kernel holds)."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel  # lazy: heavy (torch)
+
+    with sdpa_kernel(SDPBackend.MATH), LiveBytes() as tracker:
         fn()
     return tracker.peak / 2**20
 
 
-def measure(encoder_name: str, preset: str, seed: int = 0) -> dict[str, Any]:
-    """One encoder's figures for one 1-frame forward at the preset's image size."""
+def measure(encoder_name: str, preset: str, seed: int = 0, device: str = "cpu") -> dict[str, Any]:
+    """One encoder's figures for one 1-frame forward at the preset's image size. device "meta" builds
+    and runs it without memory or compute (the figures need only shapes): how the paper widths are
+    measured on a small machine; "cpu" runs it for real (the tests check that both agree)."""
     import torch  # lazy: heavy (torch)
 
     from robot_dift.backbone.latents import TinyLatentEncoder, tiny_autoencoder_for
-    from robot_dift.backbone.sd import build_random_sd_components
+    from robot_dift.backbone.sd import build_random_sd_components, build_tiny_components
     from robot_dift.backbone.unet_maps import unet_tap_modules
-    from robot_dift.encoders import build_encoder, get_spec
+    from robot_dift.encoders import get_spec
     from robot_dift.encoders.latent_diffusion import default_input_size
     from robot_dift.encoders.robot_dift import RobotDiftEncoder
-    from robot_dift.presets import get_preset, resolve_encoder
 
     torch.manual_seed(seed)
     spec = get_spec(encoder_name)
-    if preset == "tiny":
-        encoder = build_encoder(resolve_encoder(get_preset("tiny"), encoder_name))
-    else:
-        config = spec.config("paper", source=None)
-        components = build_random_sd_components()
-        encoder = RobotDiftEncoder(components, config, default_input_size(config, components))
+    with torch.device(device):  # from configs (random weights): the same path on meta and on the CPU
+        config = spec.config(preset, source=None)
+        components = build_tiny_components(seed) if preset == "tiny" else build_random_sd_components()
+        encoder = RobotDiftEncoder(components, config, default_input_size(config, components)).to(device)
     encoder.__dict__["teacher_unet"] = None  # deployment: no Teacher
     encoder.eval().requires_grad_(False)
     size = encoder.input_size
-    images = torch.rand(1, 3, size, size)
+    images = torch.rand(1, 3, size, size, device=device)
     maps = encoder.default_maps
     unet = encoder.student.unet
     deepest = max(maps, key=list(unet_tap_modules(unet)).index)
@@ -120,7 +130,8 @@ def measure(encoder_name: str, preset: str, seed: int = 0) -> dict[str, Any]:
         text = encoder.text_embeddings(["press the button"], 1)
         student = lambda: encoder.student(z0, text, maps)  # noqa: E731
         vae = lambda: encoder.latents(images, "0_1")  # noqa: E731
-        tiny = TinyLatentEncoder(tiny_autoencoder_for(encoder.latents.vae, seed=seed)).eval()
+        with torch.device(device):
+            tiny = TinyLatentEncoder(tiny_autoencoder_for(encoder.latents.vae, seed=seed)).to(device).eval()
         fast = lambda: tiny(images, "0_1")  # noqa: E731
         touched = set()
         hooks = [m.register_forward_hook(lambda m, i, o: touched.add(id(m))) for m in unet.modules()]
@@ -131,6 +142,7 @@ def measure(encoder_name: str, preset: str, seed: int = 0) -> dict[str, Any]:
         row = {
             "encoder": encoder_name,
             "preset": preset,
+            "device": device,
             "image_size": size,
             "latent": list(z0.shape[1:]),
             "maps": list(maps),
@@ -151,9 +163,9 @@ def measure(encoder_name: str, preset: str, seed: int = 0) -> dict[str, Any]:
     return row
 
 
-def run(preset: str, encoders: tuple[str, ...] = ENCODERS) -> dict[str, Any]:
+def run(preset: str, encoders: tuple[str, ...] = ENCODERS, device: str = "cpu") -> dict[str, Any]:
     start = time.perf_counter()
-    rows = [measure(name, preset) for name in encoders]
+    rows = [measure(name, preset, device=device) for name in encoders]
     by = {r["encoder"]: r for r in rows}
     ratios = {}
     if {"robot-dift", "robot-dift-s"} <= set(by):
@@ -202,6 +214,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--encoders", default=",".join(ENCODERS), help="comma-separated Robot-DIFT family encoders"
     )
     p.add_argument("--out", help="JSON path (a .md table is written beside it)")
+    p.add_argument(
+        "--device",
+        choices=("meta", "cpu"),
+        default="meta",
+        help="meta (default): shapes only, no weights in memory (paper widths on a small machine); cpu: run it",
+    )
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -210,12 +228,12 @@ def run_cli(args: argparse.Namespace) -> int:
     if bad or not encoders:
         raise SystemExit(f"robot-dift bench student-cost: --encoders {args.encoders!r}: each must be one of "
                          f"{', '.join(ENCODERS)}")  # fmt: skip
-    report = run(args.preset, encoders)
+    report = run(args.preset, encoders, args.device)
     table = format_table(report)
     print(table)
     if args.out:
         write_json_atomic(args.out, report)
-        md = f"`robot-dift bench student-cost --preset {args.preset} --out {args.out}`\n\n```\n{table}\n```\n"
+        md = f"`robot-dift bench student-cost --preset {args.preset} --device {args.device} --out {args.out}`\n\n```\n{table}\n```\n"
         write_text_atomic(str(args.out).removesuffix(".json") + ".md", md)
         print(f"wrote {args.out}", file=sys.stderr)
     return 0
