@@ -708,7 +708,7 @@ def _plot_curves(paths: dict, names: dict, out: Path) -> None:
 # measured 2026-12-22 as CPU seconds per step of short runs (docs/quickstart.md, "How the step counts
 # were chosen"): the estimates of `--dry-run` and the basis of the default step counts.
 _EST = {
-    "demo_episode_s": 2.4,  # per episode and worker, 64 px, two cameras
+    "demo_episode_s": 2.8,  # per episode and worker, 64 px, two cameras (82 demos: 232 CPU s, 2026-12-22)
     "teacher_setup_s": 230.0,  # frames (600 rendered random layouts), latents, held-out evaluation, export
     "vae_step_s": 3.16,  # batch 8
     "unet_step_s": 5.0,  # batch 64
