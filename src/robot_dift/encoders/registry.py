@@ -62,6 +62,7 @@ class EncoderSpec:
     stage1: bool = False  # has a Teacher: Stage I (Manifold Distillation) can adapt it
     stage2: Literal["frozen", "train"] = "frozen"  # Stage II keeps it frozen, or trains it (from scratch)
     needs_sd_source: bool = False  # its source is a latent-diffusion folder (SD2.1 / the tiny teacher)
+    needs_dino_source: bool = False  # its source is DINOv2 weights (at CPU scale: the DINO stand-in)
     input_follows_frames: bool = (
         False  # its input size is the frames' size (a VAE, a ResNet), not fixed (ViTs)
     )
@@ -194,6 +195,7 @@ ENCODERS: dict[str, EncoderSpec] = {
             default_maps=("L2", "L5", "L8", "L11"),
             paper={"source": FAMILIES["dinov2"].default_source, "input_size": 224},
             tiny={"arch": TINY_DINO, "input_size": 64},
+            needs_dino_source=True,
             reference="Oquab et al. 2023 (ViT-B/14; taps L2/L5/L8/L11, native: last layer)",
             notes="CPU scale: `robot-dift pretrain-encoder --objective dino` trains a stand-in",
             channels=_vit_channels("dinov2"),
@@ -282,6 +284,7 @@ ENCODERS: dict[str, EncoderSpec] = {
             paper={"source": FAMILIES["dinov2"].default_source, "input_size": 224},
             tiny={"arch": TINY_DINO, "input_size": 64},
             stage1=True,
+            needs_dino_source=True,
             reference="control: DINOv2 + S2-FPN adapted in Stage I by the same recipe (clean Teacher)",
             notes="source: DINOv2 weights (Stage I starts from them) or a Stage I export",
             channels=_vit_channels("robot-dino"),

@@ -218,7 +218,7 @@ class GridPlan(_PlanViews):
         d = spec.data
         needs_latent = any(self._needs_latent(a) for a in spec.arms)
         needs_sd = needs_latent or any(get_spec(a.encoder).needs_sd_source for a in spec.arms)
-        needs_dino = any(a.encoder in ("dinov2", "robot-dino") for a in spec.arms)
+        needs_dino = any(get_spec(a.encoder).needs_dino_source for a in spec.arms)
         needs_pretrain = (
             needs_sd and spec.standins.sd_source is None or needs_dino and spec.standins.dino_source is None
         )
@@ -338,7 +338,7 @@ class GridPlan(_PlanViews):
             if self._needs_latent(arm):
                 deps = (*deps, *self.latent_source()[1])
             return source, deps
-        if arm.encoder in ("dinov2", "robot-dino"):
+        if spec.needs_dino_source:
             return self.dino_source()
         return None, ()  # random init (from scratch) or the preset's hub weights
 

@@ -11,11 +11,19 @@ same layouts (docs/deployment.md).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
 
-TINY_CAPABLE = ("robot-dift",)  # encoders with a `latent_encoder` option (RobotDiftConfig)
+
+def has_latent_encoder(name: str) -> bool:
+    """Whether a registry encoder makes z0 with a swappable latent encoder: its config declares the
+    `latent_encoder` option (RobotDiftConfig)."""
+    from robot_dift.encoders import ENCODERS  # lazy: keeps the CLI's --help free of torch
+
+    spec = ENCODERS.get(name)
+    return spec is not None and "latent_encoder" in {f.name for f in dataclasses.fields(spec.config_class)}
 
 
 def swap_latent_encoder(
@@ -37,9 +45,12 @@ def swap_latent_encoder(
     if not (path / POLICY_CONFIG).is_file():
         raise FileNotFoundError(f"{str(policy)!r} is not a saved policy: missing {POLICY_CONFIG}")
     encoder = json.loads((path / POLICY_CONFIG).read_text())["encoder"]
-    if encoder.get("name") not in TINY_CAPABLE:
+    if not has_latent_encoder(encoder.get("name")):
+        from robot_dift.encoders import ENCODERS  # lazy: keeps the CLI's --help free of torch
+
+        capable = [n for n in ENCODERS if has_latent_encoder(n)]
         raise ValueError(
-            f"{policy}: encoder {encoder.get('name')!r} has no latent encoder to swap; only {', '.join(TINY_CAPABLE)}"
+            f"{policy}: encoder {encoder.get('name')!r} has no latent encoder to swap; only {', '.join(capable)}"
         )
     if encoder.get("latent_encoder") == "tiny":
         raise ValueError(f"{policy}: its encoder already makes z0 with a tiny latent encoder")
