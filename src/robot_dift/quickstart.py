@@ -492,8 +492,8 @@ def resolved_precisions(cfg: QuickstartConfig) -> dict[str, dict]:
     """The precision each part of the run resolves to on this device (robot_dift.precision)."""
     import torch
 
-    from robot_dift.precision import resolve_precision
     from robot_dift.teacher.diffusion import TeacherConfig, unet_precision, vae_precision
+    from robot_dift.train.stages import train_precision
 
     device = "cuda" if torch.cuda.is_available() else "cpu"
     out: dict[str, dict] = {}
@@ -501,9 +501,8 @@ def resolved_precisions(cfg: QuickstartConfig) -> dict[str, dict]:
         teacher = TeacherConfig()
         out["teacher_vae"] = vae_precision(teacher, device).as_dict()
         out["teacher_unet"] = unet_precision(teacher, device).as_dict()
-    out["train"] = resolve_precision(
-        train_config(cfg, _paths(cfg), "reference").optim.mixed_precision, device, prefer="bf16", what="train"
-    ).as_dict()
+    # what the training stages themselves resolve (the preset's preference, robot_dift.train.stages)
+    out["train"] = train_precision(train_config(cfg, _paths(cfg), "reference")).as_dict()
     return out
 
 
