@@ -135,9 +135,10 @@ def test_frames_are_upright_by_the_camera_model(replay_env):
         assert len(err) >= 5, cam
         assert np.median(err) < 0.06 * size, (cam, np.median(err))
         assert np.median(err_rot180) > 3 * np.median(err), (cam, np.median(err_rot180))
-        np.testing.assert_array_equal(
-            env._observation()["images"][cam], sim.render(camera_name=cam, width=size, height=size)[::-1]
-        )
+        # the observation is that view, the same way up (robosuite samples it one sub-step earlier)
+        seen = env._observation()["images"][cam].astype(int)
+        raw = sim.render(camera_name=cam, width=size, height=size).astype(int)
+        assert np.abs(seen - raw[::-1]).mean() < 1.0 < np.abs(seen - raw[::-1, ::-1]).mean()
 
 
 def _record_demo(env, path: Path, steps: int = 12) -> np.ndarray:
