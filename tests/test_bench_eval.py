@@ -26,7 +26,8 @@ def test_bench_eval_adds_rows_per_precision_and_rejects_unknown_ones(tmp_path, c
     from robot_dift.constants import PRECISIONS
     from robot_dift.policy.inference import DTYPES
 
-    assert tuple(DTYPES) == PRECISIONS  # the light list the CLIs check matches the torch mapping
+    # the light list the CLIs check is the torch mapping plus "auto" (resolved by robot_dift.precision)
+    assert ("auto", *DTYPES) == PRECISIONS
     tiny_policy().save_pretrained(tmp_path / "policy")
     out = tmp_path / "eval_speed.json"
     argv = ["bench", "eval", "--policy", str(tmp_path / "policy"), "--tasks", "handle-press-v3"]

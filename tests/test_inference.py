@@ -97,7 +97,7 @@ def test_prepare_sets_sdpa_attention(policy):
 
 def test_prepare_rejects_bad_options(policy):
     p = copy.deepcopy(policy)
-    with pytest.raises(ValueError, match="allowed: fp32, bf16, fp16"):
+    with pytest.raises(ValueError, match="allowed: auto, fp32, bf16, fp16"):
         prepare_for_inference(p, "float8")
     with pytest.raises(ValueError, match="fp16.*CUDA"):
         prepare_for_inference(p, "fp16")
