@@ -314,7 +314,7 @@ def test_reader_ignores_next_obs(ours, tmp_path):
 
 
 def _import_robomimic_dataset(monkeypatch):
-    """robomimic.utils.dataset, with robomimic's import-time extras stubbed (FACTS.md section 8)."""
+    """robomimic.utils.dataset, with robomimic's import-time extras stubbed (docs/facts.md section 8)."""
     import importlib.util
     import sys
     import types

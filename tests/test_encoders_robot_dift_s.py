@@ -103,5 +103,8 @@ def test_student_cost_counts_macs_and_live_activation_bytes_by_hand():
     # the meta device (how the paper widths are measured) gives the CPU run's figures: shapes decide them
     meta = run("tiny", ("robot-dift-s",), device="meta")["rows"][0]
     cpu = [r for r in report["rows"] if r["encoder"] == "robot-dift-s"][0]
-    assert meta["gmacs_per_frame"] == cpu["gmacs_per_frame"] and meta["student_params_m"] == cpu["student_params_m"]
+    assert (
+        meta["gmacs_per_frame"] == cpu["gmacs_per_frame"]
+        and meta["student_params_m"] == cpu["student_params_m"]
+    )
     assert meta["peak_activation_mb"] == cpu["peak_activation_mb"]

@@ -69,10 +69,10 @@ def test_every_graph_matches_torch(exported):
 
 @pytest.mark.parametrize("sampler", ["loop", "unrolled"])
 def test_onnx_policy_plans_what_torch_plans(exported, sampler):
+    from robot_dift.export.onnx_runtime import load_onnx_policy
     from robot_dift.policy import load_policy
     from robot_dift.policy.history import ObservationHistory
     from robot_dift.policy.inference import plan_trajectories
-    from robot_dift.export.onnx_runtime import load_onnx_policy
 
     root, _ = exported
     ref = load_policy(root / "policy")

@@ -1,6 +1,6 @@
 """Device-correctness on a CPU-only machine: run the training steps and inference on the `meta` device.
 
-Mixing a meta tensor with a (non-scalar) CPU tensor raises, also inside nn.Linear (FACTS.md section
+Mixing a meta tensor with a (non-scalar) CPU tensor raises, also inside nn.Linear (docs/facts.md section
 8), so any tensor that a step creates on the CPU and forgets to move - the bug that made Stage I fail
 on CUDA (tau drawn on the CPU reaching the Teacher's time embedding and the heads' Fourier features)
 - fails these tests exactly as it would fail on a GPU. Meta tensors carry no data, so the tests cost

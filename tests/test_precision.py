@@ -60,7 +60,9 @@ def test_explicit_bf16_is_honoured_but_marked_emulated_without_native_support():
         record = p.as_dict()
     assert (p.resolved, p.emulated) == ("bf16", True)
     assert "emulated" in p.reason and "AVX2" in p.reason
-    assert record["cpu_capability"] == "AVX2" and record["native_bf16"] is False and record["emulated"] is True
+    assert (
+        record["cpu_capability"] == "AVX2" and record["native_bf16"] is False and record["emulated"] is True
+    )
     with cpu_with(amx=True, capability="AMX"):
         assert resolve_precision("bf16", "cpu").emulated is False
 
@@ -78,7 +80,9 @@ def test_the_stand_ins_and_training_resolve_to_fp32_on_a_cpu_without_native_bf16
     from robot_dift.train.stages import train_precision
 
     teacher = TeacherConfig()  # the quickstart's and the grid's teacher: precision fields left at default
-    paper = resolve_train("stage1", "paper", data=("droid/",), out=str(tmp_path), encoder_source=str(tmp_path))
+    paper = resolve_train(
+        "stage1", "paper", data=("droid/",), out=str(tmp_path), encoder_source=str(tmp_path)
+    )
     with cpu_with(capability="AVX2"), mock.patch("torch.cuda.is_available", return_value=False):
         assert vae_precision(teacher).resolved == "fp32"  # was bf16 autocast by default: 37x slower here
         assert unet_precision(teacher).resolved == "fp32"

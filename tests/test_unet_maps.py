@@ -17,7 +17,7 @@ def _inputs(unet, n=2, size=16):
 
 
 def _reference_maps(unet, sample, t, text):
-    """Independent forward hooks on the plain diffusers model, at the FACTS.md section 1 modules."""
+    """Independent forward hooks on the plain diffusers model, at the docs/facts.md section 1 modules."""
     ub = unet.up_blocks
     modules = {
         "mid": unet.mid_block,
@@ -96,7 +96,7 @@ def test_early_stop_skips_the_rest_of_the_decoder(tiny_components):
 
 
 def test_sd21_shapes_on_meta_device():
-    """The SD2.1 architecture (no weights needed on the meta device) gives FACTS.md's table at 256 px."""
+    """The SD2.1 architecture (no weights needed on the meta device) gives the table of docs/facts.md section 1 at 256 px."""
     with torch.device("meta"):
         unet = UNet2DConditionModel(**SD21_UNET_CONFIG)
         got = UNetFeatureExtractor(unet)(

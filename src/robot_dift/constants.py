@@ -17,7 +17,7 @@ OBS_LATENTS = "observation.latents"  # (B, To, V, c, h, w) float, cached VAE lat
 EPISODE_INDEX = "episode_index"  # (B,) int64, the window's episode (reader order)
 FRAME_INDEX = "frame_index"  # (B, To) int64, the observed frames (edge-clamped), for cache lookup
 
-# Decoder taps of the SD U-Net, numbered as in CleanDIFT / the paper (FACTS.md section 1).
+# Decoder taps of the SD U-Net, numbered as in CleanDIFT / the paper (docs/facts.md section 1).
 UNET_MAP_NAMES = ("mid", "us1", "us2", "us3", "us4", "us5", "us6", "us7", "us8", "us9", "us10")
 DEFAULT_FPN_MAPS = ("us3", "us6", "us8")
 # precisions of the deployed path (`policy.inference.DTYPES` maps them to torch dtypes; fp16 needs CUDA);

@@ -1,9 +1,9 @@
 """Clean latents z0 = E(x) for the U-Net, from the SD VAE or from a fast TAESD-style encoder.
 
-- `LatentEncoder`: the SD VAE's posterior mode times its scaling factor (deterministic, FACTS.md
+- `LatentEncoder`: the SD VAE's posterior mode times its scaling factor (deterministic, docs/facts.md
   section 2): z0 = mode(q(z | x)) * 0.18215 for SD2.1.
 - `TinyLatentEncoder`: diffusers' `AutoencoderTiny` encoder (TAESD: ~1.2M parameters against the VAE
-  encoder's ~34M, ~10x less CPU time; FACTS.md section 6), which maps x in [-1, 1] straight to
+  encoder's ~34M, ~10x less CPU time; docs/facts.md section 6), which maps x in [-1, 1] straight to
   SD-scaled latents. Its convention, the one diffusers' pipelines apply to any autoencoder:
   z0 = encode(x).latents * config.scaling_factor, where an SD-latent TAESD has scaling_factor 1.0
   (its output is already in the U-Net's units: TAESD regresses mode * 0.18215). The project's own

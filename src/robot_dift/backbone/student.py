@@ -1,7 +1,7 @@
 """Student f_theta (paper Eq. 1 setup): a weight copy of the Teacher U-Net fed the clean latent z0.
 
 The Student is timestep-free for the user: it runs at one learned scalar timestep t_s
-(initialised at 261, FACTS.md section 2), the same for every input, so in eval mode it is a
+(initialised at 261, docs/facts.md section 2), the same for every input, so in eval mode it is a
 deterministic single-pass function of (z0, caption). Timestep conditioning of the alignment lives
 only in the projection heads g_phi (robot_dift.distill.heads).
 """

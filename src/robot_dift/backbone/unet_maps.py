@@ -1,6 +1,6 @@
 """Named decoder maps of a diffusers `UNet2DConditionModel`: `mid, us1 ... us10`.
 
-Numbering (CleanDIFT, kept by the paper; FACTS.md section 1): inside decoder `up_blocks[i]`
+Numbering (CleanDIFT, kept by the paper; docs/facts.md section 1): inside decoder `up_blocks[i]`
 (i = 0..3), layer j (the resnet, then its attention when the block has one) is `us(3i + j + 1)`,
 except that in blocks with an upsampler slot `3i + 3` is the upsampler's output. For SD2.1:
 

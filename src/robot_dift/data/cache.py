@@ -1,7 +1,7 @@
 """On-disk caches of frozen-model outputs, keyed by the model and the preprocessing that made them.
 
 Every stage keeps the VAE and the text encoder frozen, and on a CPU one VAE encode costs as much as
-a U-Net pass (FACTS.md sections 5-6), so latents are computed once per frame and text embeddings
+a U-Net pass (docs/facts.md sections 5-6), so latents are computed once per frame and text embeddings
 once per instruction. Frozen Student feature maps for Stage II can be cached the same way.
 
 A cache directory is named by a hash of (dataset fingerprint, model fingerprint, preprocessing

@@ -1,6 +1,6 @@
 """robomimic-layout HDF5 demonstrations: ours (`robot-dift demos`), LIBERO and RoboCasa.
 
-Layout read here (robomimic convention; FACTS.md section 4):
+Layout read here (robomimic convention; docs/facts.md section 4):
 
     data.attrs["env_args"]        JSON {"env_name", "type", "env_kwargs": {"cameras" | "camera_names", ...}}
     data.attrs["problem_info"]    JSON {"language_instruction": ...}              (LIBERO)

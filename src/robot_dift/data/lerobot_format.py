@@ -1,6 +1,6 @@
 """LeRobot dataset v3.0: the on-disk layout shared by the reader and the writer.
 
-The `lerobot` package needs Python >= 3.12 and pins an old torch (FACTS.md section 4), so the
+The `lerobot` package needs Python >= 3.12 and pins an old torch (docs/facts.md section 4), so the
 format is read and written here without it (pyarrow for parquet, PyAV for MP4). Layout of a v3.0
 dataset root:
 

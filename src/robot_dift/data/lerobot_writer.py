@@ -6,7 +6,7 @@ For example, to convert our HDF5 demonstrations:
     reader = open_dataset("demos.hdf5")
     write_lerobot_v3("demos_lerobot", episodes_from_reader(reader), fps=20)
 
-The output passes `lerobot-doctor check` (FACTS.md section 8). pyarrow and PyAV are imported
+The output passes `lerobot-doctor check` (docs/facts.md section 8). pyarrow and PyAV are imported
 inside the functions that need them (see `lerobot_reader`).
 """
 

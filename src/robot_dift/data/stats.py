@@ -1,6 +1,6 @@
 """Action / state statistics and the min-max normaliser the policy stores in its checkpoint.
 
-Diffusion Policy normalises actions to [-1, 1] by their per-dimension min and max (FACTS.md
+Diffusion Policy normalises actions to [-1, 1] by their per-dimension min and max (docs/facts.md
 section 3): y = 2 (x - min) / (max - min) - 1. A dimension that never changes in the data
 (max - min <= eps, e.g. an unused gripper channel) has no scale; it is mapped to y = 0 and
 back to its constant value (min + max) / 2 - an explicit rule rather than a division by ~0.

@@ -1,4 +1,4 @@
-"""Timestep-conditioned projection heads g_phi^(k)(s, tau) (paper Eq. 2; FACTS.md section 2).
+"""Timestep-conditioned projection heads g_phi^(k)(s, tau) (paper Eq. 2; docs/facts.md section 2).
 
 CleanDIFT-style: a per-token MLP over channels (1x1, no spatial mixing). The timestep tau/999 goes
 through Gaussian Fourier features (256) -> Linear -> a small mapping MLP shared by all heads. Each

@@ -1,6 +1,6 @@
 """What the latent-diffusion encoders share (Robot-DIFT's Student, raw DIFT, the clean Teacher).
 
-Input stage: the frozen VAE's posterior mode times its scaling factor, z0 = E(x) (FACTS.md
+Input stage: the frozen VAE's posterior mode times its scaling factor, z0 = E(x) (docs/facts.md
 section 2) - deterministic and the costliest part on a CPU, so `inputs_cacheable`. The captions
 go through the diffusion model's own frozen text encoder (cached per caption). The export folder
 is a complete diffusers layout (unet/ vae/ text_encoder/ tokenizer/ scheduler/), loadable by

@@ -1,7 +1,7 @@
 """`robot-dift`: the Robot-DIFT Student - frozen VAE -> clean latent z0 -> Student U-Net -> decoder maps.
 
 Deterministic and single-pass (paper Sec. 2.1): the Student is a weight copy of the SD U-Net fed
-the clean latent at one learned scalar timestep (initialised at 261; FACTS.md section 2), so in
+the clean latent at one learned scalar timestep (initialised at 261; docs/facts.md section 2), so in
 eval mode it is a pure function of (z0, caption); its forward stops after the deepest requested
 map. In Stage I it trains against a frozen copy of itself taken at the start - the Teacher fed
 z_tau - through timestep-conditioned projection heads (`make_distiller`: Manifold Distillation,

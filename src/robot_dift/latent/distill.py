@@ -1,6 +1,6 @@
 """Distil a fast latent encoder (TAESD design) from a latent-diffusion model's VAE.
 
-The SD VAE encoder is ~80% of the Robot-DIFT backbone's CPU time (FACTS.md section 6). Its
+The SD VAE encoder is ~80% of the Robot-DIFT backbone's CPU time (docs/facts.md section 6). Its
 replacement is diffusers' `AutoencoderTiny` encoder (TAESD: ~1.2M parameters), trained to regress
 the VAE's clean latent on robot frames:
 
@@ -71,7 +71,7 @@ from robot_dift.train.runner import CONFIG_FILE, RunConfig, StepRunner
 FRAMES_FILE = "frames.npz"  # the FrameSet, written once (robot_dift.teacher.frames)
 TARGETS_FILE = "targets.safetensors"
 REPORT_FILE = "distill_report.json"
-STUDENT_TIMESTEP = 261  # the Student's initial timestep (FACTS.md section 2): the maps compared at init
+STUDENT_TIMESTEP = 261  # the Student's initial timestep (docs/facts.md section 2): the maps compared at init
 
 # what "auto" picks: fp32 (its recipe was measured and its grid cells made in fp32); --precision bf16 asks
 LATENT_PREFERS = "no"

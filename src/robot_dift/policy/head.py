@@ -1,6 +1,6 @@
 """Diffusion-policy action head: DDPM training loss and DDIM sampling (diffusers schedulers).
 
-Conventions of Diffusion Policy (FACTS.md section 3): 100 training steps, squaredcos_cap_v2
+Conventions of Diffusion Policy (docs/facts.md section 3): 100 training steps, squaredcos_cap_v2
 betas, clip_sample, epsilon prediction; MSE on all H steps (optionally masked at padded steps);
 DDIM at inference with `num_inference_steps` (8-16). Actions are normalised to [-1, 1] by the
 policy before they reach this head.

@@ -9,7 +9,7 @@ per-episode session that embeds every observed frame once.
         if step % policy.n_action_steps == 0:
             chunk = session.action_chunk()                              # (Ta, Da) raw actions
 
-What each piece buys (FACTS.md section 6, this CPU): the Student stopped after us8 instead of the
+What each piece buys (docs/facts.md section 6, this CPU): the Student stopped after us8 instead of the
 full U-Net (~30%), bf16 weights cast once instead of `torch.autocast` per call (autocast re-casts
 every weight on every call on CPU: ~0.6 s per SD2.1 U-Net call), text embeddings cached per
 instruction, and observation-history frames embedded once (`InferenceSession`). torch.compile and
@@ -131,7 +131,9 @@ def prepare_for_inference(
     going bf16 -> fp32 does not restore the lost mantissa bits; reload for exact fp32.
     """
     if callable(getattr(policy, "prepare_for_inference", None)):  # a policy kind with its own (the VLA)
-        return policy.prepare_for_inference(dtype=dtype, compile=compile, cuda_graphs=cuda_graphs, device=device)
+        return policy.prepare_for_inference(
+            dtype=dtype, compile=compile, cuda_graphs=cuda_graphs, device=device
+        )
     if device is not None:
         policy.to(device)
     device = policy.device

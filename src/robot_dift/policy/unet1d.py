@@ -1,4 +1,4 @@
-"""ConditionalUnet1D: the Diffusion Policy denoiser (Chi et al.; FACTS.md section 3).
+"""ConditionalUnet1D: the Diffusion Policy denoiser (Chi et al.; docs/facts.md section 3).
 
 A 1D temporal U-Net over the action trajectory (B, H, Da); every residual block is FiLM-
 conditioned (scale and bias) on [diffusion-step embedding, flattened observation features].

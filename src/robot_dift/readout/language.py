@@ -8,7 +8,7 @@
     e = MLP(flatten(H))                       (B, out_dim) observation embedding
 
 RoPE is applied to the visual keys only; text queries stay unrotated (the authors' choice,
-FACTS.md section 2), so attention sees each visual token's image position. `rope="keys_values"`
+docs/facts.md section 2), so attention sees each visual token's image position. `rope="keys_values"`
 rotates the values too, so the pooled tokens themselves carry the attended positions (the
 paper's "add 2D RoPE ... to preserve spatial coordinates" read literally, with key = value);
 "none" is the no-position ablation.

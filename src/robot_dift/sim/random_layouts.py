@@ -23,7 +23,7 @@ from tqdm import tqdm
 from robot_dift.sim.base import EnvConfig
 from robot_dift.sim.suites import backend_of, check_task
 
-# Ten MetaWorld tasks whose scenes widen what a pretrained model has seen (FACTS.md section 7 used
+# Ten MetaWorld tasks whose scenes widen what a pretrained model has seen (docs/facts.md section 7 used
 # 10 tasks beyond the 3 demonstration tasks). Only training layouts are rendered.
 DEFAULT_RANDOM_LAYOUT_TASKS: tuple[str, ...] = (
     "reach-v3",

@@ -4,7 +4,7 @@ MetaWorld's built-in `render()` goes through gymnasium's MujocoRenderer with 4x 
 shadows and reflections: 110-190 ms a frame on a laptop CPU. `CameraRenderer` owns one
 `mujoco.Renderer` with multisampling off (`model.vis.quality.offsamples = 0`, set before the
 GL buffers are created) and the SHADOW and REFLECTION scene flags off: ~8 ms a frame at 128 px,
-~12 ms at 256 px (FACTS.md section 5).
+~12 ms at 256 px (docs/facts.md section 5).
 
 Orientation: MetaWorld's corner cameras are rolled ~180 degrees, so their raw render is upside
 down *and* mirrored; flipping rows alone would leave a mirror image, so they are rotated 180

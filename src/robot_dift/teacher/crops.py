@@ -1,6 +1,6 @@
 """DINO's multi-crop augmentation (Caron et al. 2021, Sec. 3.1 and appendix), on batched tensors.
 
-No torchvision (it does not load beside this machine's torch build, FACTS.md section 8): every
+No torchvision (it does not load beside this machine's torch build, docs/facts.md section 8): every
 operation is written here on (B, 3, H, W) float tensors in [0, 1], with per-sample parameters
 keyed by (seed, step, sample, view) (`teacher.phase.keyed_uniform`), so a batch's crops are a
 pure function of its key. The views, as DINO's `DataAugmentationDINO`:

@@ -272,7 +272,10 @@ def train_vae(
 
 @torch.no_grad()
 def encode_latents(
-    vae, frames: torch.Tensor, precision: str | ResolvedPrecision = "fp32", batch_size: int = 256,
+    vae,
+    frames: torch.Tensor,
+    precision: str | ResolvedPrecision = "fp32",
+    batch_size: int = 256,
     progress: bool = True,
 ) -> torch.Tensor:
     """Unscaled posterior modes (N, 4, S/4, S/4) float32 of uint8 frames (N, 3, S, S).
