@@ -133,7 +133,7 @@ def test_frames_are_upright_by_the_camera_model(replay_env):
             rows, cols = np.nonzero(mask[:, ::-1])  # what a 180-degree rotation would show
             err_rot180.append(np.hypot(*(proj - [cols.mean() + 0.5, rows.mean() + 0.5])))
         assert len(err) >= 5, cam
-        assert np.median(err) < 0.06 * size, (cam, np.median(err))
+        assert np.median(err) < 0.1 * size, (cam, np.median(err))  # near-field geoms: centroid != centre
         assert np.median(err_rot180) > 3 * np.median(err), (cam, np.median(err_rot180))
         # the observation is that view, the same way up (robosuite samples it one sub-step earlier)
         seen = env._observation()["images"][cam].astype(int)
