@@ -17,10 +17,12 @@ LIBERO `agentview_rgb` / `eye_in_hand_rgb`, RoboCasa `robot0_agentview_left_imag
 `robot0_eye_in_hand_image`. Pass `cameras` to choose and name them; the default takes the
 cameras listed in env_args, or else every (T, h, w, 3) uint8 obs key.
 
-Image orientation: LIBERO's stored frames are upside down (the robosuite/OpenGL convention);
-open them with `flip="rotate180"` - the same `img[::-1, ::-1]` openpi applies to LIBERO frames -
-so that images from the dataset match what a correctly oriented camera shows. Ours and RoboCasa
-need no flip ("none"). "vertical" flips rows only.
+Image orientation: LIBERO's stored frames are upside down (the robosuite/OpenGL convention). A
+LIBERO file is best opened with `robot_dift.data.libero` (what `open_dataset` picks for it), which
+reverses the rows (`flip="vertical"`, `img[::-1]`): projecting the scene's geoms through the camera
+model showed that to be the upright view, while the 180 degree rotation openpi applies
+(`flip="rotate180"`, `img[::-1, ::-1]`) mirrors it left-right (docs/benchmarks.md). Ours and
+RoboCasa need no flip ("none").
 
 h5py is imported inside the functions that need it: `robot_dift.data` is imported by the policy
 and the server, which never read a dataset, and h5py costs ~0.15 s to import.
@@ -106,7 +108,7 @@ class RobomimicHDF5Reader(EpisodeReader):
         action_key: dataset under each demo holding the actions.
         filter_key: a robomimic filter (mask/<filter_key>) selecting demos, e.g. "train".
         instruction: override the language instruction of every episode (files without one).
-        flip: "none", "vertical" or "rotate180" (LIBERO's stored frames need "rotate180").
+        flip: "none", "vertical" or "rotate180" (LIBERO's stored frames need "vertical": rows reversed).
 
     Demos are ordered by their numeric index (demo_2 before demo_10); groups under data/ not
     named demo_<int> are not episodes and are ignored.
