@@ -97,10 +97,10 @@ def test_unet_phase_with_ema_resumes_to_more_steps(tmp_path):
         )  # fmt: skip
 
 
-def test_time_budget_stops_a_phase_and_the_bar_counts_seconds(tmp_path, capsys):
+def test_time_budget_stops_a_phase_and_the_bar_counts_steps(tmp_path, capsys):
     vae = _components().vae
     r = train_vae(vae, _frames(), CONFIG.replace(vae_steps=10_000), tmp_path / "v", 1.0, progress=True)
     assert r.stopped_by == "time_budget" and 1 <= r.steps < 10_000 and len(r.rows) == r.steps
     err = capsys.readouterr().err
-    # the bar counts the budget's seconds (1/1), the steps go in its postfix
-    assert "1/1 [" in err and "step=1/10000" in err and "/10000 [" not in err
+    # the bar counts steps (of the 10000 asked for); the budget's seconds go in its postfix
+    assert "/10000 [" in err and "budget=1/1s" in err and "step=1/10000" not in err
