@@ -592,7 +592,7 @@ def _measures_robot_dift_s(config, dtype_name, dtype, device, notes) -> list[_Me
             float(full.student.timestep.detach()),
             latent_encoder=full.latents if kind == "tiny" else None,
         )
-        small[kind].__dict__["teacher_unet"] = None  # deployment: no Teacher
+        small[kind].drop_teacher()  # deployment: no Teacher
         cast_module(use_sdpa_attention(small[kind].to(device).eval().requires_grad_(False)), dtype)
     del encoders
     gc.collect()

@@ -118,7 +118,7 @@ def measure(encoder_name: str, preset: str, seed: int = 0, device: str = "cpu") 
         config = spec.config(preset, source=None)
         components = build_tiny_components(seed) if preset == "tiny" else build_random_sd_components()
         encoder = RobotDiftEncoder(components, config, default_input_size(config, components)).to(device)
-    encoder.__dict__["teacher_unet"] = None  # deployment: no Teacher
+    encoder.drop_teacher()  # deployment: no Teacher
     encoder.eval().requires_grad_(False)
     size = encoder.input_size
     images = torch.rand(1, 3, size, size, device=device)

@@ -182,6 +182,10 @@ class RobotDiftEncoder(LatentDiffusionEncoder):
             )
         return resolve_source(config.latent_encoder_source, "tiny latent encoder")
 
+    def drop_teacher(self) -> None:
+        """Release the full Teacher U-Net a bk-small Student was pruned from (deployment needs none)."""
+        self.__dict__["teacher_unet"] = None
+
     def map_channels(self) -> dict[str, int]:
         channels = self.student.map_channels()
         return {m: channels[m] for m in UNET_MAP_NAMES if m in channels}
