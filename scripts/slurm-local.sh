@@ -9,7 +9,10 @@
 # Runs as root (it writes /etc/munge, /etc/slurm and runs slurmd). Idempotent: `start` on a running
 # cluster only checks it. The node has SLURM_LOCAL_CPUS CPUs (default 2) and 90% of the machine's memory;
 # the partition is `debug`. KillWait is 5 s (SIGTERM -> SIGKILL on scancel and time limits) so that the
-# tests see a cancelled job end quickly. A slurm.conf this script did not write is never overwritten.
+# tests see a cancelled job end quickly. PropagatePrioProcess=1: a job runs at the nice value of the
+# sbatch/srun that submitted it (`nice -n 19 robot-dift grid --executor slurm` keeps its jobs at nice 19,
+# as the local executor's children are), not at slurmd's. A slurm.conf this script did not write is
+# never overwritten.
 set -euo pipefail
 
 CONF=/etc/slurm/slurm.conf
@@ -89,6 +92,7 @@ JobCompType=jobcomp/none
 JobAcctGatherType=jobacct_gather/none
 ReturnToService=2
 KillWait=5
+PropagatePrioProcess=1
 MinJobAge=600
 SchedulerParameters=defer_batch=0
 MessageTimeout=20

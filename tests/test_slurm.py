@@ -27,7 +27,7 @@ BASE = {
     "seeds": [0, 1],
     "reference": "resnet",
     "tasks": {"target": ["handle-press-v3"]},
-    "data": {"image_size": 32, "pretrain_episodes": 1, "target_episodes": 2},
+    "data": {"image_size": 32, "pretrain_episodes": 1, "target_episodes": 1},
     "budgets": {"stage2_steps": 2, "stage2_batch": 4, "ddim_steps": 2},
     "eval": {"episodes": 3, "max_steps": 16, "batch_episodes": 3},
     "arms": [
@@ -224,8 +224,11 @@ def _wait(predicate, timeout_s: float, what: str, poll_s: float = 1.0):
 
 @pytest.fixture(scope="module")
 def tiny_roots(tmp_path_factory):
-    """The tiny spec (2 arms x 1 task x 2 seeds x 3 episodes) run by the local executor, and submitted
-    to Slurm with --detach (then --detach again while its jobs are queued), followed with --status."""
+    """The tiny spec (2 arms x 1 task x 2 seeds x 3 episodes) run by the local executor, then submitted
+    to Slurm with --detach (and --detach again while its jobs are queued), seen once with --status on
+    the way and once at the end. In between it waits on squeue, not on --status: each `robot-dift grid`
+    is a process that imports the planner's stack (about 12 s of CPU here), which polling would take
+    from the jobs on a 2-CPU node."""
     _slurm_up()
     base = tmp_path_factory.mktemp("slurm_grid")
     spec = write_spec(base / "tiny.toml", _spec())
@@ -243,21 +246,18 @@ def tiny_roots(tmp_path_factory):
     after = _squeue_names()
     assert sorted(set(after)) == sorted(after) and set(after) <= set(queued)  # each job queued once
     assert "submitted 0 job(s)" in again.stdout and "already queued or running" in again.stdout
-    seen: set[str] = set()
-
-    def finished():
-        out = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
-        seen.update(line.split()[1] for line in out.splitlines()[1:-1])
-        return "9 done" in out.splitlines()[-1] and out
-
-    status = _wait(finished, 3600, "the detached grid to finish", poll_s=3.0)
+    on_the_way = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
+    latest = {i[-1] for i in ids.values()}
+    _wait(lambda: not latest & set(_squeue_ids()), 3600, "the detached grid's jobs to leave the queue", 2.0)
     slurm_s = time.perf_counter() - t0
+    status = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
+    assert "9 done" in status.splitlines()[-1], status
     return {
         "spec": spec,
         "local": local,
         "slurm": slurm,
+        "on_the_way": on_the_way,
         "status": status,
-        "seen": seen,
         "local_s": local_s,
         "slurm_s": slurm_s,
         "ids": ids,
@@ -268,7 +268,8 @@ def tiny_roots(tmp_path_factory):
 @pytest.mark.xdist_group(name="slurm")  # one worker: one cluster, one shared grid root
 def test_tiny_grid_on_slurm_equals_the_local_executor(tiny_roots):
     local, slurm = tiny_roots["local"], tiny_roots["slurm"]
-    assert tiny_roots["seen"] & {"queued", "running"}  # --status showed it on the way
+    on_the_way = [line.split()[1] for line in tiny_roots["on_the_way"].splitlines()[1:-1]]
+    assert {"queued", "running"} & set(on_the_way), tiny_roots["on_the_way"]  # --status on the way
     for line in tiny_roots["status"].splitlines()[1:-1]:  # every job: done, its Slurm id, node, log
         name, state, job_id, node, _, log = line.split()
         assert state == "done" and tiny_roots["ids"][name][-1] == job_id and node and Path(log).is_file()

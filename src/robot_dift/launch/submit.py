@@ -208,6 +208,56 @@ def submit(folder: Path, task: TaskCommand, params: dict[str, Any]) -> str:
     return str(job.job_id)
 
 
+# what a job asks for, by the names of `sbatch_parameters` (and of the grid's `[resources.<kind>]`)
+SBATCH_FIELDS = ("cpus", "gpus", "nodes", "mem_gb", "partition", "account", "qos", "constraint", "extra")
+
+
+def submit_command(
+    folder: Path,
+    command: list[str],
+    *,
+    name: str,
+    cwd: str,
+    log: Path,
+    tasks_per_node: int,
+    time_min: int,
+    dependency: str | None = None,
+    **resources: Any,
+) -> str:
+    """`command` as a Slurm job named `name`: every task runs it with the distributed environment (CPU
+    threads = `cpus`), its output in `log`, the runs' records in `<folder>/records`; `resources` are
+    `SBATCH_FIELDS`. Returns the Slurm job id. `robot-dift submit` and the grid's executor both
+    submit this way."""
+    unknown = sorted(set(resources) - set(SBATCH_FIELDS))
+    if unknown:
+        raise TypeError(f"submit_command: unknown resource(s) {unknown}; allowed: {', '.join(SBATCH_FIELDS)}")
+    resources = {"cpus": 1, "gpus": 0, "nodes": 1, **resources}
+    task = TaskCommand(
+        command=command,
+        cwd=cwd,
+        log=str(log),
+        records=str(folder / "records"),
+        label=name,
+        threads=resources["cpus"],
+    )
+    params = sbatch_parameters(
+        name=name, tasks_per_node=tasks_per_node, time_min=time_min, dependency=dependency, **resources
+    )
+    return submit(folder, task, params)
+
+
+def run_records(folder: Path, job_id: str) -> list[dict]:
+    """The records a job's runs under `job_id` left in `<folder>/records` (one per restart), oldest
+    first; a record being written or unreadable is left out."""
+    runs = []
+    for path in (folder / "records").glob(f"{job_id}.*.json"):
+        try:
+            runs.append(json.loads(path.read_text()))
+        except (OSError, json.JSONDecodeError):
+            continue
+    return sorted(runs, key=lambda r: r.get("restart", 0))
+
+
 # -- asking Slurm about jobs ------------------------------------------------------------------------
 LIVE_STATES = {
     "PENDING": "queued",
@@ -296,31 +346,21 @@ def run(args: argparse.Namespace) -> int:
         command = [sys.executable, "-m", "robot_dift.cli", *command[1:]]
     folder = Path(args.folder).resolve()
     tasks = args.tasks_per_node or max(1, args.gpus)
-    task = TaskCommand(
-        command=command,
-        cwd=os.getcwd(),
-        log=str(folder / f"{args.name}.log"),
-        records=str(folder / "records"),
-        label=args.name,
-        threads=args.cpus,
-    )
-    params = sbatch_parameters(
+    log = folder / f"{args.name}.log"
+    resources = {f: getattr(args, f) for f in SBATCH_FIELDS if f != "extra"}
+    job_id = submit_command(
+        folder,
+        command,
         name=args.name,
-        cpus=args.cpus,
-        gpus=args.gpus,
-        nodes=args.nodes,
+        cwd=os.getcwd(),
+        log=log,
         tasks_per_node=tasks,
         time_min=args.time_min,
-        mem_gb=args.mem_gb,
-        partition=args.partition,
-        account=args.account,
-        qos=args.qos,
-        constraint=args.constraint,
-        extra=dict(_key_value(kv) for kv in args.sbatch or ()),
         dependency=args.dependency,
+        extra=dict(_key_value(kv) for kv in args.sbatch or ()),
+        **resources,
     )
-    job_id = submit(folder, task, params)
-    print(f"submitted slurm job {job_id}: {args.nodes} node(s) x {tasks} task(s); log {task.log}", flush=True)
+    print(f"submitted slurm job {job_id}: {args.nodes} node(s) x {tasks} task(s); log {log}", flush=True)
     if not args.wait:
         return 0
     while True:
@@ -328,12 +368,11 @@ def run(args: argparse.Namespace) -> int:
         if state is None or not state.live:
             break
         time.sleep(args.poll_s)
-    records = sorted(Path(task.records).glob(f"{job_id}.*.json"), key=lambda p: int(p.name.split(".")[1]))
-    rc = json.loads(records[-1].read_text())["exit_code"] if records else None
+    runs = run_records(folder, job_id)
+    rc = runs[-1]["exit_code"] if runs else None
     final = state.state if state is not None else "unknown (Slurm forgot it; no accounting)"
     print(f"slurm job {job_id}: {final}, exit {rc}", flush=True)
     if rc != 0:
-        log = Path(task.log)
         if log.is_file():
             print(log.read_text()[-2000:], file=sys.stderr)
         return 1

@@ -20,7 +20,6 @@ log tail is reported and the jobs that need it are cancelled, as the local runne
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable
@@ -42,13 +41,13 @@ from robot_dift.grid.runner import (
 )
 from robot_dift.io_utils import write_json_atomic
 from robot_dift.launch.submit import (
+    SBATCH_FIELDS,
     SlurmState,
-    TaskCommand,
     cancel,
     query,
     require_slurm,
-    sbatch_parameters,
-    submit,
+    run_records,
+    submit_command,
 )
 
 MIN_TIME_MIN = 10  # a job without time_min asks for 3x the plan's estimate, at least this
@@ -98,44 +97,22 @@ class SlurmExecutor:
 
     def _run_records(self, name: str, job_id: str) -> list[dict]:
         """The records the job's runs under `job_id` left (one per restart), oldest first."""
-        runs = []
-        for path in (self._job_dir(name) / "records").glob(f"{job_id}.*.json"):
-            try:
-                runs.append(json.loads(path.read_text()))
-            except (OSError, json.JSONDecodeError):
-                continue
-        return sorted(runs, key=lambda r: r.get("restart", 0))
+        return run_records(self._job_dir(name), job_id)
 
     # -- submission -------------------------------------------------------------------------------
     def _submit(self, job: Job, dependency_ids: list[str]) -> str:
         kind, res = self.resources(job)
-        spec_file = write_job_file(job, self.root)
-        log = log_file(job, self.root)
-        job_dir = self._job_dir(job.name)
-        task = TaskCommand(
-            command=job_command(spec_file),
-            cwd=str(self.root),
-            log=str(log),
-            records=str(job_dir / "records"),
-            label=job.name,
-            threads=res.cpus,
-        )
-        params = sbatch_parameters(
+        return submit_command(
+            self._job_dir(job.name),
+            job_command(write_job_file(job, self.root)),
             name=job.name,
-            cpus=res.cpus,
-            gpus=res.gpus,
-            nodes=res.nodes,
+            cwd=str(self.root),
+            log=log_file(job, self.root),
             tasks_per_node=res.tasks(kind),
             time_min=self._time_min(job, res),
-            mem_gb=res.mem_gb,
-            partition=res.partition,
-            account=res.account,
-            qos=res.qos,
-            constraint=res.constraint,
-            extra=res.extra,
             dependency="afterok:" + ":".join(dependency_ids) if dependency_ids else None,
+            **{f: getattr(res, f) for f in SBATCH_FIELDS},
         )
-        return submit(job_dir, task, params)
 
     def _live(
         self, records: dict[str, dict], names: list[str]
