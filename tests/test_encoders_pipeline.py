@@ -50,7 +50,9 @@ def exports(tmp_path_factory):
     tiny_policy("robot-dift", camera_names=CAMS).save_encoder_export(root / "robot-dift")
     tiny_policy("robot-dino", camera_names=CAMS).save_encoder_export(root / "robot-dino")
     tiny_policy("robot-dift-s", camera_names=CAMS).save_encoder_export(root / "robot-dift-s")
-    assert {n for n, s in ENCODERS.items() if s.stage1} <= {p.name for p in root.iterdir()}  # one per Stage I encoder
+    assert {n for n, s in ENCODERS.items() if s.stage1} <= {
+        p.name for p in root.iterdir()
+    }  # one per Stage I encoder
     return root
 
 

@@ -201,17 +201,6 @@ def _records(root: Path) -> dict[str, dict]:
     return json.loads((root / "slurm" / "jobs.json").read_text())
 
 
-def _episodes(root: Path) -> dict[str, list[dict]]:
-    """Every cell's episode records, the wall time of each episode left out."""
-    out = {}
-    for path in sorted((root / "eval").rglob("episodes.jsonl")):
-        rows = [json.loads(line) for line in path.read_text().splitlines()]
-        out[path.parent.relative_to(root).as_posix()] = [
-            {k: v for k, v in r.items() if k != "seconds"} for r in rows
-        ]
-    return out
-
-
 def _wait(predicate, timeout_s: float, what: str, poll_s: float = 1.0):
     t0 = time.time()
     while time.time() - t0 < timeout_s:
@@ -267,6 +256,8 @@ def tiny_roots(tmp_path_factory):
 @pytest.mark.slurm
 @pytest.mark.xdist_group(name="slurm")  # one worker: one cluster, one shared grid root
 def test_tiny_grid_on_slurm_equals_the_local_executor(tiny_roots):
+    from robot_dift.grid.runner import episode_records
+
     local, slurm = tiny_roots["local"], tiny_roots["slurm"]
     on_the_way = [line.split()[1] for line in tiny_roots["on_the_way"].splitlines()[1:-1]]
     assert {"queued", "running"} & set(on_the_way), tiny_roots["on_the_way"]  # --status on the way
@@ -275,8 +266,8 @@ def test_tiny_grid_on_slurm_equals_the_local_executor(tiny_roots):
         assert state == "done" and tiny_roots["ids"][name][-1] == job_id and node and Path(log).is_file()
     report = _grid("--spec", str(tiny_roots["spec"]), "--out", str(slurm), "--report").stdout
     assert "Table 1 layout" in report and "not complete" not in report
-    cells = _episodes(slurm)
-    assert len(cells) == 4 and cells == _episodes(local)  # record for record
+    cells = episode_records(slurm)
+    assert len(cells) == 4 and cells == episode_records(local)  # record for record
     timings = {n: json.loads((root / "timings.json").read_text()) for n, root in (("l", local), ("s", slurm))}
     for name, t in timings["s"].items():
         assert t["executor"] == "slurm" and t["slurm_job_id"] == tiny_roots["ids"][name][-1]

@@ -13,7 +13,13 @@ from robot_dift.data.cache import FrameFeatureCache, TextEmbeddingCache, model_f
 from robot_dift.data.hdf5 import RobomimicHDF5Reader, write_robomimic_hdf5
 from robot_dift.data.lerobot_reader import LeRobotV3Reader
 from robot_dift.data.lerobot_writer import write_lerobot_v3
-from robot_dift.data.registry import DatasetFormat, dataset_formats, open_dataset, register_format
+from robot_dift.data.registry import (
+    DatasetFormat,
+    dataset_formats,
+    open_dataset,
+    open_dataset_with_state,
+    register_format,
+)
 from robot_dift.data.stats import FeatureStats, MinMaxNormalizer, compute_stats, dataset_stats
 from robot_dift.data.windows import WindowConfig, WindowedDataset, collate_windows, split_episodes
 
@@ -37,6 +43,7 @@ __all__ = [
     "episodes_from_reader",
     "model_fingerprint",
     "open_dataset",
+    "open_dataset_with_state",
     "register_format",
     "split_episodes",
     "write_lerobot_v3",

@@ -445,6 +445,11 @@ class RobomimicHDF5Reader(EpisodeReader):
         return self._state_dim
 
     @property
+    def state_keys(self) -> tuple[str, ...] | None:
+        """The obs keys concatenated (in order) into each step's state (None: opened without state)."""
+        return self._state_keys
+
+    @property
     def demo_names(self) -> tuple[str, ...]:
         return tuple(self._demos)
 

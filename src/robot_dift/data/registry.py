@@ -3,6 +3,7 @@
     reader = open_dataset("demos.hdf5")            # robomimic HDF5 (ours, RoboCasa; LIBERO's: data/libero.py)
     reader = open_dataset("droid_lerobot/")        # LeRobot v3.0 directory
     reader = open_dataset(path, format="lerobot-v3", episodes=[0, 3])   # force one; kwargs go to it
+    reader = open_dataset_with_state("demos.hdf5", ("object_state",))  # state: proprio + object poses
 
 A new format costs its reader module plus one `register_format` line below (or a call from
 user code). Probes run in registration order; the first that recognises the path wins.
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 import difflib
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -84,6 +85,28 @@ def open_dataset(path: str | os.PathLike, format: str | None = None, **kwargs) -
     expected = "; or ".join(fmt.expects for fmt in _FORMATS.values())
     reasons = [r for r in (fmt.why_not(p) for fmt in _FORMATS.values()) if r]
     raise DatasetFormatError(f"{p}: {reasons[0] if reasons else 'unsupported dataset'}; expected {expected}")
+
+
+def open_dataset_with_state(path: str | os.PathLike, state_obs: Sequence[str] = ()) -> EpisodeReader:
+    """`open_dataset`, with the `state_obs` observation keys appended to each step's state after the
+    reader's own (ours: robot0_proprio, then e.g. object_state): the data of a policy whose encoder
+    declares `state_obs` (robot_dift.encoders.registry; the oracle-state arm)."""
+    reader = open_dataset(path)
+    if not state_obs:
+        return reader
+    if not isinstance(reader, RobomimicHDF5Reader) or reader.state_keys is None:
+        raise DatasetFormatError(
+            f"{path}: the state {list(state_obs)} is read from robomimic HDF5 demonstrations with "
+            f"proprioception (ours: obs/robot0_proprio); this one opens as {type(reader).__name__} "
+            f"with state keys {getattr(reader, 'state_keys', None)}"
+        )
+    try:
+        return type(reader)(path, state_keys=(*reader.state_keys, *state_obs))
+    except DatasetFormatError as err:
+        raise DatasetFormatError(
+            f"{err}. Demonstrations record {list(state_obs)} with `robot-dift demos --extra-obs "
+            f"{','.join(state_obs)}` (a grid does so for an arm whose encoder declares them)"
+        ) from err
 
 
 register_format(  # before robomimic-hdf5: LIBERO's files are robomimic HDF5 with their own names

@@ -250,6 +250,21 @@ class Encoder(nn.Module, ABC):
     def build(cls, config: EncoderConfig, torch_dtype: torch.dtype | None = None) -> Encoder:
         """From `config.source` (hub id, folder or export folder), or random weights when it is None."""
 
+    # -- the deployed path (robot_dift.policy.inference.prepare_for_inference, export-onnx) ---------
+    def keep_fp32(self) -> None:
+        """Put back into fp32 what must stay fp32 after the deployed path cast the encoder once
+        (e.g. the Student's learned timestep: 261 is not representable in bf16); default: nothing."""
+
+    def compile_for_inference(self, mode: str) -> None:
+        """torch.compile the encoder in place for the deployed path (`nn.Module.compile`: the
+        state-dict keys stay unchanged); default: the whole encoder as one module."""
+        self.compile(mode=mode)
+
+    def deployed_unet(self) -> tuple[nn.Module, torch.Tensor] | None:
+        """(U-Net, its fixed timestep) of a single-pass U-Net encoder, the backbone graph that
+        `robot-dift export-onnx` writes (with `latents`, the input stage); None: no ONNX export."""
+        return None
+
     # -- Stage I ----------------------------------------------------------------------------------
     def make_distiller(self, config: Any) -> nn.Module | None:
         """The Stage I alignment to this encoder's Teacher (None: the encoder has no Teacher)."""

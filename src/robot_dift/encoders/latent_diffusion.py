@@ -102,6 +102,11 @@ class LatentDiffusionEncoder(Encoder):
             raise ValueError(f"got {len(texts)} texts for {n} images; give one per image")
         return self.text(list(texts))
 
+    def compile_for_inference(self, mode: str) -> None:
+        """The U-Net as one module, and the latent encoder's convolutional encoder on its own."""
+        super().compile_for_inference(mode)
+        self.latents.vae.encoder.compile(mode=mode)
+
     def components(self, unet) -> SDComponents:
         return SDComponents(
             unet, self.vae_latents.vae, self.text.text_model, self.text.tokenizer, self.scheduler

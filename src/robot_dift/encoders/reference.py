@@ -1,9 +1,16 @@
-"""Reference arms for a comparison grid: a floor (`blind`) and the architecture without training
-(`frozen-random`), behind the same policy, head, data and budgets as every encoder.
+"""Reference arms for a comparison grid: a floor (`blind`), a ceiling for perception (`oracle-state`)
+and the architecture without training (`frozen-random`), behind the same policy, head, data and
+budgets as every encoder.
 
     blind          no image information: one constant map (a single zero token), so the readout gets
                    no visual tokens that depend on the frames and the policy acts on proprioception and
                    language alone. Its actions are bitwise the same whatever the images are.
+    oracle-state   the simulator's object state in place of image features: `blind`'s constant token,
+                   and the policy's state is the proprioception followed by the poses of the task's
+                   objects as the env knows them (MetaWorld obs[4:18], `object_state`). Its registry
+                   entry declares it (`state_obs=("object_state",)`, `uses_frames=False`): the grid
+                   records the object state in its demos, training reads it as state, evaluation gives
+                   the env's and renders no frame. Perfect perception, with the same policy behind it.
     frozen-random  Robot-DIFT's architecture with random weights, frozen: the Student U-Net
                    re-initialised (diffusers' own init, seeded by `init_seed`) on top of the same
                    frozen input stage every Robot-DIFT arm has (the VAE and the caption encoder of
@@ -12,8 +19,10 @@
     config = BlindConfig()                                        # name="blind"
     encoder = build_encoder(config)                               # no weights at all
     encoder = build_encoder(FrozenRandomConfig(source="runs/grid/standins/teacher-..."))
+    encoder = build_encoder(OracleStateConfig())                  # blind's token; the state carries it
 
-A gap between an arm and `blind` is what the images give that arm; a gap between a trained encoder
+A gap between an arm and `blind` is what the images give that arm; the gap between `oracle-state` and
+`blind` is what perfect perception of the objects would give, the room an encoder has to fill; a gap between a trained encoder
 and `frozen-random` is what training the representation gives over the architecture alone. A grid
 whose encoders all sit at `blind` cannot tell encoders apart, whatever it says about them.
 """
@@ -84,6 +93,18 @@ class BlindEncoder(Encoder):
 
     def save_weights(self, path: Path) -> None:
         """No weights: the export's encoder.json is the whole encoder."""
+
+
+@dataclass(frozen=True)
+class OracleStateConfig(BlindConfig):
+    NAMES = ("oracle-state",)
+
+    name: str = "oracle-state"
+
+
+class OracleStateEncoder(BlindEncoder):
+    """`blind`'s constant map: the object state reaches the policy as state, not through this encoder
+    (the registry entry's `state_obs`), so a policy with it sees the objects and never a frame."""
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,14 @@ from robot_dift.backbone.unet_maps import UNetFeatureExtractor
 from robot_dift.constants import UNET_MAP_NAMES
 from robot_dift.encoders.base import READOUTS, Encoder, EncoderConfig, read_encoder_json
 from robot_dift.encoders.dift import DiftConfig, DiftEncoder
-from robot_dift.encoders.reference import BlindConfig, BlindEncoder, FrozenRandomConfig, FrozenRandomEncoder
+from robot_dift.encoders.reference import (
+    BlindConfig,
+    BlindEncoder,
+    FrozenRandomConfig,
+    FrozenRandomEncoder,
+    OracleStateConfig,
+    OracleStateEncoder,
+)
 from robot_dift.encoders.resnet import ResNetConfig, ResNetEncoder
 from robot_dift.encoders.robot_dift import RobotDiftConfig, RobotDiftEncoder
 from robot_dift.encoders.sit import DIFT_SNR_TIME, SIT_CHECKPOINT, SIT_VAE, TINY_SIT, SiTConfig, SiTEncoder
@@ -67,12 +74,21 @@ class EncoderSpec:
         False  # its input size is the frames' size (a VAE, a ResNet), not fixed (ViTs)
     )
     requires: str | None = None  # a package the encoder needs that the project does not install
+    # low-dim observation keys the policy's state takes after the proprioception (e.g. "object_state"):
+    # the demos record them (sim.demos.EXTRA_OBS), training reads them as state, evaluation gives the env's
+    state_obs: tuple[str, ...] = ()
+    uses_frames: bool = True  # False: it never reads its frames, so closed-loop evaluation renders none
     reference: str = ""
     notes: str = ""
     channels: Callable[[], dict[str, int]] | None = field(default=None, compare=False)
     labeller: Callable[[EncoderConfig], str] | None = field(default=None, compare=False)  # name for a config
     # the maps Stage I aligns (K) for a config; None: the 11 decoder maps mid, us1..us10
     align_maps: Callable[[EncoderConfig], tuple[str, ...]] | None = field(default=None, compare=False)
+    stochastic: bool = False  # its forward takes noise (Encoder.stochastic): caches hold noise draws
+    before_stage1: str | None = None  # the registry entry that is this encoder before Stage I (its control)
+    # the `robot-dift bench latency` row that times its backbone (the grid report's latency column):
+    # one row, or one per config options (an arm's encoder options); None: the bench times none
+    bench_row: str | Callable[[dict[str, Any]], str | None] | None = field(default=None, compare=False)
 
     def __post_init__(self):
         bad = [r for r in self.readouts if r not in READOUTS]
@@ -82,6 +98,10 @@ class EncoderSpec:
     def label(self, config: EncoderConfig) -> str:
         """The table name of one configuration (e.g. a ResNet's width)."""
         return self.labeller(config) if self.labeller is not None else self.display
+
+    def latency_row(self, options: dict[str, Any] | None = None) -> str | None:
+        """The `bench latency` row that times this encoder with these config options (or None)."""
+        return self.bench_row(dict(options or {})) if callable(self.bench_row) else self.bench_row
 
     def config(self, scale: Literal["paper", "tiny"] = "tiny", **fields: Any) -> EncoderConfig:
         base = self.paper if scale == "paper" else self.tiny
@@ -128,6 +148,10 @@ ENCODERS: dict[str, EncoderSpec] = {
             needs_sd_source=True,
             reference="this paper (Manifold Distillation of SD2.1)",
             notes="source: SD2.1 / the tiny teacher (Stage I starts from it) or a Stage I export",
+            bench_row=lambda o: (
+                "robot_dift_tiny_latents" if o.get("latent_encoder") == "tiny" else "robot_dift"
+            ),
+            before_stage1="dift-clean",
             channels=_sd_channels,
         ),
         EncoderSpec(
@@ -157,6 +181,8 @@ ENCODERS: dict[str, EncoderSpec] = {
             tiny={"input_size": 64, "timestep": 261, "ensemble_size": 1},
             needs_sd_source=True,
             reference="Tang et al. 2023 (noised input at t, n-draw ensemble)",
+            bench_row=lambda o: f"dift_n{o.get('ensemble_size', 1)}",  # by its ensemble size
+            stochastic=True,
             channels=_sd_channels,
         ),
         EncoderSpec(
@@ -170,6 +196,7 @@ ENCODERS: dict[str, EncoderSpec] = {
             tiny={"input_size": 64, "timestep": 261},
             needs_sd_source=True,
             reference="control: the Teacher on the clean latent, no Stage I",
+            bench_row="robot_dift",  # the fresh Student: the same U-Net at t = 261 costs what Robot-DIFT does
             channels=_sd_channels,
         ),
         EncoderSpec(
@@ -184,6 +211,7 @@ ENCODERS: dict[str, EncoderSpec] = {
             tiny={"arch": TINY_SIT, "input_size": 64, "maps": ("B1", "B2", "B3")},
             reference="Ma et al. 2024 (SiT-XL/2, linear interpolant at t = 0.58, null class; DiT layout)",
             notes="source: SiT's .pt checkpoint (+ vae_source) or a transformer/ + vae/ folder",
+            stochastic=True,
             channels=lambda: {f"B{i}": 1152 for i in range(28)},
         ),
         EncoderSpec(
@@ -198,6 +226,7 @@ ENCODERS: dict[str, EncoderSpec] = {
             needs_dino_source=True,
             reference="Oquab et al. 2023 (ViT-B/14; taps L2/L5/L8/L11, native: last layer)",
             notes="CPU scale: `robot-dift pretrain-encoder --objective dino` trains a stand-in",
+            bench_row="dinov2_b14",
             channels=_vit_channels("dinov2"),
         ),
         EncoderSpec(
@@ -222,6 +251,7 @@ ENCODERS: dict[str, EncoderSpec] = {
             paper={"source": FAMILIES["clip"].default_source, "input_size": 224},
             tiny={"arch": TINY_VIT, "input_size": 64},
             reference="Radford et al. 2021 (ViT-B/16 vision tower)",
+            bench_row="clip_b16",
             channels=_vit_channels("clip"),
         ),
         EncoderSpec(
@@ -234,6 +264,7 @@ ENCODERS: dict[str, EncoderSpec] = {
             paper={"source": FAMILIES["siglip"].default_source, "input_size": 224},
             tiny={"arch": TINY_VIT, "input_size": 64},
             reference="Zhai et al. 2023 (B/16 vision tower, no pooling head)",
+            bench_row="siglip_b16",
             channels=_vit_channels("siglip"),
         ),
         EncoderSpec(
@@ -287,6 +318,8 @@ ENCODERS: dict[str, EncoderSpec] = {
             needs_dino_source=True,
             reference="control: DINOv2 + S2-FPN adapted in Stage I by the same recipe (clean Teacher)",
             notes="source: DINOv2 weights (Stage I starts from them) or a Stage I export",
+            bench_row="dinov2_b14",
+            before_stage1="dinov2",
             channels=_vit_channels("robot-dino"),
         ),
         EncoderSpec(
@@ -302,6 +335,7 @@ ENCODERS: dict[str, EncoderSpec] = {
             native="spatial_softmax",
             stage2="train",
             reference="Chi et al. 2023 (Diffusion Policy's encoder; width 32 = ResNet-18/2)",
+            bench_row="resnet18_gn",
             channels=lambda: ResNetEncoder(ResNetConfig()).map_channels(),
             labeller=lambda c: (
                 "DP ResNet-18-GN" + ("" if c.width == 64 else f"/{64 // c.width} (width {c.width})")
@@ -318,6 +352,20 @@ ENCODERS: dict[str, EncoderSpec] = {
             tiny={},
             reference="floor: proprioception and language only; the readout gets one constant token",
             channels=lambda: {"blank": BlindConfig().channels},
+        ),
+        EncoderSpec(
+            "oracle-state",
+            "Oracle object state (no images)",
+            "Reference",
+            OracleStateEncoder,
+            OracleStateConfig,
+            default_maps=("blank",),
+            paper={},
+            tiny={},
+            state_obs=("object_state",),
+            uses_frames=False,
+            reference="ceiling: the simulator's object poses as state, blind's constant token; no frame rendered",
+            channels=lambda: {"blank": OracleStateConfig().channels},
         ),
         EncoderSpec(
             "frozen-random",

@@ -53,7 +53,7 @@ from robot_dift.backbone.latents import LATENT_ENCODER_DIR, TinyLatentEncoder, l
 from robot_dift.backbone.prune import is_pruned, prune_unet
 from robot_dift.backbone.sd import SDComponents
 from robot_dift.backbone.student import StudentUNet
-from robot_dift.backbone.unet_maps import validate_map_names
+from robot_dift.backbone.unet_maps import unet_tap_modules, validate_map_names
 from robot_dift.constants import DEFAULT_FPN_MAPS, UNET_MAP_NAMES
 from robot_dift.distill.manifold import ManifoldDistillation
 from robot_dift.encoders.base import EncoderConfig, EncoderOutput, read_encoder_json
@@ -223,6 +223,26 @@ class RobotDiftEncoder(LatentDiffusionEncoder):
         if self.teacher_inputs:
             return nn.ModuleList([self.latents, self.vae_latents])  # both decide the cached inputs
         return self.latents
+
+    def keep_fp32(self) -> None:
+        self.student.timestep.data = self.student.timestep.data.float()  # 261 is not representable in bf16
+
+    def compile_for_inference(self, mode: str) -> None:
+        """The Student's decoder taps carry the early-stop hooks of `UNetFeatureExtractor`, so its
+        U-Net is compiled at resnet / transformer-block granularity, skipping the tap modules."""
+        # lazy: heavy dependency (diffusers)
+        from diffusers.models.attention import BasicTransformerBlock
+        from diffusers.models.resnet import ResnetBlock2D
+
+        unet = self.student.unet
+        taps = {id(m) for m in unet_tap_modules(unet).values()}
+        for m in unet.modules():
+            if isinstance(m, (ResnetBlock2D, BasicTransformerBlock)) and id(m) not in taps:
+                m.compile(mode=mode)
+        self.latents.vae.encoder.compile(mode=mode)
+
+    def deployed_unet(self) -> tuple[nn.Module, torch.Tensor]:
+        return self.student.unet, self.student.timestep
 
     def save_weights(self, path: Path) -> None:
         self.save_components(path, self.student.unet)

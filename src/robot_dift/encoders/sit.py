@@ -352,6 +352,10 @@ class SiTEncoder(Encoder):
     def input_fingerprint_module(self):
         return self.latents
 
+    def compile_for_inference(self, mode: str) -> None:
+        super().compile_for_inference(mode)
+        self.latents.vae.encoder.compile(mode=mode)  # the VAE's convolutional encoder on its own
+
     def encode_inputs(self, images: torch.Tensor) -> torch.Tensor:
         """(N, 3, S, S) float [0, 1] -> z0 = mode(E(x)) * 0.18215, (N, 4, S/8, S/8), no grad."""
         check_images_unit(images)

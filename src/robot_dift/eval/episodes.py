@@ -14,7 +14,14 @@ tests); its record is the same.
 
 Rendering: a frame is only needed if it will be in the window at the next plan (the last To
 frames before it), so with Ta = 8 and To = 2 six of every eight frames are never rendered (when
-the simulator supports it, `env.set_render`); videos render every frame.
+the simulator supports it, `env.set_render`); videos render every frame. A policy that declares it
+reads no frames (`uses_frames` False: the oracle-state arm) gets none rendered: its environments
+are built without a renderer (robot_dift.eval.rollout) and its history holds one black frame per
+camera in their place, which such a policy never reads.
+
+State: the env's proprioception (`obs["state"]`), followed by the observation keys the policy
+declares in `state_obs` (oracle-state: `obs["object_state"]`, the objects' poses the env knows), in
+the order its training data concatenated them (robot_dift.data.open_dataset_with_state).
 """
 
 from __future__ import annotations
@@ -100,6 +107,26 @@ def _set_render(env, on: bool) -> None:
         setter(on)
 
 
+def policy_observes(policy) -> tuple[bool, tuple[str, ...]]:
+    """(whether it reads frames, the observation keys its state takes after the proprioception), as the
+    policy declares them (`RobotDiftPolicy`: its encoder's registry entry); (True, ()) by default."""
+    return bool(getattr(policy, "uses_frames", True)), tuple(getattr(policy, "state_obs", ()))
+
+
+def policy_state(obs: dict, state_obs: tuple[str, ...], env) -> Any:
+    """The state a policy conditions on: `obs["state"]`, then each `state_obs` key's (Dk,) values."""
+    if not state_obs:
+        return obs.get("state")
+    missing = [k for k in ("state", *state_obs) if k not in obs]
+    if missing:
+        raise ValueError(
+            f"the policy's state reads {list(state_obs)} after the proprioception, but {type(env).__name__} "
+            f"observations have no {missing} (they have {sorted(obs)})"
+        )
+    parts = [np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in ("state", *state_obs)]
+    return np.concatenate(parts)  # (Ds,)
+
+
 def _tile(obs: dict, env) -> np.ndarray:
     return tile_views(obs["images"], env.camera_names)
 
@@ -122,13 +149,17 @@ def run_episodes(
     start = to - 1
     n_exec = int(settings.n_action_steps or policy.n_action_steps)
     needs_env_state = bool(getattr(policy, "use_env_state", False))
+    uses_frames, state_obs = policy_observes(policy)
+    size = int(policy.image_size)
+    blank = {cam: np.zeros((size, size, 3), np.uint8) for cam in policy.camera_names}  # never read
     device = policy_device(policy)
     pending = deque(jobs)
     running: dict[int, _Run] = {}
 
     def observe(run: _Run, obs: dict) -> None:
         env_state = run.env.full_observation if needs_env_state else None
-        run.history.append(obs["images"], obs.get("state"), env_state)
+        images = obs["images"] if uses_frames else blank
+        run.history.append(images, policy_state(obs, state_obs, run.env), env_state)
 
     def begin(slot: int, task: str, episode: int) -> _Run:
         env = get_env(task, slot)
@@ -191,7 +222,8 @@ def run_episodes(
             run = running[slot]
             action = run.queue.popleft()
             # this step's frame is in the window of the next plan only if <= To-1 actions remain after it
-            _set_render(run.env, run.record_video or settings.render_all or len(run.queue) < to)
+            wanted = run.record_video or settings.render_all or len(run.queue) < to
+            _set_render(run.env, wanted)
             obs, _, _, truncated, info = run.env.step(action)
             run.steps += 1
             if info["success"]:
@@ -202,5 +234,5 @@ def run_episodes(
                 del running[slot]
                 yield finish(run)
                 continue
-            if obs["images"]:
+            if obs["images"] if uses_frames else wanted:
                 observe(run, obs)

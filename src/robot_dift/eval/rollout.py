@@ -44,15 +44,14 @@ from typing import ClassVar
 
 from tqdm import tqdm
 
-from robot_dift.constants import EVAL_PREFERS, PRECISIONS
-from robot_dift.eval.episodes import EpisodeSettings, run_episodes
+from robot_dift.constants import PRECISIONS
+from robot_dift.eval.episodes import EpisodeSettings, policy_observes, run_episodes
 from robot_dift.eval.records import RECORDS, RecordWriter, check_config, read_records
 from robot_dift.eval.report import summarize
 from robot_dift.eval.report_libero import check_libero_episodes, results_markdown_for
 from robot_dift.eval.video import write_mp4
 from robot_dift.io_utils import write_json_atomic, write_text_atomic
-from robot_dift.policy.inference import prepare_for_inference
-from robot_dift.policy.interface import VisuomotorPolicy
+from robot_dift.policy.interface import EvalPreparable, VisuomotorPolicy
 from robot_dift.sim import _workers
 from robot_dift.sim.base import EnvConfig
 from robot_dift.sim.registry import check_available, make_env
@@ -142,17 +141,14 @@ _PROTOCOL_MEMBERS = (
 
 def load_policy_checked(policy_factory: PolicyFactory, device: str | None, dtype: str = "auto"):
     """Call the factory once, move the policy to `device`, check the protocol, ready the deployed path."""
-    import torch  # lazy: heavy dependency (torch)
-
     policy = policy_factory()
     if not isinstance(policy, VisuomotorPolicy):
         missing = [a for a in _PROTOCOL_MEMBERS if not hasattr(policy, a)]
         raise TypeError(f"{type(policy).__name__} does not implement VisuomotorPolicy (missing: {missing})")
     if device is not None and hasattr(policy, "to"):
         policy = policy.to(device)
-    if isinstance(policy, torch.nn.Module) and hasattr(policy, "encoder"):
-        # a RobotDiftPolicy: cast once, SDPA, eval, no grad
-        prepare_for_inference(policy, dtype, prefer=EVAL_PREFERS)
+    if isinstance(policy, EvalPreparable):  # e.g. a RobotDiftPolicy: cast once, SDPA, eval, no grad
+        policy.prepare_for_eval(dtype)
     elif hasattr(policy, "eval"):
         policy.eval()
     return policy
@@ -211,6 +207,8 @@ def _worker_env(task: str, slot: int, config: EvalConfig):
                 split="eval",
                 seed=config.seed,
                 max_steps=config.max_steps_for(task),
+                # a policy that reads no frames (oracle-state) gets none rendered, unless a video wants them
+                render_images=policy_observes(policy)[0] or config.video,
             )
         )
     return envs[(task, slot)]

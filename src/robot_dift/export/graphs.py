@@ -113,12 +113,11 @@ class BackboneGraph(nn.Module):
 
     def __init__(self, policy: nn.Module):
         super().__init__()
-        encoder = policy.encoder
-        self.unet = encoder.student.unet
+        self.unet, timestep = policy.encoder.deployed_unet()
         self.fpn, self.readout = policy.fpn, policy.readout
         self.maps = tuple(policy.read_maps)
         self.views = len(policy.camera_names)
-        self.register_buffer("timestep", encoder.student.timestep.detach().float().reshape(1).clone())
+        self.register_buffer("timestep", timestep.detach().float().reshape(1).clone())
 
     def forward(self, z0: torch.Tensor, text_emb: torch.Tensor, text_tokens: torch.Tensor) -> torch.Tensor:
         m, v = z0.shape[0], self.views

@@ -187,10 +187,10 @@ def export_policy_onnx(
     bad = [g for g in graphs if g not in GRAPHS]
     if bad or not graphs:
         raise ValueError(f"graphs {bad or '(none)'} unknown; choose from {', '.join(GRAPHS)}")
-    if not hasattr(policy.encoder, "student"):
+    if policy.encoder.deployed_unet() is None:
         raise ValueError(
-            f"export-onnx exports Robot-DIFT policies (a Student U-Net); this one's encoder is "
-            f"{policy.config.encoder.name!r}"
+            f"export-onnx exports Robot-DIFT policies (an encoder whose deployed path is a single-pass "
+            f"U-Net: Encoder.deployed_unet); this one's encoder is {policy.config.encoder.name!r}"
         )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -202,6 +202,27 @@ class GridPlan(_PlanViews):
         name = self._demo_names[split]
         return (name,) if name else ()
 
+    def target_demos(self, arm: Arm) -> tuple[Path, tuple[str, ...]]:
+        """(the target demonstrations `arm` trains on, the job that makes them). An encoder whose state
+        takes observation keys (`state_obs`: oracle-state's object poses) gets the same episodes recorded
+        with them (`DemoConfig.extra_obs`), a demos job of its own name; a dataset the spec names must
+        hold them itself (training says so if it does not)."""
+        extra = get_spec(arm.encoder).state_obs
+        if extra and not self.spec.data.use_state:
+            raise ValueError(
+                f"arm {arm.name!r}: encoder {arm.encoder!r} reaches the policy through its state "
+                f"({', '.join(extra)} after the proprioception); set [data] use_state = true"
+            )
+        if not extra or "target" not in self._demo_configs:
+            return self.demos["target"], self.demos_job("target")
+        config = dataclasses.replace(self._demo_configs["target"], extra_obs=tuple(extra))
+        name = f"demos/target-{self._name_hash('demos', dataclasses.asdict(config))}"
+        out = self.path(name) / "demos.hdf5"
+        params = dataclasses.asdict(dataclasses.replace(config, out=str(out)))
+        est = len(config.tasks) * config.episodes * _EST_DEMO_S
+        self._add(Job(name, "demos", params, lanes=2, estimate_s=est))
+        return out, (name,)
+
     def _add(self, job: Job) -> Job:
         self.jobs.setdefault(job.name, job)
         return self.jobs[job.name]
@@ -226,6 +247,7 @@ class GridPlan(_PlanViews):
             a.stage1 != "none" and a.training == "stage2" for a in spec.arms
         )
         self._demo_names: dict[str, str] = {}
+        self._demo_configs: dict[str, DemoConfig] = {}
         self.demos: dict[str, Path] = {}
         for split, tasks, n, seed in (
             ("target", spec.target_tasks, d.target_episodes, 1),
@@ -242,7 +264,7 @@ class GridPlan(_PlanViews):
                 seed=seed, workers=2,
             )  # fmt: skip
             name = f"demos/{split}-{self._name_hash('demos', dataclasses.asdict(config))}"
-            self._demo_names[split] = name
+            self._demo_names[split], self._demo_configs[split] = name, config
             self.demos[split] = self.path(name) / "demos.hdf5"
             params = dataclasses.asdict(dataclasses.replace(config, out=str(self.demos[split])))
             self._add(Job(name, "demos", params, lanes=2, estimate_s=len(tasks) * n * _EST_DEMO_S))
@@ -404,9 +426,9 @@ class GridPlan(_PlanViews):
         return self._add(Job(name, "train", params, deps=(*deps, *src_deps), estimate_s=est))
 
     def _passes(self, arm: Arm, draws: int) -> int:
-        """Encoder forward passes per image: cached noise draws x ensemble size (DIFT)."""
+        """Encoder forward passes per image: cached noise draws x ensemble size (a stochastic encoder)."""
         ensemble = int(arm.encoder_options.get("ensemble_size", 1))
-        return draws * ensemble if arm.encoder == "dift" or ensemble > 1 else 1
+        return draws * ensemble if get_spec(arm.encoder).stochastic or ensemble > 1 else 1
 
     def _cache_estimate(self, arm: Arm) -> float:
         spec = self.spec
@@ -420,11 +442,9 @@ class GridPlan(_PlanViews):
 
     def _arm_jobs(self, arm: Arm, seed: int) -> None:
         spec = self.spec
-        target = self.demos_job("target")
+        target_data, target = self.target_demos(arm)
         if arm.training == "finetune":
-            train = self._stage1_job(
-                arm, seed, self.demos["target"], f"train/{arm.name}/seed{seed}", target, True
-            )
+            train = self._stage1_job(arm, seed, target_data, f"train/{arm.name}/seed{seed}", target, True)
         elif arm.training == VLA_KIND:  # robot_dift.grid.vla_jobs
             source, src_deps = self._encoder_source(arm)
             if arm.stage1 != "none":
@@ -457,7 +477,7 @@ class GridPlan(_PlanViews):
             recipe = TrainRecipe(
                 stage="stage2",
                 preset=spec.preset,
-                data=(str(self.demos["target"]),),
+                data=(str(target_data),),
                 encoder=arm.encoder,
                 encoder_source=source,
                 encoder_fields={} if arm.stage1 != "none" else self._encoder_fields(arm),

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from robot_dift.encoders.registry import get_spec
 from robot_dift.eval.records import read_records
 from robot_dift.grid.plan import GridPlan
 from robot_dift.grid.stats import (
@@ -56,27 +57,12 @@ from robot_dift.grid.stats import (
 from robot_dift.io_utils import write_json_atomic, write_text_atomic
 from robot_dift.sim.suites import CONTACT_SENSITIVE_CATEGORIES, task_category
 
-# bench latency rows of each encoder (robot-dift bench latency), for the latency column. The clean
-# Teacher is the fresh Student (the same U-Net at t = 261), so it costs what Robot-DIFT costs.
-LATENCY_ROWS = {
-    "robot-dift": "robot_dift",
-    "dift-clean": "robot_dift",
-    "dinov2": "dinov2_b14",
-    "robot-dino": "dinov2_b14",
-    "clip": "clip_b16",
-    "siglip": "siglip_b16",
-    "resnet18-gn": "resnet18_gn",
-}
-
 
 def latency_row(encoder: str, options: dict) -> str | None:
-    """The `bench latency` row that times this encoder's backbone (raw DIFT by its ensemble size; the
-    Robot-DIFT family with `latent_encoder = "tiny"` by the fast-latent row)."""
-    if encoder == "dift":
-        return f"dift_n{options.get('ensemble_size', 1)}"
-    if options.get("latent_encoder") == "tiny" and encoder == "robot-dift":
-        return "robot_dift_tiny_latents"
-    return LATENCY_ROWS.get(encoder)
+    """The `bench latency` row that times this encoder's backbone with these options, as its registry
+    entry declares it (`EncoderSpec.bench_row`: raw DIFT by its ensemble size, Robot-DIFT with
+    `latent_encoder = "tiny"` by the fast-latent row); None when the bench times none."""
+    return get_spec(encoder).latency_row(options)
 
 
 def _cell_folders(plan: GridPlan) -> dict[tuple[str, str, int], Path]:

@@ -322,6 +322,18 @@ def weights_sha256(folder: Path) -> str:
 _WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt")
 
 
+def episode_records(root: Path) -> dict[str, list[dict]]:
+    """Every cell's episode records under a grid root ({cell folder: rows}), each episode's wall time
+    left out: two roots whose cells were computed alike give equal answers, whichever executor ran them."""
+    out = {}
+    for path in sorted((root / "eval").rglob("episodes.jsonl")):
+        rows = [json.loads(line) for line in path.read_text().splitlines()]
+        out[path.parent.relative_to(root).as_posix()] = [
+            {k: v for k, v in r.items() if k != "seconds"} for r in rows
+        ]
+    return out
+
+
 def _digest(job: Job, root: Path) -> dict[str, str]:
     folder = job.weights(root)
     if folder is None or not folder.is_dir():

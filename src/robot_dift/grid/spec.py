@@ -115,10 +115,12 @@ class Arm:
                 f'{where}.stage1: encoder {self.encoder!r} has no Teacher, so no Stage I; use stage1 = "none"'
             )
         if spec.stage1 and self.stage1 == "none" and self.training == "stage2":
+            control = (
+                f" (for the encoder before Stage I use {spec.before_stage1})" if spec.before_stage1 else ""
+            )
             raise SpecError(
                 f"{where}.stage1: {self.encoder!r} is adapted in Stage I before Stage II; give stage1 = "
-                f'"anneal", "constant" or "no-align" (for the encoder before Stage I use '
-                f"{'dift-clean' if self.encoder == 'robot-dift' else 'dinov2'})"
+                f'"anneal", "constant" or "no-align"{control}'
             )
         if self.training not in TRAININGS:
             raise SpecError(f"{where}.training: {self.training!r}; allowed: {', '.join(TRAININGS)}")

@@ -78,30 +78,9 @@ def _fp32_output(_module, _inputs, output):
 
 
 def _compile_blocks(policy: nn.Module, mode: str) -> None:
-    """Compile the policy's blocks in place (`nn.Module.compile`, state-dict keys unchanged).
-
-    A Student U-Net's decoder taps carry the early-stop hooks of `UNetFeatureExtractor`, so the U-Net is
-    compiled at its resnet / transformer-block granularity, skipping the tap modules themselves.
-    """
-    # lazy: heavy dependency (diffusers)
-    from diffusers.models.attention import BasicTransformerBlock
-    from diffusers.models.resnet import ResnetBlock2D
-
-    # lazy: keeps 'eval/serve --help' free of transformers/diffusers
-    from robot_dift.backbone.unet_maps import unet_tap_modules
-
-    encoder = policy.encoder
-    unet = getattr(getattr(encoder, "student", None), "unet", None)
-    if unet is not None:
-        taps = {id(m) for m in unet_tap_modules(unet).values()}
-        for m in unet.modules():
-            if isinstance(m, (ResnetBlock2D, BasicTransformerBlock)) and id(m) not in taps:
-                m.compile(mode=mode)
-    else:
-        encoder.compile(mode=mode)
-    latents = getattr(encoder, "latents", None)
-    if latents is not None:
-        latents.vae.encoder.compile(mode=mode)
+    """Compile the policy's blocks in place (`nn.Module.compile`, state-dict keys unchanged); the
+    encoder says how it is compiled (`Encoder.compile_for_inference`)."""
+    policy.encoder.compile_for_inference(mode)
     policy.fpn.compile(mode=mode)
     policy.readout.compile(mode=mode)
     policy.head.unet.compile(mode=mode)
@@ -121,8 +100,9 @@ def prepare_for_inference(
     - `device`: move it first (None: stay where it is);
     - `dtype`: "auto" (`prefer` where the device computes it natively - CUDA, a CPU with AVX512-BF16 or
       AMX - else fp32) or a dtype: cast the backbone, readout text tower, S2-FPN and readout ONCE (no per-call
-      autocast); the head, the action/state normalisation buffers and the Student's learned
-      timestep stay fp32, and the readout's embedding is returned as fp32;
+      autocast); the head, the action/state normalisation buffers and what the encoder keeps in
+      fp32 (`Encoder.keep_fp32`: the Student's learned timestep) stay fp32, and the readout's
+      embedding is returned as fp32;
     - torch SDPA attention set explicitly on every diffusers / transformers model;
     - `compile`: torch.compile the blocks (off by default: slower on the project's CPU);
     - `cuda_graphs`: compile with mode="reduce-overhead" (CUDA graphs); CUDA only, needs compile.
@@ -151,9 +131,7 @@ def prepare_for_inference(
     for name in ("encoder", "readout_text", "fpn", "readout"):
         cast_module(getattr(policy, name), target)
     policy.head.float()
-    student = getattr(policy.encoder, "student", None)
-    if student is not None:
-        student.timestep.data = student.timestep.data.float()  # 261 is not representable in bf16 (-> 260)
+    policy.encoder.keep_fp32()  # e.g. the Student's timestep: 261 is not representable in bf16 (-> 260)
     if target != torch.float32:
         hooks.append(policy.readout.register_forward_hook(_fp32_output))  # embedding -> head in fp32
     setattr(policy, _HOOKS_ATTR, hooks)

@@ -37,3 +37,14 @@ class VisuomotorPolicy(Protocol):
     def predict_trajectory(self, obs: dict, generator: torch.Generator | None = None) -> torch.Tensor:
         """(B, H, Da) the whole predicted action trajectory (raw units)."""
         ...
+
+
+@runtime_checkable
+class EvalPreparable(Protocol):
+    """A policy with a deployed path of its own that closed-loop evaluation readies once per worker
+    (e.g. `RobotDiftPolicy`: cast once, SDPA attention, eval mode, no gradients); any other policy
+    is only put in eval mode."""
+
+    def prepare_for_eval(self, dtype: str = "auto") -> object:
+        """Ready the deployed path in place at `dtype` ("auto": evaluation's preference where native)."""
+        ...

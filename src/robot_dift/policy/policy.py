@@ -32,7 +32,16 @@ from torch import nn
 from robot_dift.backbone.sd import load_clip_text
 from robot_dift.backbone.text import CachedTextEncoder
 from robot_dift.config import Config, set_frozen
-from robot_dift.constants import ACTION, ACTION_IS_PAD, OBS_FEATURES, OBS_IMAGES, OBS_LATENTS, OBS_STATE, TASK
+from robot_dift.constants import (
+    ACTION,
+    ACTION_IS_PAD,
+    EVAL_PREFERS,
+    OBS_FEATURES,
+    OBS_IMAGES,
+    OBS_LATENTS,
+    OBS_STATE,
+    TASK,
+)
 from robot_dift.data.stats import MinMaxNormalizer
 from robot_dift.encoders import Encoder, EncoderConfig, EncoderOutput, build_encoder, get_spec
 from robot_dift.encoders.base import read_encoder_json
@@ -40,6 +49,7 @@ from robot_dift.hub import resolve_source
 from robot_dift.io_utils import atomic_dir, write_json_atomic
 from robot_dift.policy.head import DiffusionActionHead, HeadConfig
 from robot_dift.policy.history import Frame, ObservationHistory
+from robot_dift.policy.inference import prepare_for_inference
 from robot_dift.readout.build import READOUT_KINDS, build_readout, effective_fpn
 from robot_dift.readout.language import ReadoutConfig
 from robot_dift.readout.s2fpn import S2FPN, FPNConfig
@@ -200,6 +210,10 @@ class RobotDiftPolicy(nn.Module):
     image_size = property(lambda self: self.config.image_size)
     use_state = property(lambda self: self.config.use_state)
     state_dim = property(lambda self: self.config.state_dim if self.config.use_state else 0)
+    # what closed-loop evaluation gives it, as its encoder's registry entry declares: observation keys
+    # its state takes after the proprioception (oracle-state: "object_state"), and whether it reads frames
+    state_obs = property(lambda self: get_spec(self.config.encoder.name).state_obs)
+    uses_frames = property(lambda self: get_spec(self.config.encoder.name).uses_frames)
 
     @property
     def name(self) -> str:
@@ -208,6 +222,11 @@ class RobotDiftPolicy(nn.Module):
 
     def reset(self) -> None:
         """No per-episode state: the observation history is passed in each batch."""
+
+    def prepare_for_eval(self, dtype: str = "auto") -> RobotDiftPolicy:
+        """The deployed path closed-loop evaluation runs (`EvalPreparable`): cast once at `dtype`
+        ("auto": evaluation's preference, fp32, where native), SDPA attention, eval, no gradients."""
+        return prepare_for_inference(self, dtype, prefer=EVAL_PREFERS)
 
     # -- normalisation (stored with the checkpoint) ----------------------------------------------
     def set_normalization(self, action_min, action_max, state_min=None, state_max=None) -> None:

@@ -5,7 +5,9 @@ Every adapter (MetaWorld, LIBERO, RoboCasa) is a `gymnasium.Env` whose observati
 
     {"images": {camera: (h, w, 3) uint8, upright}, "state": (Ds,) float32, "instruction": str}
 
-and whose `info` carries `success` (bool). Adapters also expose `task`, `instruction`,
+plus, where the simulator exposes its objects' poses (MetaWorld), `"object_state": (Do,) float32`
+(what the `oracle-state` reference arm reads in place of images), and whose `info` carries
+`success` (bool). Adapters also expose `task`, `instruction`,
 `camera_names`, `image_size`, `action_dim`, `sim_state()` (flattened qpos + qvel, float64) and,
 where the simulator ships one, `expert_action()` (scripted expert; MetaWorld only).
 Layouts come from `robot_dift.sim.layouts`: `reset(options={"episode": i})` builds episode i of

@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from robot_dift.sim.demos import COMPRESSIONS, DemoConfig, format_summary, generate_demos
+from robot_dift.sim.demos import COMPRESSIONS, EXTRA_OBS, DemoConfig, format_summary, generate_demos
 from robot_dift.sim.demos import __doc__ as demos_doc
 from robot_dift.sim.suites import DEFAULT_SUITE, resolve_tasks
 
@@ -71,6 +71,12 @@ def register_cli(subparsers) -> None:
         action="store_false",
         help="leave out data/demo_<i>/next_obs (about half the file); robomimic then needs load_next_obs=False",
     )
+    p.add_argument(
+        "--extra-obs",
+        default="",
+        help=f"comma-separated observation keys to record besides images and proprioception, of {EXTRA_OBS} "
+        "(object_state: the objects' poses, what the oracle-state reference arm trains on)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.set_defaults(func=_main)
 
@@ -93,6 +99,7 @@ def _main(args: argparse.Namespace) -> int:
             compression=args.compression,
             keep_shards=args.keep_shards,
             next_obs=args.next_obs,
+            extra_obs=tuple(k.strip() for k in args.extra_obs.split(",") if k.strip()),
         )
         from robot_dift.sim.render import check_cameras  # heavy: mujoco; keeps `demos --help` fast
 

@@ -31,6 +31,9 @@ Layout (the dataset readers in `robot_dift.data` read exactly this):
     data/demo_<i>/actions            (T, 4) float32
     data/demo_<i>/obs/<cam>_image    (T, h, w, 3) uint8, upright
     data/demo_<i>/obs/robot0_proprio (T, 4) float32 (MetaWorld obs[:4])
+    data/demo_<i>/obs/object_state   (T, 14) float32, only with extra_obs=("object_state",) (`--extra-obs
+                                     object_state`): the objects' poses the env knows (MetaWorld obs[4:18],
+                                     `MetaWorldEnv.object_state`), what the oracle-state arm reads
     data/demo_<i>/next_obs/<key>     the same keys and shapes: the observation after action t
     data/demo_<i>/states             (T, nq + nv) float64 (MuJoCo qpos, qvel)
     data/demo_<i>/rewards (T,) float32, dones (T,) uint8 (1 at success steps and the last step)
@@ -57,6 +60,8 @@ from robot_dift.sim.suites import backend_of
 
 MANIFEST = "manifest.json"
 COMPRESSIONS = ("none", "lzf", "gzip")
+# low-dim observation keys of the env a demo can record besides robot0_proprio (obs[key] -> obs/<key>)
+EXTRA_OBS = ("object_state",)
 
 
 def shard_dir_of(out: str | Path) -> Path:
@@ -81,10 +86,19 @@ class DemoConfig:
     compression: str = "lzf"
     keep_shards: bool = False
     next_obs: bool = True  # write data/demo_<i>/next_obs (robomimic's default load_next_obs=True)
+    extra_obs: tuple[str, ...] = ()  # env observation keys recorded as obs/<key> too (EXTRA_OBS)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tasks", tuple(self.tasks))
         object.__setattr__(self, "cameras", tuple(self.cameras))
+        if isinstance(self.extra_obs, str):
+            raise ValueError(
+                f"extra_obs must be a tuple of observation keys, got the string {self.extra_obs!r}"
+            )
+        object.__setattr__(self, "extra_obs", tuple(self.extra_obs))
+        bad = [k for k in self.extra_obs if k not in EXTRA_OBS]
+        if bad or len(set(self.extra_obs)) != len(self.extra_obs):
+            raise ValueError(f"extra_obs={self.extra_obs}: distinct keys among {EXTRA_OBS}")
         if not self.tasks:
             raise ValueError("no tasks given")
         for task in self.tasks:
@@ -115,7 +129,11 @@ class DemoConfig:
 
 
 # Fields that change what an attempt's episode contains: a resume must match them exactly.
-EPISODE_FIELDS = ("image_size", "cameras", "seed", "max_steps", "steps_after_success", "compression")
+EPISODE_FIELDS = (
+    "image_size", "cameras", "seed", "max_steps", "steps_after_success", "compression", "extra_obs"
+)  # fmt: skip
+# what a manifest written before a field existed held for it (older shards recorded no extra_obs)
+_MANIFEST_DEFAULTS = {"extra_obs": []}
 # Shard layout version, in the manifest. 2: shards hold final_obs (the observation after the last
 # action) for next_obs; shards of format 1 lack it and cannot be resumed.
 SHARD_FORMAT = 2
@@ -123,9 +141,17 @@ FINAL_OBS = "final_obs"
 
 
 # ---------------------------------------------------------------------------- one episode
-def record_episode(env, attempt: int, max_steps: int, steps_after_success: int) -> dict:
-    """Run the scripted expert for one episode; returns arrays (T, ...) and attributes."""
+def record_episode(
+    env, attempt: int, max_steps: int, steps_after_success: int, extra_obs: tuple[str, ...] = ()
+) -> dict:
+    """Run the scripted expert for one episode; returns arrays (T, ...) and attributes.
+
+    `extra_obs`: observation keys recorded besides the images and the state (e.g. "object_state")."""
     obs, info = env.reset(options={"episode": attempt})
+    missing = [k for k in extra_obs if k not in obs]
+    if missing:
+        raise ValueError(f"{type(env).__name__} observations have no {missing}; they have {sorted(obs)}")
+    extra = {k: [] for k in extra_obs}
     images = {cam: [] for cam in env.camera_names}
     proprio, actions, states, rewards, successes = [], [], [], [], []
     first_success = None
@@ -133,6 +159,8 @@ def record_episode(env, attempt: int, max_steps: int, steps_after_success: int) 
         for cam in env.camera_names:
             images[cam].append(obs["images"][cam])
         proprio.append(obs["state"])
+        for k in extra_obs:
+            extra[k].append(obs[k])
         states.append(env.sim_state())
         action = env.expert_action()
         obs, reward, _, truncated, step_info = env.step(action)
@@ -153,6 +181,8 @@ def record_episode(env, attempt: int, max_steps: int, steps_after_success: int) 
         "proprio": np.stack(proprio).astype(np.float32),  # (T, 4)
         "final_images": {cam: obs["images"][cam][None] for cam in env.camera_names},  # (1, h, w, 3)
         "final_proprio": np.asarray(obs["state"], dtype=np.float32)[None],  # (1, 4)
+        "extra": {k: np.stack(v).astype(np.float32) for k, v in extra.items()},  # (T, d)
+        "final_extra": {k: np.asarray(obs[k], dtype=np.float32)[None] for k in extra_obs},  # (1, d)
         "actions": np.stack(actions).astype(np.float32),  # (T, 4)
         "states": np.stack(states).astype(np.float64),  # (T, nq + nv)
         "rewards": np.asarray(rewards, dtype=np.float32),  # (T,)
@@ -191,10 +221,14 @@ def _write_shard(path: Path, task: str, attempt: int, episode: dict, compression
                     f"{cam}_image", data=frames, chunks=(1, *frames.shape[1:]), compression=comp
                 )
             obs.create_dataset("robot0_proprio", data=episode["proprio"])
+            for key, values in episode["extra"].items():
+                obs.create_dataset(key, data=values)
             final = g.create_group(FINAL_OBS)
             for cam, frame in episode["final_images"].items():
                 final.create_dataset(f"{cam}_image", data=frame)
             final.create_dataset("robot0_proprio", data=episode["final_proprio"])
+            for key, value in episode["final_extra"].items():
+                final.create_dataset(key, data=value)
 
 
 def shard_path(shard_dir: Path, task: str, attempt: int) -> Path:
@@ -226,7 +260,7 @@ def run_attempt(config: DemoConfig, task: str, attempt: int) -> tuple[str, int, 
             max_steps=config.max_steps,
         )
         env = _WORKER_ENVS[key] = MetaWorldEnv(env_config)
-    episode = record_episode(env, attempt, config.max_steps, config.steps_after_success)
+    episode = record_episode(env, attempt, config.max_steps, config.steps_after_success, config.extra_obs)
     path = shard_path(config.shard_dir, task, attempt)
     path.parent.mkdir(parents=True, exist_ok=True)
     _write_shard(path, task, attempt, episode, config.compression)
@@ -256,6 +290,7 @@ def _check_or_write_manifest(config: DemoConfig) -> None:
                 f"(this one writes format {SHARD_FORMAT}, with the final observation for next_obs); "
                 f"delete {shard_dir} to start over"
             )
+        have = {**_MANIFEST_DEFAULTS, **have}
         diff = {k: (have.get(k), want[k]) for k in want if have.get(k) != want[k]}
         if diff:
             changes = ", ".join(f"{k}: on disk {a!r} vs now {b!r}" for k, (a, b) in diff.items())
@@ -428,6 +463,7 @@ def _merge(config: DemoConfig, done: dict, seconds: float, new_attempts: dict) -
             "seed": config.seed,
             "max_steps": config.max_steps,
             "steps_after_success": config.steps_after_success,
+            **({"extra_obs": list(config.extra_obs)} if config.extra_obs else {}),
         }
         env_name = config.tasks[0] if len(config.tasks) == 1 else "multi"
         data.attrs["env_args"] = json.dumps(

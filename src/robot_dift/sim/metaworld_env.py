@@ -5,13 +5,15 @@
     obs["images"]["corner"]      # (128, 128, 3) uint8, upright third-person view
     obs["images"]["gripperPOV"]  # (128, 128, 3) uint8, wrist-like view
     obs["state"]                 # (4,) float32: end-effector xyz + gripper opening (obs[:4])
+    obs["object_state"]          # (14,) float32: the task's objects' poses as the env knows them (obs[4:18])
     obs["instruction"]           # "pick up the peg and insert it sideways into the hole in the block"
     obs, reward, terminated, truncated, info = env.step(env.expert_action())
     info["success"]              # bool
 
 The underlying MetaWorld env is built goal-observable (the 39-d observation includes the goal),
 because the scripted experts in `metaworld.policies` read the goal from it; policies never see
-that vector, only images, the 4-d proprio and the instruction. Layouts: MetaWorld draws object
+that vector, only images, the 4-d proprio and the instruction (and `object_state`, which only the
+`oracle-state` reference arm reads: the simulator's object poses in place of perception). Layouts: MetaWorld draws object
 and goal positions from `env.np_random` at reset when `seeded_rand_vec` is on; each episode
 seeds it with `layout_seed(task, split, episode, base_seed)` (`robot_dift.sim.layouts`).
 MetaWorld never terminates an episode (`terminated` is always False, as upstream); success is
@@ -37,6 +39,12 @@ from robot_dift.sim.layouts import layout_seed, split_of_seed  # noqa: E402
 from robot_dift.sim.render import METAWORLD_CAMERAS, CameraRenderer, check_cameras  # noqa: E402
 
 STATE_DIM = 4  # hand xyz + normalised gripper opening: MetaWorld obs[:4]
+# MetaWorld obs[4:18]: up to two objects, each position (3) then quaternion (4), zero-padded (a task with
+# one object fills 7 of the 14); obs[18:36] repeats obs[:18] one step earlier (frame stacking), obs[36:39]
+# is the goal. The objects are read from MuJoCo's bodies and sites (`_get_pos_objects`,
+# `_get_quat_objects`), which covers fixed objects placed through `model.body_pos` (the button box).
+OBJECT_STATE = slice(STATE_DIM, 18)
+OBJECT_STATE_DIM = 14
 ACTION_DIM = 4  # hand delta xyz + gripper effort, each in [-1, 1]
 # Character set of gymnasium's Text space for the instruction (all of METAWORLD_INSTRUCTIONS).
 _INSTRUCTION_CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.-'_"
@@ -86,11 +94,16 @@ class MetaWorldEnv(gym.Env):
                     env.sawyer_observation_space.low[:STATE_DIM].astype(np.float32),
                     env.sawyer_observation_space.high[:STATE_DIM].astype(np.float32),
                 ),
+                "object_state": gym.spaces.Box(
+                    env.sawyer_observation_space.low[OBJECT_STATE].astype(np.float32),
+                    env.sawyer_observation_space.high[OBJECT_STATE].astype(np.float32),
+                ),
                 "instruction": gym.spaces.Text(max_length=256, min_length=1, charset=_INSTRUCTION_CHARSET),
             }
         )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self._full_obs: np.ndarray | None = None
+        self._object_state: np.ndarray | None = None
         self._render_next = True
         self._steps = 0
         self._next_episode = 0
@@ -127,6 +140,7 @@ class MetaWorldEnv(gym.Env):
         self._env.seed(self.layout_seed)
         full_obs, _ = self._env.reset()
         self._full_obs = full_obs
+        self._object_state = self._objects_now()
         self._render_next = True
         self._steps = 0
         info = {
@@ -155,6 +169,7 @@ class MetaWorldEnv(gym.Env):
         action = np.clip(action, -1.0, 1.0)
         full_obs, reward, _, truncated, mw_info = self._env.step(action)
         self._full_obs = full_obs
+        self._object_state = full_obs[OBJECT_STATE].astype(np.float32)  # step ran mj_forward first
         self._steps += 1
         info = {k: float(v) for k, v in mw_info.items() if k != "success"}
         info["success"] = bool(mw_info["success"])
@@ -196,6 +211,25 @@ class MetaWorldEnv(gym.Env):
         obs = self.full_observation
         return obs[4:7].copy(), obs[36:39].copy()
 
+    def object_state(self) -> np.ndarray:
+        """(14,) float32 poses of the task's objects now: MetaWorld's obs[4:18] (see `OBJECT_STATE`)."""
+        if self._object_state is None:
+            raise RuntimeError("call reset() first")
+        return self._object_state.copy()
+
+    def _objects_now(self) -> np.ndarray:
+        """obs[4:18] of the state as it is now. At reset MetaWorld's own observation can hold the
+        previous layout's objects (it places some of them after its last mj_forward: faucet-open's
+        faucet up to 7 cm off), so this recomputes the kinematics from qpos and the model first
+        (mj_kinematics: positions only, so the physics is untouched; a full mj_forward would move the
+        next steps by ~1e-15 through the solver's warm start) and reads the objects again, clipped
+        as MetaWorld clips its observation. After a step MetaWorld's obs[4:18] is already this."""
+        env = self._env
+        mujoco.mj_kinematics(env.model, env.data)
+        space = env.sawyer_observation_space
+        now = env._get_curr_obs_combined_no_goal()[OBJECT_STATE]
+        return np.clip(now, space.low[OBJECT_STATE], space.high[OBJECT_STATE]).astype(np.float32)
+
     def sim_state(self) -> np.ndarray:
         """(nq + nv,) float64 MuJoCo qpos then qvel: enough to restore the physics state."""
         data = self._env.data
@@ -230,5 +264,6 @@ class MetaWorldEnv(gym.Env):
         return {
             "images": images,
             "state": self._full_obs[:STATE_DIM].astype(np.float32),
+            "object_state": self._object_state.copy(),
             "instruction": self.instruction,
         }

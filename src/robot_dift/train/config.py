@@ -99,6 +99,11 @@ class TrainConfig(Config):
                 raise ValueError("stage1 trains the encoder: policy.freeze_encoder must be False")
         elif self.distill is not None:
             raise ValueError("stage2 has no alignment: distill must be None")
+        if spec.state_obs and not self.policy.use_state:
+            raise ValueError(
+                f"encoder {spec.name!r} reaches the policy through its state ({', '.join(spec.state_obs)} after "
+                "the proprioception): policy.use_state must be on (a grid spec's [data] use_state = true)"
+            )
         if self.optim.batch_size % self.optim.grad_accum:
             raise ValueError(
                 f"batch_size={self.optim.batch_size} must be divisible by grad_accum={self.optim.grad_accum}"

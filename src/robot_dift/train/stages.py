@@ -40,10 +40,11 @@ import torch
 from torch import nn
 
 from robot_dift.constants import OBS_FEATURES, OBS_LATENTS
-from robot_dift.data import open_dataset
+from robot_dift.data import open_dataset_with_state
 from robot_dift.data.cache import FrameFeatureCache, model_fingerprint
 from robot_dift.data.stats import dataset_stats
 from robot_dift.data.windows import WindowConfig, WindowedDataset, collate_windows, resize_frames
+from robot_dift.encoders import get_spec
 from robot_dift.io_utils import write_json_atomic
 from robot_dift.policy.ema import make_ema
 from robot_dift.policy.policy import RobotDiftPolicy, preprocess_images
@@ -315,7 +316,8 @@ class TrainJob:
                 f"batch_size={cfg.optim.batch_size} must be divisible by processes x grad_accum = "
                 f"{world} x {cfg.optim.grad_accum}"
             )
-        readers = [open_dataset(p) for p in cfg.data.paths]
+        state_obs = get_spec(cfg.policy.encoder.name).state_obs  # e.g. oracle-state's object poses
+        readers = [open_dataset_with_state(p, state_obs) for p in cfg.data.paths]
         module, self.cfg = build_train_module(cfg, readers)
         module = module.to(acc.device)
         t_data = time.perf_counter()
