@@ -13,6 +13,7 @@ import os
 import shlex
 import sys
 
+from robot_dift.constants import PROG
 from robot_dift.errors import USER_ERRORS, one_line
 
 # command -> (module exposing register_cli, one-line summary)
@@ -61,7 +62,7 @@ class _Parser(argparse.ArgumentParser):
 def _top_parser() -> argparse.ArgumentParser:
     epilog = "commands:\n" + "\n".join(f"  {name:<18}{summary}" for name, (_, summary) in COMMANDS.items())
     parser = _Parser(
-        prog="robot-dift",
+        prog=PROG,
         description="Robot-DIFT command line. `robot-dift COMMAND --help` explains each command.",
         epilog=epilog,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -91,11 +92,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"robot-dift: command {argv[0]!r} is not available in this build ({err})", file=sys.stderr)
             return 2
         raise
-    parser = _Parser(prog="robot-dift")
+    parser = _Parser(prog=PROG)
     sub = parser.add_subparsers(dest="command", required=True)  # sub-parsers are _Parser too
     module.register_cli(sub)
     args = parser.parse_args(argv)
-    args.command_line = shlex.join(["robot-dift", *argv])  # results record the exact command
+    args.command_line = shlex.join([PROG, *argv])  # results record the exact command
     try:
         return int(args.func(args) or 0)
     except USER_ERRORS as err:

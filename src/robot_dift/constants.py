@@ -5,6 +5,7 @@ these keys and shapes; B = batch, To = observation horizon, V = camera views, H 
 horizon, Da = action dim, Ds = state dim.
 """
 
+PROG = "robot-dift"  # the command's name (`robot-dift COMMAND`); the paper's encoder shares the spelling
 OBS_IMAGES = "observation.images"  # (B, To, V, 3, h, w) uint8, views in the policy's camera order
 OBS_STATE = "observation.state"  # (B, To, Ds) float32, optional (off in the paper's preset)
 OBS_ENV_STATE = "observation.environment_state"  # (B, To, Dz) privileged sim state: oracle policies only

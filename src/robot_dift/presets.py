@@ -18,7 +18,6 @@ down. A value given explicitly (a CLI flag, a `--config` file, a keyword here) w
 from __future__ import annotations
 
 import difflib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +25,14 @@ from typing import Any
 from robot_dift.backbone.sd import cache_dir, tiny_random_folder  # noqa: F401  (re-exported)
 from robot_dift.config import Config, apply_overrides, set_frozen
 from robot_dift.distill.manifold import DistillConfig
-from robot_dift.encoders import EncoderConfig, export_config, export_extras, get_spec
+from robot_dift.encoders import (
+    DEFAULT_ENCODER,
+    ENCODERS,
+    EncoderConfig,
+    export_config,
+    export_extras,
+    get_spec,
+)
 from robot_dift.policy.head import HeadConfig
 from robot_dift.policy.policy import PolicyConfig
 from robot_dift.readout.language import ReadoutConfig
@@ -133,7 +139,7 @@ def clip_text_source(preset: Preset, override: str | None = None, sd: str | None
 
 def resolve_encoder(
     preset: Preset | str,
-    name: str = "robot-dift",
+    name: str = DEFAULT_ENCODER,
     source: str | None = None,
     **fields: Any,
 ) -> EncoderConfig:
@@ -144,8 +150,8 @@ def resolve_encoder(
     if source is not None:
         exported = export_config(source)
         if exported is not None:  # an export: its own recorded config, pointed at the folder
-            if exported.name == "dinov2" and name == "robot-dino":
-                exported = exported.replace(name=name)  # Robot-DINO's Stage I starts from DINOv2 weights
+            if exported.name == spec.before_stage1 and isinstance(exported, spec.config_class):
+                exported = exported.replace(name=name)  # its Stage I starts from its control's weights
             if exported.name != name:
                 raise ValueError(f"{source} is an export of encoder {exported.name!r}, not {name!r}")
             return exported.replace(**fields) if fields else exported
@@ -155,23 +161,12 @@ def resolve_encoder(
 
 
 def align_maps(encoder: EncoderConfig) -> tuple[str, ...]:
-    """The maps Stage I aligns (K): Robot-DIFT the 11 decoder maps mid, us1..us10; Robot-DINO every
-    transformer block (its depth read from the weights' config.json, or the random `arch`); an encoder
-    whose spec declares `align_maps` (robot-dift-s: no mid block) its own."""
+    """The maps Stage I aligns (K): the encoder's own when its spec declares `align_maps` (Robot-DINO:
+    every transformer block; robot-dift-s: no mid block), else Robot-DIFT's 11 decoder maps mid, us1..us10."""
     spec = get_spec(encoder.name)
     if spec.align_maps is not None:
         return spec.align_maps(encoder)
-    if encoder.name != "robot-dino":
-        return DistillConfig().maps
-    if encoder.source is None:
-        depth = int(
-            {**get_spec("robot-dino").tiny.get("arch", {}), **(encoder.arch or {})}.get(
-                "num_hidden_layers", 12
-            )
-        )
-    else:
-        depth = int(json.loads((Path(encoder.source) / "config.json").read_text())["num_hidden_layers"])
-    return tuple(f"L{i}" for i in range(depth))
+    return DistillConfig().maps
 
 
 def resolve_policy(
@@ -236,13 +231,13 @@ def resolve_train(
         raise ValueError(f"stage={stage!r}; allowed: 'stage1', 'stage2'")
     if encoder is None:  # an export names its own encoder; otherwise the paper's
         exported = export_config(encoder_source) if encoder_source else None
-        encoder = exported.name if exported is not None else "robot-dift"
+        encoder = exported.name if exported is not None else DEFAULT_ENCODER
     spec = get_spec(encoder)
     enc = resolve_encoder(preset, encoder, encoder_source, **(encoder_fields or {}))
     if stage == "stage1" and not spec.stage1:
         raise ValueError(
             f"stage1 adapts an encoder against its Teacher; {encoder!r} has none (encoders with a Teacher: "
-            f"robot-dift, robot-dino). Other encoders train with stage2"
+            f"{', '.join(n for n, s in ENCODERS.items() if s.stage1)}). Other encoders train with stage2"
         )
     freeze = stage == "stage2" and spec.stage2 == "frozen"
     exported = export_extras(enc.source).get("fpn") if enc.source and Path(enc.source).is_dir() else None

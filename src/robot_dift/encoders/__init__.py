@@ -2,6 +2,7 @@
 
 from robot_dift.encoders.base import Encoder, EncoderConfig, EncoderOutput
 from robot_dift.encoders.registry import (
+    DEFAULT_ENCODER,
     ENCODERS,
     EncoderSpec,
     build_encoder,
@@ -9,9 +10,12 @@ from robot_dift.encoders.registry import (
     export_extras,
     get_spec,
     load_encoder,
+    register_encoder,
+    standin_encoder,
 )
 
 __all__ = [
+    "DEFAULT_ENCODER",
     "ENCODERS",
     "Encoder",
     "EncoderConfig",
@@ -22,4 +26,6 @@ __all__ = [
     "export_extras",
     "get_spec",
     "load_encoder",
+    "register_encoder",
+    "standin_encoder",
 ]

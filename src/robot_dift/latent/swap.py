@@ -11,19 +11,17 @@ same layouts (docs/deployment.md).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 from pathlib import Path
 
 
 def has_latent_encoder(name: str) -> bool:
-    """Whether a registry encoder makes z0 with a swappable latent encoder: its config declares the
-    `latent_encoder` option (RobotDiftConfig)."""
+    """Whether a registry encoder makes z0 with a swappable latent encoder (its spec's `latent_swap`)."""
     from robot_dift.encoders import ENCODERS  # lazy: keeps the CLI's --help free of torch
 
     spec = ENCODERS.get(name)
-    return spec is not None and "latent_encoder" in {f.name for f in dataclasses.fields(spec.config_class)}
+    return spec is not None and spec.latent_swap
 
 
 def swap_latent_encoder(

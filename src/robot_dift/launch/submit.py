@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from robot_dift.constants import PROG
 from robot_dift.errors import UserFacingError
 from robot_dift.io_utils import write_json_atomic
 from robot_dift.launch.slurm import task_env
@@ -342,7 +343,7 @@ def run(args: argparse.Namespace) -> int:
         command = command[1:]
     if not command:
         raise ValueError("robot-dift submit: give the command after --, e.g. -- robot-dift train stage1 ...")
-    if command[0] == "robot-dift":  # the same installation as this command's
+    if command[0] == PROG:  # the same installation as this command's
         command = [sys.executable, "-m", "robot_dift.cli", *command[1:]]
     folder = Path(args.folder).resolve()
     tasks = args.tasks_per_node or max(1, args.gpus)
@@ -393,7 +394,7 @@ def register_cli(subparsers) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--name", default="robot-dift", help="the Slurm job name (default robot-dift)")
+    p.add_argument("--name", default=PROG, help="the Slurm job name (default robot-dift)")
     p.add_argument(
         "--folder", default="runs/slurm", help="submitit's files and the log: on storage every node shares"
     )

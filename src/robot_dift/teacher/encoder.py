@@ -38,7 +38,7 @@ import torch.nn.functional as F
 
 from robot_dift.config import Config, set_frozen
 from robot_dift.encoders.base import write_encoder_json
-from robot_dift.encoders.registry import TINY_DINO
+from robot_dift.encoders.registry import TINY_DINO, standin_encoder
 from robot_dift.encoders.vit import DINOV2, ViTConfig, ViTEncoder
 from robot_dift.io_utils import write_json_atomic
 from robot_dift.sim.random_layouts import DEFAULT_RANDOM_LAYOUT_TASKS, check_random_layout_tasks
@@ -396,7 +396,7 @@ def pretrain_encoder(
         "objective": config.objective,
         "note": "a CPU stand-in trained on simulator frames: no evidence of DINOv2's semantics",
         "out_dir": str(run.out_dir.resolve()),
-        "encoder": {"registry_name": "dinov2", "input_size": config.image_size, "exported": "teacher (EMA) backbone",
+        "encoder": {"registry_name": standin_encoder(config.objective), "input_size": config.image_size, "exported": "teacher (EMA) backbone",
                     "arch": dict(backbone.config.to_diff_dict()), "params": int(sum(p.numel() for p in backbone.parameters()))},
         "data": {"train_frames": int((~frame_set.is_val).sum()), "held_out_frames": int(frame_set.is_val.sum()),
                  "image_size": config.image_size, "captions": len(frame_set.captions), "sources": frame_set.sources},
@@ -419,7 +419,9 @@ def pretrain_encoder(
         "wall_time_s": {},
     }  # fmt: skip
 
-    export_config = ViTConfig(name="dinov2", input_size=config.image_size, source=None)
+    export_config = ViTConfig(
+        name=standin_encoder(config.objective), input_size=config.image_size, source=None
+    )
     with run.export(report, REPORT_FILE) as tmp:
         ViTEncoder(backbone, export_config, mean, std).save_weights(tmp)
         write_encoder_json(tmp, export_config)

@@ -27,7 +27,7 @@ from typing import Any
 
 from robot_dift.config import apply_overrides, load_config
 from robot_dift.distill.alignment import LAMBDA_MODES, check_lambda_mode
-from robot_dift.encoders import ENCODERS, export_config, get_spec
+from robot_dift.encoders import DEFAULT_ENCODER, ENCODERS, export_config, get_spec
 from robot_dift.presets import PRESETS, TrainRecipe
 from robot_dift.readout.build import READOUT_KINDS
 from robot_dift.train.config import TrainConfig
@@ -124,7 +124,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         exported = export_config(source)
         encoder = exported.name if exported is not None else None
     fields = _pairs(args.encoder_opt, "--encoder-opt")
-    if args.size is not None and get_spec(encoder or "robot-dift").input_follows_frames:
+    if args.size is not None and get_spec(encoder or DEFAULT_ENCODER).input_follows_frames:
         fields.setdefault("input_size", args.size)
     overrides = flag_overrides(args)
     stage1_only = sorted(path.split(".", 1)[1] for path in overrides if path.startswith("distill."))
