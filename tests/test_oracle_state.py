@@ -92,11 +92,16 @@ def test_object_state_at_reset_is_the_new_layouts_whatever_ran_before():
     used.reset(options={"episode": 0})
     a, _ = used.reset(options={"episode": 1})
     b, _ = fresh.reset(options={"episode": 1})
-    assert np.array_equal(a["object_state"], b["object_state"])
-    assert not np.allclose(used.full_observation[4:18], fresh.full_observation[4:18], atol=1e-3)  # stale
+    assert np.array_equal(a["object_state"], b["object_state"])  # whatever ran before
+    # MetaWorld's own reset observation is off by centimetres here (the faucet is placed after it) ...
+    assert not np.allclose(used.full_observation[4:18], a["object_state"], atol=1e-2)
     moved, *_ = used.step(np.zeros(4, np.float32))
+    # ... while the env's object state is where the faucet is: a zero action leaves it there, and a step's
+    # MetaWorld observation (read after mj_forward) says the same
+    assert np.array_equal(moved["object_state"], a["object_state"])
     assert np.array_equal(moved["object_state"], used.full_observation[4:18].astype(np.float32))
-    assert used.observation_space.contains(moved)
+    space = used.observation_space  # (render off: no images, so the object state and the state alone)
+    assert space["object_state"].contains(moved["object_state"]) and space["state"].contains(moved["state"])
     used.close()
     fresh.close()
 
@@ -184,7 +189,9 @@ def test_a_grid_gives_the_oracle_arm_the_same_episodes_recorded_with_object_stat
     assert o_params["extra_obs"] == ("object_state",) and b_params["extra_obs"] == ()
     same = {k: v for k, v in o_params.items() if k not in ("out", "extra_obs")}
     assert same == {k: v for k, v in b_params.items() if k not in ("out", "extra_obs")}
-    assert oracle.params["data"] == (o_params["out"],) and blind.params["data"] == (b_params["out"],)
+    assert tuple(oracle.params["data"]) == (o_params["out"],) and tuple(blind.params["data"]) == (
+        b_params["out"],
+    )
     assert {t.name for t in spec.targets} >= {"floor-to-ceiling"}
     # the arm's state needs the proprioception on: refused before any work
     data = {
