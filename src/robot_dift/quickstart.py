@@ -536,8 +536,19 @@ def _teacher_record(cfg: QuickstartConfig, paths: dict) -> tuple[dict | None, di
 def results_without_timings(results: dict) -> dict:
     """results.json minus what depends on the machine's speed and load (and the run folder's name):
     equal for two runs of the same command (the reproducibility contract, tests/test_quickstart.py)."""
-    out = {k: v for k, v in results.items() if k not in ("wall_time_s", "load")}
-    out["config"] = {k: v for k, v in results["config"].items() if k != "out"}
+    root = str(results["config"]["out"]).rstrip("/")
+
+    def relative(v):  # the run folder's paths (exports, files written), named from the folder itself
+        if isinstance(v, dict):
+            return {k: relative(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [relative(x) for x in v]
+        if isinstance(v, str) and (v == root or v.startswith(root + "/")):
+            return "<out>" + v[len(root) :]
+        return v
+
+    out = {k: relative(v) for k, v in results.items() if k not in ("wall_time_s", "load")}
+    out["config"] = {k: v for k, v in out["config"].items() if k != "out"}
     return out
 
 
@@ -703,22 +714,23 @@ def _plot_curves(paths: dict, names: dict, out: Path) -> None:
 
 # -- plan / run ------------------------------------------------------------------------------------------
 
-# Idle per-step costs on the 2-core reference machine (AMD EPYC, AVX2, fp32, one torch thread per lane),
-# measured 2026-12-22 as CPU seconds per step of short runs (docs/quickstart.md, "How the step counts
-# were chosen"): the estimates of `--dry-run` and the basis of the default step counts.
+# Per-step costs on the 2-core reference machine (AMD EPYC, AVX2, fp32), in wall seconds with the two
+# training lanes side by side, one core each: measured in the step-counted run of 2026-12-22 07:35-08:05
+# UTC (docs/measured/quickstart_run_2026-12-22.json; docs/quickstart.md, "How the step counts were
+# chosen"). The estimates of `--dry-run` and the basis of the default step counts.
 _EST = {
-    "demo_episode_s": 2.8,  # per episode and worker, 64 px, two cameras (82 demos: 232 CPU s, 2026-12-22)
-    "teacher_setup_s": 230.0,  # frames (600 rendered random layouts), latents, held-out evaluation, export
-    "vae_step_s": 3.16,  # batch 8
-    "unet_step_s": 5.0,  # batch 64
-    "stage1_setup_s": 200.0,  # VAE latents of the pretraining frames
-    "stage1_step_s": 5.0,  # batch 16, latents cached
-    "stage2_setup_s": 375.0,  # frozen Student maps of the target frames
-    "stage2_step_s": 0.8,  # batch 32, 4 noise draws
-    "reference_setup_s": 20.0,
-    "reference_step_s": 1.3,  # batch 32, ResNet-18-GN/2 on pixels
-    "eval_episode_s": 11.0,  # per episode and worker, Robot-DIFT, 250-step cap
-    "eval_reference_episode_s": 7.0,  # per episode, one worker beside Stage II
+    "demo_episode_s": 1.8,  # per episode and worker, 64 px, two cameras (82 demos, 2 workers: 73 s)
+    "teacher_setup_s": 140.0,  # frames (600 rendered random layouts), latents, held-out evaluation, export
+    "vae_step_s": 2.5,  # batch 8 (2.3-2.6 s where nothing else ran; 433 s for 120 steps with a neighbour)
+    "unet_step_s": 2.25,  # batch 64
+    "stage1_setup_s": 117.0,  # VAE latents of the pretraining frames
+    "stage1_step_s": 2.3,  # batch 16, latents cached
+    "stage2_setup_s": 225.0,  # frozen Student maps of the target frames
+    "stage2_step_s": 0.4,  # batch 32, 4 noise draws
+    "reference_setup_s": 11.0,
+    "reference_step_s": 1.26,  # batch 32, ResNet-18-GN/2 on pixels
+    "eval_episode_s": 5.0,  # per episode and worker, Robot-DIFT, 250-step cap
+    "eval_reference_episode_s": 2.5,  # per episode, one worker beside Stage II
 }
 
 
