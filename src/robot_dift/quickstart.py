@@ -27,6 +27,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -543,8 +544,8 @@ def results_without_timings(results: dict) -> dict:
             return {k: relative(x) for k, x in v.items()}
         if isinstance(v, list):
             return [relative(x) for x in v]
-        if isinstance(v, str) and (v == root or v.startswith(root + "/")):
-            return "<out>" + v[len(root) :]
+        if isinstance(v, str):  # a path, or a message that names one
+            return re.sub(re.escape(root) + r"(?![\w.-])", "<out>", v)
         return v
 
     out = {k: relative(v) for k, v in results.items() if k not in ("wall_time_s", "load")}
