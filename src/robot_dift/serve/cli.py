@@ -129,6 +129,14 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         + "\n\nSee docs/serving.md for the request and reply layout and every limit; clients: "
         "robot_dift.serve.client.PolicyClient or openpi_client.WebsocketClientPolicy.",
     )
+    _policy_options(p)
+    _network_options(p)
+    _episode_options(p)
+    p.set_defaults(func=_run_cli)
+
+
+def _policy_options(p: argparse.ArgumentParser) -> None:
+    """What is served and how it runs: the checkpoint (or the dummy), its dtype, device and runtime."""
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument(
         "--policy",
@@ -159,6 +167,10 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         help="torch (default; bf16 is the fastest path on a modern CPU) or onnx: --policy is then an "
         "`robot-dift export-onnx` folder run by ONNX Runtime (fp32; 1.3-1.5x torch fp32 here, see docs/deployment.md)",
     )
+
+
+def _network_options(p: argparse.ArgumentParser) -> None:
+    """Who may connect and how much they may ask: address, key, connection and message caps, batching."""
     p.add_argument(
         "--host",
         default="127.0.0.1",
@@ -213,6 +225,10 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         help="when the policy is free and fewer requests are queued than connections are open, wait up to "
         "this long for more before the forward (default 5 ms; a lone robot never waits)",
     )
+
+
+def _episode_options(p: argparse.ArgumentParser) -> None:
+    """Episodes and history, the dummy policy's shape, the sampling seed, logging."""
     p.add_argument(
         "--stateless",
         action="store_true",
@@ -258,4 +274,3 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "the same observations give the same actions, batched or not; default: fresh entropy per episode",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="log every rejected request")
-    p.set_defaults(func=_run_cli)
