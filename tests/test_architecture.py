@@ -2,7 +2,8 @@
 
 Top to bottom (docs/architecture.md says what each holds). A module may import from its own layer
 and the layers below it, at module level or lazily inside a function alike; an import that runs back
-up is a dependency loop in waiting.
+up is a dependency loop in waiting. The package root (`robot_dift/__init__.py`) stands above every
+layer: it wires plugins that a lower layer opens by name (a saved VLA folder as a policy kind).
 """
 
 import ast
@@ -17,7 +18,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
         "jobs",
         ("train", "eval", "serve", "teacher", "diagnose", "bench", "latent", "export", "vla", "launch"),
     ),
-    ("presets", ("presets",)),
+    ("presets", ("presets", "train_config")),
     ("policy", ("policy",)),
     ("encoders", ("encoders",)),
     ("the paper's boxes", ("backbone", "distill", "readout")),
@@ -30,15 +31,8 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
 
 # imports that still run back up, each an open item with the reason it is not fixed yet; the test
 # fails on any other, and on one of these once it is gone (so the list only shrinks)
-KNOWN: dict[tuple[str, str], str] = {
-    (
-        "presets",
-        "train",
-    ): "resolve_train builds TrainConfig, which lives in train/config.py (issue 26 item 2)",
-    ("encoders", "presets"): "encoders/extract.py (`robot-dift extract`) resolves a preset (issue 26 item 2)",
-    ("bench", "cli"): "bench/harness.py times commands through robot_dift.cli.main",
-    ("policy", "vla"): "policy.load_policy opens a saved VLA folder (robot_dift.vla) as its own policy kind",
-}
+KNOWN: dict[tuple[str, str], str] = {}
+MAX_FUNCTION_LINES = 120  # issue 26 item 6
 
 
 def _layer_of() -> dict[str, int]:
@@ -92,3 +86,21 @@ def test_no_module_imports_from_a_higher_layer():
     assert not new, "imports running back up: " + "; ".join(w for ws in new.values() for w in ws)
     gone = sorted(set(KNOWN) - set(upward))
     assert not gone, f"fixed, so strike them from KNOWN: {gone}"
+
+
+def test_no_function_is_longer_than_the_limit():
+    long = [
+        f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1} lines)"
+        for path in sorted(PACKAGE.rglob("*.py"))
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+        and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES
+    ]
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines (split them): " + "; ".join(long)
+
+
+def test_the_root_registers_the_vla_policy_kind_under_its_own_marker():
+    from robot_dift.policy import POLICY_KINDS, _resolve
+    from robot_dift.vla.model import VLA_CONFIG, VLAPolicy
+
+    assert _resolve(POLICY_KINDS[VLA_CONFIG]) == VLAPolicy.from_pretrained

@@ -10,16 +10,15 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
-import shlex
 import sys
 
 from robot_dift.constants import PROG
-from robot_dift.errors import USER_ERRORS, one_line
+from robot_dift.errors import CommandParser, run_command
 
 # command -> (module exposing register_cli, one-line summary)
 COMMANDS: dict[str, tuple[str, str]] = {
     "encoders": ("robot_dift.encoders.cli", "the encoder registry: names, maps, readouts, sources"),
-    "extract": ("robot_dift.encoders.extract", "named feature maps of images (any encoder) -> safetensors"),
+    "extract": ("robot_dift.diagnose.extract", "named feature maps of images (any encoder) -> safetensors"),
     "demos": ("robot_dift.sim.cli", "scripted-expert MetaWorld demonstrations -> robomimic HDF5"),
     "eval": ("robot_dift.eval.cli", "closed-loop evaluation of a policy on a task suite"),
     "serve": ("robot_dift.serve.cli", "websocket policy server (openpi wire convention)"),
@@ -52,16 +51,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
 SUBCOMMAND_MODULES: dict[tuple[str, ...], str] = {("train", "vla"): "robot_dift.vla.cli"}
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse, with a bad option reported on one line (its usage is one `--help` away)."""
-
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
-
-
 def _top_parser() -> argparse.ArgumentParser:
     epilog = "commands:\n" + "\n".join(f"  {name:<18}{summary}" for name, (_, summary) in COMMANDS.items())
-    parser = _Parser(
+    parser = CommandParser(
         prog=PROG,
         description="Robot-DIFT command line. `robot-dift COMMAND --help` explains each command.",
         epilog=epilog,
@@ -92,21 +84,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"robot-dift: command {argv[0]!r} is not available in this build ({err})", file=sys.stderr)
             return 2
         raise
-    parser = _Parser(prog=PROG)
-    sub = parser.add_subparsers(dest="command", required=True)  # sub-parsers are _Parser too
-    module.register_cli(sub)
-    args = parser.parse_args(argv)
-    args.command_line = shlex.join([PROG, *argv])  # results record the exact command
-    try:
-        return int(args.func(args) or 0)
-    except USER_ERRORS as err:
-        if os.environ.get("ROBOT_DIFT_DEBUG"):
-            raise
-        print(
-            f"robot-dift {argv[0]}: error: {one_line(err)} (ROBOT_DIFT_DEBUG=1 shows the traceback)",
-            file=sys.stderr,
-        )
-        return 2
+    return run_command(module.register_cli, argv)
 
 
 if __name__ == "__main__":

@@ -37,8 +37,7 @@ from robot_dift.policy.head import HeadConfig
 from robot_dift.policy.policy import PolicyConfig
 from robot_dift.readout.language import ReadoutConfig
 from robot_dift.readout.s2fpn import FPNConfig
-from robot_dift.train.config import DataConfig, OptimConfig, TrainConfig
-from robot_dift.train.runner import RunConfig
+from robot_dift.train_config import DataConfig, OptimConfig, RunConfig, TrainConfig
 
 DROID_CAMERAS = ("exterior_1_left", "exterior_2_left", "wrist_left")  # DROID 1.0.1 (LeRobot), left images
 

@@ -25,8 +25,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from robot_dift.cli import main as cli_main
-
 
 class Timer:
     """`with Timer() as t:` wall seconds (`t.seconds`, perf_counter) and process CPU seconds
@@ -168,4 +166,7 @@ def command_line(args: Any) -> str | None:
 
 def bench_main(benchmark: str, argv: Sequence[str] | None = None) -> int:
     """`python -m robot_dift.bench.<module>`: the same as `robot-dift bench <benchmark> ...`."""
-    return cli_main(["bench", benchmark, *(sys.argv[1:] if argv is None else argv)])
+    from robot_dift.bench.cli import register_cli  # lazy: bench.cli imports every benchmark module
+    from robot_dift.errors import run_command
+
+    return run_command(register_cli, ["bench", benchmark, *(sys.argv[1:] if argv is None else argv)])

@@ -35,50 +35,21 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from tqdm.auto import tqdm
 
 from robot_dift.config import Config
 from robot_dift.io_utils import publish_dir, write_json_atomic, write_text_atomic
+from robot_dift.train_config import RunConfig  # re-exported: defined below the presets, which resolve it
 
 StepFn = Callable[[int, int], tuple[torch.Tensor, Mapping[str, Any]]]
 CHECKPOINTS = "checkpoints"
 STATE_FILE = "train_state.json"
 CONFIG_FILE = "train_config.json"
 METRICS_FILE = "metrics.jsonl"
-
-
-@dataclass(frozen=True)
-class RunConfig(Config):
-    """How a job runs (not what it learns): clock, budget, logging, checkpoints."""
-
-    out: str
-    steps: int = 1000  # T, optimiser steps
-    seed: int = 0
-    log_every: int = 10
-    save_every: int = 500  # checkpoint every N steps (and at the end)
-    save_every_s: float | None = None  # ... and/or every N seconds of loop time
-    keep_checkpoints: int = 2
-    time_budget_s: float | None = None  # stop (checkpoint + export) after this much loop time
-    tracker: Literal["tensorboard", "none"] = "tensorboard"
-    num_threads: int | None = None  # torch intra-op threads; None: torch's default
-
-    def __post_init__(self):
-        for name in ("steps", "log_every", "save_every", "keep_checkpoints"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        if self.time_budget_s is not None and self.time_budget_s < 0:
-            raise ValueError(f"time_budget_s={self.time_budget_s} must be >= 0 (or None)")
-        if self.save_every_s is not None and not self.save_every_s > 0:
-            raise ValueError(f"save_every_s={self.save_every_s} must be > 0 (or None)")
-        if self.tracker not in ("tensorboard", "none"):
-            raise ValueError(f"tracker={self.tracker!r}; allowed: 'tensorboard', 'none'")
-        if self.num_threads is not None and self.num_threads < 1:
-            raise ValueError(f"num_threads={self.num_threads} must be >= 1 (or None)")
 
 
 def checkpoint_dirs(out: str | os.PathLike) -> list[Path]:
