@@ -158,6 +158,21 @@ def test_a_signalled_job_requeues_the_same_command(tmp_path):
     assert rank1 == tmp_path / "x.task1.log" and task._log_path(0) == tmp_path / "x.log"
 
 
+def test_a_job_that_cannot_write_its_log_says_the_root_must_be_shared(tmp_path, monkeypatch):
+    """A task whose log cannot be opened on its node (here: the path is a folder) fails naming the log,
+    the node, and that the folder must be on storage every node shares; the command never starts."""
+    from robot_dift.launch.submit import SharedRootError, TaskCommand
+
+    monkeypatch.setenv("SLURM_NTASKS", "1")  # as in a one-task Slurm job
+    log = tmp_path / "job.log"
+    log.mkdir()
+    marker = tmp_path / "ran"
+    task = TaskCommand(command=["touch", str(marker)], cwd=str(tmp_path), log=str(log), label="eval/x")
+    with pytest.raises(SharedRootError, match=r"eval/x: cannot write .*job\.log on node .*every node of the"):
+        task()
+    assert not marker.exists()
+
+
 def test_local_status_lists_every_job(tmp_path, capsys):
     from robot_dift.cli import main
 
@@ -211,13 +226,43 @@ def _wait(predicate, timeout_s: float, what: str, poll_s: float = 1.0):
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+# Submitted with `--slurm-extra begin=now+3600`: Slurm holds every job (reason BeginTime) until the test
+# starts it (`_start_now`). A `robot-dift grid` process takes 12 s of CPU (minutes of wall at nice 19
+# beside other work), the tiny jobs 5-15 s each: without the hold, the jobs a re-run or --cancel is
+# meant to find queued may all have ended before it asks Slurm (2026-12-22: the re-run found 9 done).
+HELD = ("--slurm-extra", "begin=now+3600")
+
+
+def _start_now(ids) -> None:
+    """Let held jobs start (their dependencies still apply)."""
+    for job_id in ids:
+        subprocess.run(
+            ["scontrol", "update", f"jobid={job_id}", "StartTime=now"], check=True, capture_output=True
+        )
+
+
+def _cancel_on_error(ids):
+    """A context that scancels `ids` if the block fails, so held jobs do not outlive a failed test."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def guard():
+        try:
+            yield
+        except BaseException:
+            subprocess.run(["scancel", *ids()], capture_output=True, check=False)
+            raise
+
+    return guard()
+
+
 @pytest.fixture(scope="module")
 def tiny_roots(tmp_path_factory):
     """The tiny spec (2 arms x 1 task x 2 seeds x 3 episodes) run by the local executor, then submitted
-    to Slurm with --detach (and --detach again while its jobs are queued), seen once with --status on
-    the way and once at the end. In between it waits on squeue, not on --status: each `robot-dift grid`
-    is a process that imports the planner's stack (about 12 s of CPU here), which polling would take
-    from the jobs on a 2-CPU node."""
+    to Slurm with --detach, held (HELD), submitted with --detach again while all 9 jobs are queued, seen
+    with --status while they are, then started and seen once more with --status at the end. In between it
+    waits on squeue, not on --status: each `robot-dift grid` is a process that imports the planner's stack
+    (about 12 s of CPU here), which polling would take from the jobs on a 2-CPU node."""
     _slurm_up()
     base = tmp_path_factory.mktemp("slurm_grid")
     spec = write_spec(base / "tiny.toml", _spec())
@@ -225,20 +270,27 @@ def tiny_roots(tmp_path_factory):
     t0 = time.perf_counter()
     _grid("--spec", str(spec), "--out", str(local))
     local_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    first = _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm", "--detach")
+    grid = ("--spec", str(spec), "--out", str(slurm), "--executor", "slurm", "--detach", *HELD)
+    first = _grid(*grid)
     assert "submitted 9 job(s)" in first.stdout, first.stdout
     ids = {name: r["ids"] for name, r in _records(slurm).items()}
-    queued = _squeue_names()
-    again = _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm", "--detach")
-    assert {name: r["ids"] for name, r in _records(slurm).items()} == ids  # nothing submitted twice
-    after = _squeue_names()
-    assert sorted(set(after)) == sorted(after) and set(after) <= set(queued)  # each job queued once
-    assert "submitted 0 job(s)" in again.stdout and "already queued or running" in again.stdout
-    on_the_way = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
     latest = {i[-1] for i in ids.values()}
-    _wait(lambda: not latest & set(_squeue_ids()), 3600, "the detached grid's jobs to leave the queue", 2.0)
-    slurm_s = time.perf_counter() - t0
+    with _cancel_on_error(lambda: sorted(latest)):
+        queued = _squeue_names()
+        assert len(queued) == 9 and {_squeue_state(i) for i in latest} == {"PENDING"}, queued
+        again = _grid(*grid)
+        assert {name: r["ids"] for name, r in _records(slurm).items()} == ids  # nothing submitted twice
+        after = _squeue_names()
+        assert sorted(after) == sorted(queued)  # each job queued once, by squeue
+        assert "submitted 0 job(s)" in again.stdout, again.stdout
+        assert "9 already queued or running (not submitted again)" in again.stdout, again.stdout
+        on_the_way = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
+        t0 = time.perf_counter()
+        _start_now(latest)
+        _wait(
+            lambda: not latest & set(_squeue_ids()), 3600, "the detached grid's jobs to leave the queue", 2.0
+        )
+        slurm_s = time.perf_counter() - t0
     status = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
     assert "9 done" in status.splitlines()[-1], status
     return {
@@ -260,7 +312,8 @@ def test_tiny_grid_on_slurm_equals_the_local_executor(tiny_roots):
 
     local, slurm = tiny_roots["local"], tiny_roots["slurm"]
     on_the_way = [line.split()[1] for line in tiny_roots["on_the_way"].splitlines()[1:-1]]
-    assert {"queued", "running"} & set(on_the_way), tiny_roots["on_the_way"]  # --status on the way
+    assert on_the_way == ["queued"] * 9, tiny_roots["on_the_way"]  # --status while held
+    assert "BeginTime" in tiny_roots["on_the_way"], tiny_roots["on_the_way"]  # with Slurm's reason
     for line in tiny_roots["status"].splitlines()[1:-1]:  # every job: done, its Slurm id, node, log
         name, state, job_id, node, _, log = line.split()
         assert state == "done" and tiny_roots["ids"][name][-1] == job_id and node and Path(log).is_file()
@@ -383,22 +436,35 @@ def _squeue_ids() -> list[str]:
 @pytest.mark.slurm
 @pytest.mark.xdist_group(name="slurm")  # one worker: one cluster, one shared grid root
 def test_cancel_stops_the_grids_queued_and_running_jobs(tmp_path):
+    """--cancel while the two trainings run (5000 steps: minutes, far longer than the --cancel process)
+    and their evaluations wait on them: all four cancelled, and --status shows them so."""
     _slurm_up()
     slurm = tmp_path / "root"
     data = _spec(name="slurm-cancel", seeds=[4])
+    data["budgets"] = {**data["budgets"], "stage2_steps": 5000}
     spec = write_spec(tmp_path / "cancel.toml", data)
     first = _grid("--spec", str(spec), "--out", str(slurm), "--executor", "slurm", "--detach").stdout
     assert "submitted 5 job(s)" in first  # the demos, two trainings, two evaluations
-    ids = [r["ids"][-1] for r in _records(slurm).values()]
-    out = _grid("--spec", str(spec), "--out", str(slurm), "--cancel").stdout
-    waiting = [n for n in _records(slurm) if not n.startswith("demos/")]  # the demos may have finished
-    assert len(waiting) == 4 and all(f"{n} (slurm job" in out for n in waiting), out
+    records = _records(slurm)
+    ids = [r["ids"][-1] for r in records.values()]
+    trains = {n: r["ids"][-1] for n, r in records.items() if n.startswith("train/")}
+    evals = [n for n in records if n.startswith("eval/")]
+    assert len(trains) == 2 and len(evals) == 2, list(records)
+    with _cancel_on_error(lambda: ids):
+        _wait(
+            lambda: {_squeue_state(i) for i in trains.values()} == {"RUNNING"}, 600, "both trainings to run"
+        )
+        out = _grid("--spec", str(spec), "--out", str(slurm), "--cancel").stdout
+    assert "cancelled 4 job(s)" in out and all(f"{n} (slurm job" in out for n in [*trains, *evals]), out
     _wait(lambda: not set(ids) & set(_squeue_ids()), 60, "the jobs to leave the queue")
     status = _grid("--spec", str(spec), "--out", str(slurm), "--status").stdout
-    rows = status.splitlines()[1:-1]
-    assert len(rows) == 5 and all(
-        " cancelled " in r or " blocked " in r or (r.startswith("demos/") and " done " in r) for r in rows
-    ), rows
+    rows = {line.split()[0]: line for line in status.splitlines()[1:-1]}
+    assert len(rows) == 5 and " done " in next(r for n, r in rows.items() if n.startswith("demos/")), status
+    assert all(" cancelled " in rows[n] for n in trains), status  # were running
+    assert all(" cancelled " in rows[n] or " blocked " in rows[n] for n in evals), status  # were queued
+    for name in trains:  # stopped mid-run: started under its id, never ended well
+        log = (slurm / "logs" / f"{name.replace('/', '__')}.log").read_text()
+        assert f"(slurm job {trains[name]} on " in log and f"end {name}: exit 0" not in log, log[-2000:]
 
 
 @pytest.mark.slurm

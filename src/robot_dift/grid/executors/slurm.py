@@ -10,6 +10,8 @@ Under the grid root (on storage every node shares):
     slurm/<job>/records/<id>.<restart>.json   what the job's run left: node, start, end, exit code, memory
     logs/<job>.log                  the job's own output, as locally, each run headed by its Slurm id
     jobs/<job>.json                 the job's description (`python -m robot_dift.grid.jobs`)
+    timings.json                    per finished job: wall, node, submission-to-start (written by the
+                                    following command; for a detached grid by --status or the next run)
 
 A re-run asks Slurm about every recorded id (squeue; sacct where accounting is on) and never submits a
 job again while it is queued or running; a job that failed, was cancelled, timed out or was preempted
@@ -29,6 +31,7 @@ from typing import Any
 from robot_dift.grid.plan import Job
 from robot_dift.grid.resources import Resources, resource_kind
 from robot_dift.grid.runner import (
+    GridLockedError,
     JobStatus,
     _digest,
     _log,
@@ -158,6 +161,7 @@ class SlurmExecutor:
         with root_lock(self.root):
             t0 = time.perf_counter()
             done = {name for name, job in self.plan.jobs.items() if job.done(self.root)}
+            self._record_finished(done)  # jobs a detached submission (or a stopped follower) left
             active, submitted = self.submit_pending()
             kept = len(active) - len(submitted)
             _log(
@@ -263,11 +267,34 @@ class SlurmExecutor:
         }
         write_json_atomic(self.timings_file, timings)
 
+    def _record_finished(self, done: set[str]) -> list[str]:
+        """Record the timing of every done job whose latest Slurm job ended well and that timings.json
+        does not hold under that id: what no follower saw (`--detach`, or a follower stopped). Returns
+        the names recorded."""
+        records = self._records()
+        timings = load_json(self.timings_file) if self.timings_file.is_file() else {}
+        recorded = []
+        for name in sorted(done):
+            ids = records.get(name, {}).get("ids")
+            if not ids or timings.get(name, {}).get("slurm_job_id") == ids[-1]:
+                continue
+            runs = self._run_records(name, ids[-1])
+            if runs and runs[-1]["exit_code"] == 0:
+                self._record_timing(self.plan.jobs[name], ids[-1], runs)
+                recorded.append(name)
+        return recorded
+
     # -- status and cancel ------------------------------------------------------------------------
     def status(self) -> list[JobStatus]:
         require_slurm()
-        records = self._records()
         jobs = self.plan.jobs
+        if self.records_file.is_file():  # a detached grid's finished jobs into timings.json
+            try:
+                with root_lock(self.root):
+                    self._record_finished({name for name, job in jobs.items() if job.done(self.root)})
+            except GridLockedError:
+                pass  # a follower is running: it records its own
+        records = self._records()
         ids = {name: records[name]["ids"][-1] for name in jobs if records.get(name, {}).get("ids")}
         states = query(sorted(set(ids.values()))) if ids else {}
         rows = []
