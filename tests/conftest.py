@@ -70,6 +70,17 @@ HEAVY = (
 )
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Every test module starts on one torch thread, whatever an earlier module's in-process command set
+    (train, eval and the teacher set their own): tiny models gain nothing from intra-op threads, and on a
+    shared, oversubscribed CPU OpenMP's spinning threads made such tests ~100x slower (43 s -> 3 s)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 def pytest_addoption(parser):
     parser.addoption(
         "--fast",

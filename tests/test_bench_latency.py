@@ -3,17 +3,8 @@ import json
 import multiprocessing as mp
 
 import pytest
-import torch
 
 from robot_dift.bench import latency as L
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 def _record(model, views, dtype, ms, cpu=None):

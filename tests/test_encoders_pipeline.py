@@ -16,14 +16,6 @@ from robot_dift.train.stages import TrainJob
 CAMS = ("corner", "gripperPOV")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 @pytest.fixture(scope="module")
 def demo_file(tmp_path_factory):
     from robot_dift.data.base import Episode

@@ -12,16 +12,6 @@ from robot_dift.policy.inference import InferenceSession, prepare_for_inference
 CAMS = ("corner", "gripperPOV")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny models gain nothing from intra-op threads, and on a shared, oversubscribed CPU OpenMP's
-    # spinning threads made these tests ~100x slower (measured: 43 s -> 3 s for one test)
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 @pytest.fixture(scope="module")
 def policy():
     torch.manual_seed(0)

@@ -29,14 +29,6 @@ TASK = "handle-press-v3"  # one of the experts' shortest episodes (~30-40 steps)
 DS = 4 + OBJECT_STATE_DIM  # the oracle's state: proprioception, then the objects' poses
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _demos(tmp_path, name, **kw):
     config = DemoConfig(
         tasks=(TASK,), episodes=1, out=str(tmp_path / f"{name}.hdf5"), image_size=16, max_steps=120,

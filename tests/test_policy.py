@@ -16,14 +16,6 @@ from robot_dift.policy import load_policy
 from robot_dift.policy.policy import PolicyConfig, RobotDiftPolicy, preprocess_images
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def test_backbone_export_has_no_teacher_or_heads_and_reloads(tmp_path):
     policy = tiny_policy().eval()
     policy.save_encoder_export(tmp_path / "bb")

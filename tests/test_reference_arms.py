@@ -13,14 +13,6 @@ from robot_dift.encoders.reference import BlindConfig, FrozenRandomConfig
 from robot_dift.grid.spec import SpecError, parse_spec
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _actions(policy, obs):
     return policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(3))  # (B, Ta, Da)
 
