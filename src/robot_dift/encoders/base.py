@@ -262,7 +262,12 @@ class Encoder(nn.Module, ABC):
 
     def deployed_unet(self) -> tuple[nn.Module, torch.Tensor] | None:
         """(U-Net, its fixed timestep) of a single-pass U-Net encoder, the backbone graph that
-        `robot-dift export-onnx` writes (with `latents`, the input stage); None: no ONNX export."""
+        `robot-dift export-onnx` writes (with `deployed_latents`, its input stage); None: no ONNX export."""
+        return None
+
+    def deployed_latents(self) -> nn.Module | None:
+        """The input stage that maps (N, 3, S, S) images on [0, 1] to the U-Net's clean latents z0 (a VAE
+        or the tiny latent encoder): the `latents` graph of `robot-dift export-onnx`; None: none."""
         return None
 
     # -- Stage I ----------------------------------------------------------------------------------

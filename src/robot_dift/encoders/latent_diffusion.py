@@ -102,6 +102,9 @@ class LatentDiffusionEncoder(Encoder):
             raise ValueError(f"got {len(texts)} texts for {n} images; give one per image")
         return self.text(list(texts))
 
+    def deployed_latents(self) -> torch.nn.Module:
+        return self.latents
+
     def compile_for_inference(self, mode: str) -> None:
         """The U-Net as one module, and the latent encoder's convolutional encoder on its own."""
         super().compile_for_inference(mode)

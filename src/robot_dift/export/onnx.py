@@ -132,7 +132,7 @@ def example_inputs(policy: nn.Module, frames: int = 2, rows: int = 2, seed: int 
     g = torch.Generator().manual_seed(seed)
     v, s = len(policy.camera_names), policy.encoder.input_size
     images = torch.rand(frames * v, 3, s, s, generator=g)
-    z0 = policy.encoder.latents(images)  # (M V, c, h, w)
+    z0 = policy.encoder.deployed_latents()(images)  # (M V, c, h, w)
     texts = ["press the button", "open the drawer"] * frames
     text_emb = policy.encoder.text_embeddings(texts[:frames], frames)  # (M, L, D)
     tokens = policy.readout_text(texts[:frames])  # (M, N_l, C_l)
@@ -187,15 +187,16 @@ def export_policy_onnx(
     bad = [g for g in graphs if g not in GRAPHS]
     if bad or not graphs:
         raise ValueError(f"graphs {bad or '(none)'} unknown; choose from {', '.join(GRAPHS)}")
-    if policy.encoder.deployed_unet() is None:
+    if policy.encoder.deployed_unet() is None or policy.encoder.deployed_latents() is None:
         raise ValueError(
-            f"export-onnx exports Robot-DIFT policies (an encoder whose deployed path is a single-pass "
-            f"U-Net: Encoder.deployed_unet); this one's encoder is {policy.config.encoder.name!r}"
+            f"export-onnx exports Robot-DIFT policies (an encoder whose deployed path is a latent input "
+            f"stage and a single-pass U-Net: Encoder.deployed_latents, Encoder.deployed_unet); this one's "
+            f"encoder is {policy.config.encoder.name!r}"
         )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     modules = {
-        "latents": LatentGraph(policy.encoder.latents),
+        "latents": LatentGraph(policy.encoder.deployed_latents()),
         "backbone": BackboneGraph(policy),
         "denoiser": DenoiserGraph(policy.head),
         "sampler": SamplerGraph(policy.head),
