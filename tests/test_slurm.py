@@ -522,3 +522,29 @@ def test_two_task_gloo_training_through_srun_equals_two_process_accelerate(tmp_p
     assert set(a) == set(b) and all(
         torch.equal(a[k], b[k]) for k in a
     )  # the same 2-rank gloo run, bit for bit
+
+
+@pytest.mark.slurm
+def test_submit_wait_shows_why_a_job_failed(tmp_path):
+    """`robot-dift submit --wait` of a failing command ends 1 with the tail of the command's own log; of a
+    job that could not even open its log (its path is a folder here, as a path off shared storage would
+    be on the node), with the tail of submitit's stderr, where the job's reason is."""
+    _slurm_up()
+    folder = tmp_path / "slurm"
+    base = [sys.executable, "-m", "robot_dift.cli", "submit", "--folder", str(folder), "--time-min", "5",
+            "--wait", "--poll-s", "1"]  # fmt: skip
+    failing = [sys.executable, "-c", "print('the reason: boom', flush=True); raise SystemExit(3)"]
+    res = subprocess.run(
+        [*base, "--name", "boom", "--", *failing], capture_output=True, text=True, timeout=600
+    )
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert "the reason: boom" in res.stderr and "boom.log" in res.stderr
+    (folder / "blocked.log").mkdir(parents=True)
+    res = subprocess.run(
+        [*base, "--name", "blocked", "--", sys.executable, "-c", "pass"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert "_0_log." in res.stderr and "every node of the cluster shares" in res.stderr, res.stderr[-2000:]

@@ -374,8 +374,17 @@ def run(args: argparse.Namespace) -> int:
     final = state.state if state is not None else "unknown (Slurm forgot it; no accounting)"
     print(f"slurm job {job_id}: {final}, exit {rc}", flush=True)
     if rc != 0:
-        if log.is_file():
-            print(log.read_text()[-2000:], file=sys.stderr)
+        # the command's own log, else submitit's log of the job's task 0 (its stderr, with stdout when
+        # they are merged: where a job that could not even open its log, e.g. off shared storage, said why)
+        theirs = [folder / f"{job_id}_0_log.{ext}" for ext in ("err", "out")]
+        tails = [p for p in (log, *theirs) if p.is_file() and p.stat().st_size]
+        for path in tails[:1]:
+            print(f"--- the last lines of {path}:\n{path.read_text()[-2000:]}", file=sys.stderr)
+        if not tails:
+            print(
+                f"no log to show: neither {log} nor submitit's {folder}/{job_id}_0_log.err|out was written",
+                file=sys.stderr,
+            )
         return 1
     return 0
 
