@@ -36,6 +36,34 @@ def demo_file(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def state_demo_file(tmp_path_factory):
+    """The demos with state: the proprioception (obs/robot0_proprio, 4) and the object poses MetaWorld's
+    env gives (obs/object_state, 14), for an encoder that reaches the policy through its state
+    (`EncoderSpec.state_obs`: oracle-state)."""
+    import h5py
+
+    from robot_dift.data.base import Episode
+    from robot_dift.data.hdf5 import write_robomimic_hdf5
+
+    rng = np.random.default_rng(2)
+    path = tmp_path_factory.mktemp("pipeline_state") / "demos.hdf5"
+    eps = [
+        Episode(
+            actions=rng.uniform(-1, 1, (18, 4)).astype(np.float32),
+            images={c: rng.integers(0, 256, (18, 32, 32, 3), dtype=np.uint8) for c in CAMS},
+            instruction="pull the handle down",
+            state=rng.uniform(-1, 1, (18, 4)).astype(np.float32),
+        )
+        for _ in range(2)
+    ]
+    write_robomimic_hdf5(path, eps, env_args={"env_name": "synthetic", "type": "test", "env_kwargs": {}})
+    with h5py.File(path, "a") as f:
+        for demo in f["data"].values():
+            demo["obs"].create_dataset("object_state", data=rng.uniform(-1, 1, (18, 14)).astype(np.float32))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
 def exports(tmp_path_factory):
     """Stage I exports for the encoders that Stage II only takes after Stage I."""
     root = tmp_path_factory.mktemp("exports")
@@ -60,17 +88,18 @@ def _source(name, exports, monkeypatch):
 
 @pytest.mark.parametrize("name", sorted(ENCODERS))
 def test_every_encoder_trains_exports_reloads_evaluates_and_serves(
-    name, demo_file, exports, tmp_path, monkeypatch
+    name, demo_file, state_demo_file, exports, tmp_path, monkeypatch
 ):
     from robot_dift.eval.rollout import evaluate
     from robot_dift.serve.client import PolicyClient
     from robot_dift.serve.server import ServerConfig, serve_in_background
 
     readout = "native" if name == "resnet18-gn" else "s2fpn"
+    state_obs = ENCODERS[name].state_obs  # oracle-state: the object poses after the proprioception
     cfg = resolve_train(
         "stage2",
         "tiny",
-        data=(demo_file,),
+        data=(state_demo_file if state_obs else demo_file,),
         out=str(tmp_path / "run"),
         encoder=name,
         encoder_source=_source(name, exports, monkeypatch),
@@ -80,6 +109,7 @@ def test_every_encoder_trains_exports_reloads_evaluates_and_serves(
             "optim.batch_size": 2,
             "run.tracker": "none",
             "policy.head.num_inference_steps": 2,
+            **({"policy.use_state": True} if state_obs else {}),
         },
     )
     job = TrainJob(cfg, progress=False)
@@ -96,6 +126,9 @@ def test_every_encoder_trains_exports_reloads_evaluates_and_serves(
         "observation.images": torch.from_numpy(rng.integers(0, 256, (1, 2, 2, 3, 64, 64), dtype=np.uint8)),
         "task": ["pull the handle down"],
     }
+    if state_obs:
+        assert trained.state_dim == 4 + 14  # the proprioception, then the objects' poses
+        obs["observation.state"] = torch.from_numpy(rng.uniform(-1, 1, (1, 2, 18)).astype(np.float32))
     with torch.inference_mode():
         want = trained.predict_action_chunk(obs, torch.Generator().manual_seed(3))
     reloaded = load_policy(summary["policy_raw"])
@@ -117,7 +150,11 @@ def test_every_encoder_trains_exports_reloads_evaluates_and_serves(
         with PolicyClient(port=srv.port) as client:
             meta = client.get_server_metadata()
             s = meta["image_size"]
-            reply = client.infer(
-                {"images": {c: np.zeros((s, s, 3), np.uint8) for c in meta["camera_names"]}, "prompt": "pull"}
-            )
+            request = {
+                "images": {c: np.zeros((s, s, 3), np.uint8) for c in meta["camera_names"]},
+                "prompt": "pull",
+            }
+            if meta["use_state"]:
+                request["state"] = np.zeros(meta["state_dim"], np.float32)
+            reply = client.infer(request)
     assert reply["actions"].shape == (meta["actions_length"], 4) and np.isfinite(reply["actions"]).all()

@@ -313,8 +313,12 @@ def test_the_committed_layout_crossed_intervals_are_unchanged(tmp_path):
 def test_cpu_calibrate_shares_cpu_table1s_jobs_and_names_its_targets(tmp_path):
     spec = load_spec("cpu-calibrate")
     assert spec.reference == "blind" and len(spec.seeds) >= 5
-    assert {a.encoder for a in spec.arms} >= {"blind", "frozen-random", "robot-dift", "dinov2", "resnet18-gn"}
-    assert {t.name for t in spec.targets} == {"trained-above-random", "images-used"}
+    assert {a.encoder for a in spec.arms} >= {
+        "blind", "oracle-state", "frozen-random", "robot-dift", "dinov2", "resnet18-gn"
+    }  # fmt: skip
+    assert {t.name for t in spec.targets} == {"floor-to-ceiling", "trained-above-random", "images-used"}
+    ceiling = next(t for t in spec.targets if t.name == "floor-to-ceiling")
+    assert ceiling.arms == ("oracle-state",) and ceiling.minus == "blind" and ceiling.at_least == 0.30
     calibrate, table1 = GridPlan(spec, tmp_path), GridPlan(load_spec("cpu-table1"), tmp_path)
     for arm in ("robot-dift", "dino", "resnet18-gn"):  # the same jobs, so cpu-table1's cells restore
         mine = {j.name for j in calibrate.jobs.values() if j.kind == "eval" and j.cells[0][0] == arm}

@@ -73,12 +73,14 @@ def test_stage2_step_and_inference_on_meta(encoder, monkeypatch):
 
         _install(monkeypatch, FakeFastAggregator if encoder == "fastvggt" else FakeAggregator)
     freeze = ENCODERS[encoder].stage2 == "frozen"
-    module = _module("stage2", encoder, freeze_encoder=freeze)
-    loss, _ = module(_batch(), step=0, sample_ids=[0, 1])
+    state = bool(ENCODERS[encoder].state_obs)  # oracle-state: the objects reach the policy as state
+    fields = {"use_state": True, "state_dim": 3} if state else {}
+    module = _module("stage2", encoder, freeze_encoder=freeze, **fields)
+    loss, _ = module(_batch(use_state=state), step=0, sample_ids=[0, 1])
     assert loss.device == META
     loss.backward()
     policy = module.policy.eval()
-    chunk = policy.predict_action_chunk(_batch())
+    chunk = policy.predict_action_chunk(_batch(use_state=state))
     assert chunk.shape == (2, 8, 4) and chunk.device == META
 
 

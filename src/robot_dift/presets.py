@@ -251,6 +251,8 @@ def resolve_train(
         freeze_encoder=freeze,
         init_fpn_from_export=init_fpn_from_export and stage == "stage2",
     )
+    if spec.state_obs:  # its input is the state (oracle-state: the objects' poses after the proprioception)
+        policy = policy.replace(use_state=True)
     distill = None
     if stage == "stage1":
         distill = preset.distill.replace(maps=align_maps(enc))
