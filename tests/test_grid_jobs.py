@@ -75,8 +75,9 @@ def test_a_field_outside_the_old_hash_enters_it_once_it_differs():
 
 @pytest.mark.skipif(not CELLS.is_dir(), reason="the committed grid archive is not in this checkout")
 def test_the_committed_cells_restore_with_their_numbers(tmp_path):
-    """The 135 committed cells keep their names: every one restores into a fresh root, and the report
-    rebuilt from them counts what the committed report counts."""
+    """The 135 committed cells of the 2026-12-21 run keep their names: every one restores into a fresh
+    root, and the report rebuilt from them counts what the committed report counts; every later archived
+    cell (cpu-calibrate's reference arms) restores under the spec that made it."""
     from robot_dift.grid.archive import restorable, restore_cells
     from robot_dift.grid.plan import UnionPlan
     from robot_dift.grid.report import collect
@@ -84,8 +85,10 @@ def test_the_committed_cells_restore_with_their_numbers(tmp_path):
     plans = [GridPlan(load_spec(name), tmp_path) for name in ("cpu-table1", "cpu-table2")]
     union = UnionPlan(plans)
     archived = {str(f.parent.relative_to(CELLS)) for f in CELLS.glob("eval/*/*/*/results.json")}
-    assert len(archived) == 135
-    assert {j.name for j in restorable(union, CELLS)} >= archived  # (a spec may have gained arms since)
+    of_the_run = {j.name for j in restorable(union, CELLS)}  # (a spec may have gained arms since)
+    assert len(of_the_run) == 135
+    everything = UnionPlan([*plans, GridPlan(load_spec("cpu-calibrate"), tmp_path)])
+    assert {j.name for j in restorable(everything, CELLS)} >= archived  # no archived cell is an orphan
     restore_cells(union, CELLS)
     key = ("arm", "task", "seed", "successes", "episodes")
     for plan in plans:
