@@ -16,51 +16,43 @@ from robot_dift.train.stages import TrainJob
 CAMS = ("corner", "gripperPOV")
 
 
-@pytest.fixture(scope="module")
-def demo_file(tmp_path_factory):
-    from robot_dift.data.base import Episode
-    from robot_dift.data.hdf5 import write_robomimic_hdf5
-
-    rng = np.random.default_rng(0)
-    path = tmp_path_factory.mktemp("pipeline") / "demos.hdf5"
-    eps = [
-        Episode(
-            actions=rng.uniform(-1, 1, (18, 4)).astype(np.float32),
-            images={c: rng.integers(0, 256, (18, 32, 32, 3), dtype=np.uint8) for c in CAMS},
-            instruction="pull the handle down",
-        )
-        for _ in range(2)
-    ]
-    write_robomimic_hdf5(path, eps, env_args={"env_name": "synthetic", "type": "test", "env_kwargs": {}})
-    return str(path)
-
-
-@pytest.fixture(scope="module")
-def state_demo_file(tmp_path_factory):
-    """The demos with state: the proprioception (obs/robot0_proprio, 4) and the object poses MetaWorld's
-    env gives (obs/object_state, 14), for an encoder that reaches the policy through its state
-    (`EncoderSpec.state_obs`: oracle-state)."""
+def _write_demos(path, seed: int, with_state: bool = False) -> str:
+    """Two synthetic 18-step demos at 32 px; `with_state`: the proprioception (obs/robot0_proprio, 4) and
+    the object poses MetaWorld's env gives (obs/object_state, 14) too."""
     import h5py
 
     from robot_dift.data.base import Episode
     from robot_dift.data.hdf5 import write_robomimic_hdf5
 
-    rng = np.random.default_rng(2)
-    path = tmp_path_factory.mktemp("pipeline_state") / "demos.hdf5"
+    rng = np.random.default_rng(seed)
     eps = [
         Episode(
             actions=rng.uniform(-1, 1, (18, 4)).astype(np.float32),
             images={c: rng.integers(0, 256, (18, 32, 32, 3), dtype=np.uint8) for c in CAMS},
             instruction="pull the handle down",
-            state=rng.uniform(-1, 1, (18, 4)).astype(np.float32),
+            state=rng.uniform(-1, 1, (18, 4)).astype(np.float32) if with_state else None,
         )
         for _ in range(2)
     ]
     write_robomimic_hdf5(path, eps, env_args={"env_name": "synthetic", "type": "test", "env_kwargs": {}})
-    with h5py.File(path, "a") as f:
-        for demo in f["data"].values():
-            demo["obs"].create_dataset("object_state", data=rng.uniform(-1, 1, (18, 14)).astype(np.float32))
+    if with_state:
+        with h5py.File(path, "a") as f:
+            for demo in f["data"].values():
+                demo["obs"].create_dataset(
+                    "object_state", data=rng.uniform(-1, 1, (18, 14)).astype(np.float32)
+                )
     return str(path)
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory):
+    return _write_demos(tmp_path_factory.mktemp("pipeline") / "demos.hdf5", seed=0)
+
+
+@pytest.fixture(scope="module")
+def state_demo_file(tmp_path_factory):
+    """For an encoder that reaches the policy through its state (`EncoderSpec.state_obs`: oracle-state)."""
+    return _write_demos(tmp_path_factory.mktemp("pipeline_state") / "demos.hdf5", seed=2, with_state=True)
 
 
 @pytest.fixture(scope="module")
