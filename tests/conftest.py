@@ -172,6 +172,23 @@ def pytest_runtest_logreport(report):
             f.write(f"{report.duration:.2f}\t{report.when}\t{report.outcome}\t{report.nodeid}\n")
 
 
+@pytest.fixture
+def cpu_bf16(monkeypatch):
+    """Make this CPU report native bf16 (True: AMX) or not (False: AVX2 only), as the plan sees it."""
+
+    def set_to(native: bool) -> None:
+        monkeypatch.setattr("torch.cpu._is_amx_tile_supported", lambda: native)
+        monkeypatch.setattr("torch.cpu._is_avx512_bf16_supported", lambda: False)
+
+    return set_to
+
+
+@pytest.fixture
+def archived_cpu(cpu_bf16):
+    """The CPU of the 2026-12-21 run, whose cells are archived: its teacher ran the VAE in bf16 (AMX)."""
+    cpu_bf16(True)
+
+
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)

@@ -73,11 +73,53 @@ def test_a_field_outside_the_old_hash_enters_it_once_it_differs():
     assert set(KINDS) >= {"demos", "teacher", "dino", "latent", "train", "eval"}
 
 
+def test_the_teacher_precision_is_pinned_for_this_cpu_and_names_the_teacher(tmp_path, cpu_bf16):
+    """ "auto" is resolved when the plan is made; a bf16 teacher and an fp32 one are two jobs, and only
+    the arms built on the teacher follow it (the archived cells' teacher ran its VAE in bf16)."""
+    spec = load_spec("cpu-table1")
+
+    def teacher_of(plan):
+        (job,) = [j for j in plan.jobs.values() if j.kind == "teacher"]
+        return job
+
+    cpu_bf16(True)
+    amx = GridPlan(spec, tmp_path)
+    cpu_bf16(False)
+    avx2 = GridPlan(spec, tmp_path)
+    assert (teacher_of(amx).params["vae_precision"], teacher_of(avx2).params["vae_precision"]) == (
+        "bf16",
+        "fp32",
+    )
+    assert teacher_of(amx).params["unet_precision"] == teacher_of(avx2).params["unet_precision"] == "fp32"
+    assert "vae_precision" not in job_hash_material("teacher", teacher_of(amx).params)  # the v1 value
+    changed = set(amx.jobs) ^ set(avx2.jobs)
+    assert teacher_of(amx).name in changed and teacher_of(avx2).name in changed
+    assert any(n.startswith("eval/robot-dift-") for n in changed)
+    assert not any(
+        n.startswith(("eval/dino-", "eval/resnet18-gn-", "standins/dino-", "demos/")) for n in changed
+    )
+    # asked for explicitly, bf16 is the archived cells' teacher on any CPU (emulated where not native)
+    forced = parse_spec({**_toml_dict("cpu-table1"), "standins": {**_toml_dict("cpu-table1")["standins"],
+                                                                  "teacher_vae_precision": "bf16"}})  # fmt: skip
+    assert set(GridPlan(forced, tmp_path).jobs) == set(amx.jobs)
+    with pytest.raises(SpecError, match="teacher_vae_precision='fp16'.*allowed: auto, fp32, bf16"):
+        parse_spec({**_toml_dict("cpu-table1"), "standins": {"teacher_vae_precision": "fp16"}})
+
+
+def _toml_dict(name: str) -> dict:
+    import tomllib
+
+    from robot_dift.grid.spec import SPECS_DIR
+
+    return tomllib.loads((SPECS_DIR / f"{name}.toml").read_text())
+
+
 @pytest.mark.skipif(not CELLS.is_dir(), reason="the committed grid archive is not in this checkout")
-def test_the_committed_cells_restore_with_their_numbers(tmp_path):
+def test_the_committed_cells_restore_with_their_numbers(tmp_path, archived_cpu):
     """The 135 committed cells of the 2026-12-21 run keep their names: every one restores into a fresh
     root, and the report rebuilt from them counts what the committed report counts; every later archived
-    cell (cpu-calibrate's reference arms) restores under the spec that made it."""
+    cell (cpu-calibrate's reference arms) restores under the spec that made it. That run's teacher ran
+    its VAE in bf16 on a CPU with AMX: the plan is made as there."""
     from robot_dift.grid.archive import restorable, restore_cells
     from robot_dift.grid.plan import UnionPlan
     from robot_dift.grid.report import collect

@@ -261,7 +261,7 @@ def test_targets_are_checked_and_printed(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["cpu-table1", "cpu-table2"])
-def test_the_committed_run_re_reports_with_the_same_counts(tmp_path, name):
+def test_the_committed_run_re_reports_with_the_same_counts(tmp_path, name, archived_cpu):
     """Rebuilt from the committed archive alone, the 2026-12-21 run's counts, rates, per-seed differences
     and layout-crossed intervals are those of its committed report; the seed-level fields are new."""
     from robot_dift.grid.archive import restore_cells

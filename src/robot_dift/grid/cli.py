@@ -61,6 +61,12 @@ def print_plan(plan: GridPlan, lanes: int, assume_done: frozenset[str] = frozens
     print(f"  arms ({len(spec.arms)}): {', '.join(a.name for a in spec.arms)}; reference: {spec.reference}")
     print(f"  tasks ({len(spec.target_tasks)}): {', '.join(spec.target_tasks)}")
     print(f"  seeds: {list(spec.seeds)}; {spec.eval.episodes} episodes per (arm, task, seed)")
+    if kinds["teacher"]:  # pinned for this CPU, and part of the teacher's name (Standins)
+        from robot_dift.precision import cpu_capability  # lazy: torch
+
+        p, cap = plan.teacher_precision(), cpu_capability()["cpu_capability"]
+        print(f"  teacher stand-in: VAE {p['vae_precision']}, U-Net {p['unet_precision']} (this CPU: {cap});"
+              " cells of a teacher trained in another precision are other jobs")  # fmt: skip
     for kind in ("demos", "teacher", "dino", "latent", "train", "vla", "eval"):
         if kinds[kind]:
             est = sum(j.estimate_s for j in pending if j.kind == kind)

@@ -39,9 +39,10 @@ from robot_dift.grid.jobs import EvalJob, job_hash_material
 from robot_dift.grid.spec import Arm, GridSpec
 from robot_dift.grid.vla_jobs import VLA_KIND, vla_estimate_s, vla_job_params
 from robot_dift.latent.distill import LatentDistillConfig
+from robot_dift.precision import resolve_precision
 from robot_dift.presets import TrainRecipe
 from robot_dift.sim.demos import DemoConfig
-from robot_dift.teacher.diffusion import TeacherConfig
+from robot_dift.teacher.diffusion import UNET_PREFERS, VAE_PREFERS, TeacherConfig
 from robot_dift.teacher.dino import DinoConfig
 from robot_dift.teacher.encoder import EncoderPretrainConfig
 from robot_dift.train.config import DataConfig
@@ -328,12 +329,22 @@ class GridPlan(_PlanViews):
         }
         uncapped = {k: UNCAPPED_STEPS if v is None else v for k, v in steps.items()}
         if kind == "teacher":
-            return TeacherConfig(**common, **uncapped, seed=0, **TEACHER_RECIPE).to_dict()
+            config = TeacherConfig(**common, **uncapped, seed=0, **TEACHER_RECIPE, **self.teacher_precision())
+            return config.to_dict()
         crops = DinoConfig().crops.replace(global_size=d.image_size)  # as `robot-dift pretrain-encoder`
         config = EncoderPretrainConfig(
             objective="dino", **common, **steps, seed=0, dino=DinoConfig(crops=crops)
         )
         return config.to_dict()
+
+    def teacher_precision(self) -> dict[str, str]:
+        """The teacher stand-in's VAE and U-Net precisions, "auto" pinned for this machine's CPU (the
+        stand-ins train on a CPU): the pinned value is a parameter of the teacher job, so it names it."""
+        st = self.spec.standins
+        return {
+            "vae_precision": resolve_precision(st.teacher_vae_precision, "cpu", VAE_PREFERS).resolved,
+            "unet_precision": resolve_precision(st.teacher_unet_precision, "cpu", UNET_PREFERS).resolved,
+        }
 
     def sd_source(self) -> tuple[str, tuple[str, ...]]:
         if self.spec.standins.sd_source is not None:

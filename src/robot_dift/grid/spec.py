@@ -8,8 +8,9 @@
     target = ["button-press-topdown-v3", "coffee-button-v3", ...]   # or suite = "mw-24-contact"
     pretrain = ["drawer-close-v3", ...]                             # Stage I's data (the DROID stand-in)
     [data]      image_size, cameras, use_state, pretrain_episodes, target_episodes
-    [standins]  teacher_vae_steps, teacher_unet_steps, teacher_budget_s, dino_steps, dino_budget_s,
-                latent_steps, latent_budget_s, random_frames (CPU scale: the project's own teachers),
+    [standins]  teacher_vae_steps, teacher_unet_steps, teacher_budget_s, teacher_vae_precision,
+                teacher_unet_precision, dino_steps, dino_budget_s, latent_steps, latent_budget_s,
+                random_frames (CPU scale: the project's own teachers),
                 sd_source, dino_source, latent_source (paper scale: weights the user has)
     [budgets]   stage1_steps, stage1_batch, stage1_budget_s, stage2_steps, stage2_batch, stage2_budget_s,
                 finetune_steps, finetune_budget_s, policy_lr, noise_samples, ddim_steps. The *_budget_s
@@ -45,6 +46,7 @@ from typing import Any
 
 from robot_dift.encoders import ENCODERS, get_spec
 from robot_dift.grid.resources import Resources, parse_resources
+from robot_dift.precision import check_precision
 from robot_dift.readout.build import READOUT_KINDS
 from robot_dift.sim.suites import check_task, get_suite
 
@@ -180,6 +182,12 @@ class Standins:
     teacher_vae_steps: int | None = None  # None: the time budget decides (30% of it for the VAE)
     teacher_unet_steps: int | None = None
     teacher_budget_s: float | None = 420.0
+    # the teacher's autocast: "auto" is pinned when the plan is made, to what this machine's CPU computes
+    # natively (bf16 with AVX512-BF16 or AMX, else fp32: robot_dift.precision), and the pinned value names
+    # the teacher job, so a teacher trained in bf16 and one trained in fp32 are two jobs and their cells
+    # never pair. "bf16" on a CPU without native bf16 rebuilds the archived cells' teacher, emulated (slow)
+    teacher_vae_precision: str = "auto"
+    teacher_unet_precision: str = "auto"
     dino_steps: int | None = None  # None: as many as dino_budget_s allows at the measured speed
     dino_budget_s: float | None = 420.0
     random_frames: int = 600
@@ -198,6 +206,8 @@ class Standins:
         _none_or_positive(
             self, ("teacher_budget_s", "dino_budget_s", "latent_budget_s"), "number of seconds", False
         )
+        for f in ("teacher_vae_precision", "teacher_unet_precision"):
+            check_precision(getattr(self, f), f, ("auto", "fp32", "bf16"))
         if (self.teacher_vae_steps is None) != (self.teacher_unet_steps is None):
             raise ValueError("teacher_vae_steps and teacher_unet_steps go together: give both or neither")
         for what, steps, budget in (
