@@ -115,7 +115,7 @@ def _toml_dict(name: str) -> dict:
 
 
 @pytest.mark.skipif(not CELLS.is_dir(), reason="the committed grid archive is not in this checkout")
-def test_the_committed_cells_restore_with_their_numbers(tmp_path, archived_cpu):
+def test_the_committed_cells_restore_with_their_numbers(tmp_path, archived_cpu, cpu_bf16):
     """The 135 committed cells of the 2026-12-21 run keep their names: every one restores into a fresh
     root, and the report rebuilt from them counts what the committed report counts; every later archived
     cell (cpu-calibrate's reference arms) restores under the spec that made it. That run's teacher ran
@@ -129,8 +129,16 @@ def test_the_committed_cells_restore_with_their_numbers(tmp_path, archived_cpu):
     archived = {str(f.parent.relative_to(CELLS)) for f in CELLS.glob("eval/*/*/*/results.json")}
     of_the_run = {j.name for j in restorable(union, CELLS)}  # (a spec may have gained arms since)
     assert len(of_the_run) == 135
-    everything = UnionPlan([*plans, GridPlan(load_spec("cpu-calibrate"), tmp_path)])
-    assert {j.name for j in restorable(everything, CELLS)} >= archived  # no archived cell is an orphan
+    # no archived cell is an orphan: each restores under a committed spec, planned on the CPU that made it
+    # (the cells of 2026-12-25 on, on an AVX2-only CPU: their teacher is an fp32 one)
+    later = ("cpu-calibrate", REPO / "docs" / "measured" / "grid" / "robot-dift-s" / "robot-dift-s.toml")
+    named = set()
+    for native_bf16 in (True, False):
+        cpu_bf16(native_bf16)
+        specs = [load_spec(s) for s in ("cpu-table1", "cpu-table2", *later)]
+        named |= {j.name for j in restorable(UnionPlan([GridPlan(s, tmp_path) for s in specs]), CELLS)}
+    assert named >= archived, sorted(archived - named)[:5]
+    cpu_bf16(True)
     restore_cells(union, CELLS)
     key = ("arm", "task", "seed", "successes", "episodes")
     for plan in plans:
