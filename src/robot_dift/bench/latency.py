@@ -18,6 +18,7 @@ memory is that model's own), with warm-up calls, `--repeats` timed calls under
                            t = 261, one noise draw / the DIFT paper's ensemble of 8 (batched)
   dinov2_b14, siglip_b16, clip_b16   transformers encoders at 224 px (paper preset)
   resnet18_gn              Diffusion Policy's ResNet-18-GN (width 64) at the frames' size (paper: 256 px)
+  efficientnet_lite0       EfficientNet-Lite0 with its ImageNet weights (paper: 224 px; the efficientnet extra)
   head_ddim                the action head alone: DDIM over a 16-step chunk (steps as configured)
   policy_chunk             full policy per chunk, stateless: predict_trajectory on To frames
   policy_chunk_session     full policy per chunk with history reuse (InferenceSession): one new
@@ -72,6 +73,7 @@ from robot_dift.bench.latency_models import (
     _Measure,
     _module_mb,
     onnx_available,
+    row_available,
 )
 from robot_dift.constants import PRECISIONS
 from robot_dift.io_utils import write_json_atomic
@@ -103,7 +105,7 @@ class LatencyConfig:
 
     def __post_init__(self):
         if self.models is None:
-            self.models = tuple(m for m in MODELS if m not in ONNX_MODELS or onnx_available())
+            self.models = tuple(m for m in MODELS if row_available(m))  # optional packages installed
         self.dtypes, self.views, self.models = tuple(self.dtypes), tuple(self.views), tuple(self.models)
         if self.preset not in DEFAULT_REPEATS:
             raise ValueError(f"{self.preset=}; allowed: {', '.join(DEFAULT_REPEATS)}")

@@ -19,14 +19,18 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    print(f"{'name':<13}{'family':<17}{'readouts':<28}{'stage I':<9}{'stage II':<9}{'maps (paper scale)'}")
+    wn = max(len(r["name"]) for r in rows) + 2  # column widths: the longest name and family
+    wf = max(len(r["family"]) for r in rows) + 2
+    print(
+        f"{'name':<{wn}}{'family':<{wf}}{'readouts':<28}{'stage I':<9}{'stage II':<9}{'maps (paper scale)'}"
+    )
     for r in rows:
         maps = r["maps_paper_scale"] or {}
         shown = ", ".join(f"{k}:{v}" for k, v in list(maps.items())[:4]) + (" ..." if len(maps) > 4 else "")
         if r.get("unavailable"):
             shown = f"(unavailable: {r['unavailable'][:60]})"
         print(
-            f"{r['name']:<13}{r['family']:<17}{','.join(r['readouts']):<28}"
+            f"{r['name']:<{wn}}{r['family']:<{wf}}{','.join(r['readouts']):<28}"
             f"{'teacher' if r['stage1_teacher'] else '-':<9}{r['stage2']:<9}{shown}"
         )
     print("\nsources (paper scale): " + "; ".join(f"{r['name']}: {r['source']}" for r in rows if r["source"]))
