@@ -235,6 +235,24 @@ def test_resume_equals_uninterrupted(demos, tmp_path, monkeypatch):
         )
 
 
+def test_held_out_curve_every_n_steps_leaves_the_weights_bitwise_unchanged(demos, tmp_path):
+    from safetensors.torch import load_file
+
+    from robot_dift.teacher.report import HELD_OUT_PNG
+
+    a = pretrain_encoder([demos], tmp_path / "a", progress=False, steps=3, **{**TINY, "eval_every": 1})
+    b = pretrain_encoder([demos], tmp_path / "b", progress=False, steps=3, **{**TINY, "eval_every": 100})
+    ha, hb = (json.loads((p / REPORT_FILE).read_text())["held_out"] for p in (a, b))
+    assert [p[0] for p in ha["loss_curve"]] == [0, 1, 2, 3] and ha["every"] == 1
+    assert [p[0] for p in hb["loss_curve"]] == [0, 3]  # the random start and the last step
+    assert ha["loss_curve"][0] == hb["loss_curve"][0] and ha["loss_curve"][-1] == hb["loss_curve"][-1]
+    assert all(math.isfinite(p[1]) for p in ha["loss_curve"])
+    assert ha["loss_start"] == ha["loss_curve"][0][1] and ha["uniform_prediction_loss"] > 0  # the baselines
+    wa, wb = load_file(str(a / "model.safetensors")), load_file(str(b / "model.safetensors"))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert (a / HELD_OUT_PNG).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_bad_arguments_fail_clearly(demos, tmp_path, capsys):
     from robot_dift.cli import main
 
@@ -251,6 +269,11 @@ def test_bad_arguments_fail_clearly(demos, tmp_path, capsys):
         == 2
     )
     assert "--time-budget" in capsys.readouterr().err
+    args = ["pretrain-encoder", "--objective", "dino", "--data", str(demos), "--out", str(tmp_path / "o")]
+    assert main([*args, "--steps", "2", "--held-out-every", "-3"]) == 2
+    assert capsys.readouterr().err == (
+        "robot-dift pretrain-encoder: error: --held-out-every must be a positive number of steps, got -3\n"
+    )
     with pytest.raises(SystemExit):
         main(["pretrain-encoder", "--objective", "mae", "--data", str(demos), "--out", str(tmp_path / "o")])
     with pytest.raises(SystemExit):

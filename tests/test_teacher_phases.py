@@ -1,6 +1,8 @@
 """The tiny teacher's phases on the step runner: keyed batches, so an interrupted phase resumes to exactly
 the uninterrupted result (weights, optimiser, EMA, loss curve) without saving generator state."""
 
+import math
+
 import pytest
 import torch
 
@@ -104,3 +106,38 @@ def test_time_budget_stops_a_phase_and_the_bar_counts_steps(tmp_path, capsys):
     err = capsys.readouterr().err
     # the bar counts steps (of the 10000 asked for); the budget's seconds go in its postfix
     assert "/10000 [" in err and "budget=1/1s" in err and "step=1/10000" not in err
+
+
+def test_held_out_curve_spans_a_resume_and_leaves_the_weights_alone(tmp_path):
+    from robot_dift.teacher.evaluate import held_out_recon_mse
+    from robot_dift.teacher.phase import HeldOut
+
+    frames, config = _frames(), CONFIG.replace(vae_steps=5)
+    held_out_frames = _frames(4) // 2 + 60  # other pixels than the training frames
+
+    def held_out(vae):
+        return HeldOut(lambda: {"recon_mse": held_out_recon_mse(vae, held_out_frames, "fp32")}, every=2)
+
+    plain = _components().vae
+    train_vae(plain, frames, config, tmp_path / "plain", None, progress=False)
+    vae_a = _components().vae
+    a = train_vae(vae_a, frames, config, tmp_path / "a", None, False, held_out(vae_a))
+    assert [p[0] for p in a.held_out_curve(["recon_mse"])] == [0, 2, 4, 5]  # every 2 from 0, the last
+    assert all(math.isfinite(p[1]) for p in a.held_out_curve(["recon_mse"]))
+    assert _states_equal(plain.state_dict(), vae_a.state_dict())  # bitwise: the evaluation changed nothing
+
+    vae_b = _components().vae
+    # calls: step 0's evaluation, steps 0 and 1, step 2's evaluation, step 2; dies in step 3, so the
+    # resumed run starts from the checkpoint after 3 steps, with the points of steps 0 and 2 logged
+    _crash_on_call(vae_b, "encode", 6)
+    with pytest.raises(Crash):
+        train_vae(
+            vae_b, frames, config.replace(checkpoint_every_s=1e-9), tmp_path / "b", None, False,
+            held_out(vae_b),
+        )  # fmt: skip
+    vae_b = _components().vae
+    b = train_vae(vae_b, frames, config, tmp_path / "b", None, False, held_out(vae_b))
+    assert b.resumed_from == 3 and _states_equal(vae_a.state_dict(), vae_b.state_dict())
+    assert b.held_out_curve(["recon_mse"]) == a.held_out_curve(["recon_mse"])  # across the resume
+    with pytest.raises(ValueError, match="every=0"):
+        HeldOut(lambda: {}, every=0)

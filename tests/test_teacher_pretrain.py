@@ -150,6 +150,45 @@ def test_interrupted_run_resumes_and_continues_to_more_steps(demos, tmp_path, te
         pretrain_teacher([demos], out, progress=False, overwrite=True, **dict(TINY, seed=5))
 
 
+def test_held_out_curves_every_n_steps_leave_the_weights_bitwise_unchanged(demos, tmp_path, teacher):
+    from safetensors.torch import load_file
+
+    from robot_dift.teacher import format_report
+    from robot_dift.teacher.report import HELD_OUT_PNG
+
+    out = pretrain_teacher([demos], tmp_path / "c", progress=False, held_out_every=3, **TINY)
+    report = json.loads((out / REPORT_FILE).read_text())
+    v, u, held = report["vae"], report["unet"], report["held_out"]
+    assert [p[0] for p in v["held_out_curve"]] == [0, 2]  # every 3 steps from the start, and the last
+    assert [p[0] for p in u["held_out_curve"]] == [p[0] for p in u["held_out_curve_ema"]] == [0, 3, 4]
+    assert v["held_out_curve_columns"] == ["step", "recon_mse"]
+    assert u["held_out_curve_columns"] == ["step", "t10", "t500", "mean"]
+    points = v["held_out_curve"] + u["held_out_curve"] + u["held_out_curve_ema"]
+    assert all(np.isfinite(p[1:]).all() for p in points)
+    # beside them, the trivial baselines of the final check
+    random_unet = held["denoise_loss"]["random_unet"]
+    assert v["held_out_baselines"] == {"mean_frame_mse": held["mean_frame_mse"]}
+    assert u["held_out_baselines"]["random_unet"] == pytest.approx([*random_unet, np.mean(random_unet)])
+    assert u["held_out_baselines"]["zero_prediction"] == 1.0
+    # the U-Net's curve starts at the random U-Net it was trained from and ends at the final check
+    # (the same frames and noise); the VAE's ends at it up to the latents' bf16 encoding
+    for curve in (u["held_out_curve"], u["held_out_curve_ema"]):
+        assert curve[0][1:3] == pytest.approx(random_unet, abs=1e-5)
+    assert u["held_out_curve"][-1][1:3] == pytest.approx(held["denoise_loss"]["teacher_raw"], abs=1e-5)
+    assert u["held_out_curve_ema"][-1][1:3] == pytest.approx(held["denoise_loss"]["teacher_ema"], abs=1e-5)
+    assert v["held_out_curve"][-1][1] == pytest.approx(held["recon_mse"], rel=1e-2)
+    assert (out / HELD_OUT_PNG).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "held-out curves every 3 steps" in format_report(report)
+
+    # ... and the weights are bitwise those of the same run without the curves
+    for part in ("unet", "vae"):
+        wa = load_file(str(out / part / "diffusion_pytorch_model.safetensors"))
+        wb = load_file(str(teacher / part / "diffusion_pytorch_model.safetensors"))
+        assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wb)
+    plain = json.loads((teacher / REPORT_FILE).read_text())
+    assert "held_out_curve" not in plain["vae"] and not (teacher / HELD_OUT_PNG).exists()  # off by default
+
+
 def test_bad_arguments_fail_clearly(demos, tmp_path, teacher):
     with pytest.raises(ValueError, match="image_size=48"):
         TeacherConfig(image_size=48)
@@ -177,6 +216,13 @@ def test_cli_refuses_the_paper_preset_and_bad_values(demos, tmp_path, capsys):
     assert "Stable Diffusion 2.1" in capsys.readouterr().err
     assert main(["pretrain-teacher", "--data", str(demos), "--out", str(tmp_path / "o"), "--size", "50"]) == 2
     assert "image_size=50" in capsys.readouterr().err
+    args = ["pretrain-teacher", "--data", str(demos), "--out", str(tmp_path / "o"), "--held-out-every", "0"]
+    assert main(args) == 2
+    assert capsys.readouterr().err == (
+        "robot-dift pretrain-teacher: error: --held-out-every must be a positive number of steps, got 0\n"
+    )
+    with pytest.raises(ValueError, match="held_out_every=-2"):
+        TeacherConfig(held_out_every=-2)
     with pytest.raises(SystemExit):
         main(["pretrain-teacher", "--help"])
     assert "stand-in for Stable Diffusion 2.1" in capsys.readouterr().out

@@ -18,7 +18,7 @@ wiring and relative behaviour can be exercised on a CPU (docs/teacher.md).
     phase.py         one training phase on the step runner (keyed batches, curve)
     diffusion.py     the LDM recipe: TeacherConfig, VAE and denoising losses, both phases
     evaluate.py      held-out reconstruction / denoising loss, DDIM samples
-    report.py        samples.png, the report table
+    report.py        samples.png, held_out_curve.png, the report table
     pretrain.py      pretrain_teacher: the whole pipeline and the exported folder
     dino.py          the DINO objective (Caron et al. 2021): head, loss, centre, schedules
     crops.py         DINO's multi-crop augmentation on tensors

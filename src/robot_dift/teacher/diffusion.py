@@ -17,7 +17,9 @@
 Both phases run on the step runner (`teacher.phase.run_phase`); batch b of step t is
 `global_batch_indices(t, N, B, seed)` (epochs of seeded permutations) and every random draw of it
 (posterior sample, eps, t, caption dropout) is keyed by (seed, t, b), so a resumed phase continues
-exactly.
+exactly. With `held_out_every`, each phase also measures its held-out loss every that many steps
+(`teacher.phase.HeldOut`; what is measured: `teacher.evaluate`), which leaves the weights bitwise
+as they would be without it.
 
 Paper symbol -> code: z0 -> `latents` (VAE posterior mode x scaling_factor), eps -> `noise`,
 t -> `timesteps`, abar_t -> `scheduler.alphas_cumprod`, c -> `text_emb`.
@@ -39,7 +41,7 @@ from robot_dift.config import Config, set_frozen
 from robot_dift.precision import ResolvedPrecision, resolve_precision
 from robot_dift.rng import KeyedRandom
 from robot_dift.sim.random_layouts import DEFAULT_RANDOM_LAYOUT_TASKS, check_random_layout_tasks
-from robot_dift.teacher.phase import PhaseResult, global_batch_indices, keyed_uniform, run_phase
+from robot_dift.teacher.phase import HeldOut, PhaseResult, global_batch_indices, keyed_uniform, run_phase
 
 Precision = Literal["auto", "fp32", "bf16"]
 PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
@@ -89,6 +91,7 @@ class TeacherConfig(Config):
     checkpoint_every_s: float = 60.0
     eval_frames: int = 64  # held-out frames used for the report's metrics
     eval_timesteps: tuple[int, ...] = (20, 261, 500, 800)
+    held_out_every: int | None = None  # held-out loss of both phases every N steps (None: at the end only)
     num_samples: int = 8  # columns of samples.png
     sample_steps: int = 30  # DDIM steps of the samples
     guidance_scale: float = 2.0  # classifier-free guidance of the samples (1 = conditional only)
@@ -143,6 +146,10 @@ class TeacherConfig(Config):
             raise ValueError(f"time_budget_s must be > 0 seconds (or None), got {self.time_budget_s=}")
         if self.eval_frames < 1:
             raise ValueError(f"eval_frames must be >= 1, got {self.eval_frames=}")
+        if self.held_out_every is not None and not (
+            isinstance(self.held_out_every, int) and self.held_out_every >= 1
+        ):
+            raise ValueError(f"held_out_every must be an integer >= 1 (or None), got {self.held_out_every=}")
         bad = [t for t in self.eval_timesteps if not 0 <= t <= 999]
         if bad or not self.eval_timesteps:
             raise ValueError(
@@ -245,8 +252,10 @@ def train_vae(
     run_dir: Path,
     budget_s: float | None,
     progress: bool,
+    held_out: HeldOut | None = None,
 ) -> PhaseResult:
-    """Phase 1: the AutoencoderKL on training frames (N, 3, S, S) uint8."""
+    """Phase 1: the AutoencoderKL on training frames (N, 3, S, S) uint8 (`held_out`: measured every
+    `held_out.every` steps)."""
     n, batch, seed = len(frames_train), config.vae_batch_size, config.seed + VAE_SEED_OFFSET
 
     def step_fn(step: int, acc) -> tuple[torch.Tensor, dict[str, Any]]:
@@ -266,7 +275,7 @@ def train_vae(
         "vae", run_dir, vae, step_fn, steps=config.vae_steps, lr=config.vae_lr,
         warmup_steps=config.warmup_steps, seed=seed, weight_decay=config.weight_decay,
         grad_clip=config.grad_clip, budget_s=budget_s, save_every_s=config.checkpoint_every_s,
-        config=config, progress=progress,
+        config=config, progress=progress, held_out=held_out,
     )  # fmt: skip
 
 
@@ -308,9 +317,11 @@ def train_unet(
     ema,
     extra_state: dict,
     reserve_steps: float = 0.0,
+    held_out: HeldOut | None = None,
 ) -> PhaseResult:
     """Phase 2: epsilon-prediction latent DDPM on scaled latents z0 (N, 4, s, s), text-conditioned
-    by text_emb[caption_ids] (n_captions, L, D); empty_emb (1, L, D) for the dropped captions."""
+    by text_emb[caption_ids] (n_captions, L, D); empty_emb (1, L, D) for the dropped captions
+    (`held_out`: measured every `held_out.every` steps)."""
     n, batch, seed = len(latents), config.unet_batch_size, config.seed + UNET_SEED_OFFSET
     T = scheduler.config.num_train_timesteps
 
@@ -336,4 +347,5 @@ def train_unet(
         warmup_steps=config.warmup_steps, seed=seed, weight_decay=config.weight_decay,
         grad_clip=config.grad_clip, budget_s=budget_s, reserve_steps=reserve_steps, ema=ema,
         extra_state=extra_state, save_every_s=config.checkpoint_every_s, config=config, progress=progress,
+        held_out=held_out,
     )  # fmt: skip

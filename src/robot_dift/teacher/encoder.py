@@ -11,12 +11,15 @@ the comparison's wiring and relative behaviour be exercised on a CPU.
                    the speed of a few calibration steps (written to `<out>.partial/horizon.json`,
                    so a resume keeps it)
     2. train       the objective on the step runner (`<out>.partial/<objective>/`), held-out loss
-                   every `eval_every` steps
+                   every `eval_every` steps (`teacher.phase.HeldOut`: fixed keyed views of
+                   `eval_frames` held-out frames, teacher and student as they are at that step; from
+                   step 0, the random start, to the last; `--held-out-every`)
     3. evaluate    held-out loss; collapse checks (teacher entropies, std and effective rank of the
                    L2-normalised CLS features); k-NN caption accuracy of the CLS features, against
                    the random-weight start and raw pixels
     4. export      `<out>/`: a `Dinov2Model.save_pretrained` folder + preprocessor_config.json +
-                   encoder.json (registry name `dinov2`) + pretrain_report.json, written atomically
+                   encoder.json (registry name `dinov2`) + pretrain_report.json + held_out_curve.png,
+                   written atomically
 
     build_encoder(ViTConfig(name="dinov2", source="dino/", input_size=64))   # loads it
     robot-dift train stage1 --encoder robot-dino --encoder-source dino/      # Robot-DINO starts from it
@@ -44,7 +47,8 @@ from robot_dift.io_utils import write_json_atomic
 from robot_dift.sim.random_layouts import DEFAULT_RANDOM_LAYOUT_TASKS, check_random_layout_tasks
 from robot_dift.teacher.dino import DinoConfig, DinoObjective, lr_warmup_cosine
 from robot_dift.teacher.frames import FrameSet
-from robot_dift.teacher.phase import PhaseResult, global_batch_indices, run_phase
+from robot_dift.teacher.phase import HeldOut, PhaseResult, global_batch_indices, run_phase
+from robot_dift.teacher.report import HELD_OUT_PNG, CurvePanel, save_curves_png
 from robot_dift.teacher.standin import StandInRun, standin_config
 from robot_dift.teacher.workdir import (
     TimeBudget,
@@ -363,29 +367,24 @@ def pretrain_encoder(
     n = len(train_frames)
 
     def step_fn(step: int, acc) -> tuple[torch.Tensor, dict[str, Any]]:
-        logs = {}
-        if step % config.eval_every == 0:
-            logs["held_out/loss"] = objective.held_out_loss(eval_images.to(acc.device))
         idx = torch.from_numpy(global_batch_indices(step, n, config.batch_size, config.seed))
         images = train_frames[idx].to(acc.device).float() / 255.0  # (B, 3, S, S) in [0, 1]
-        loss, batch_logs = objective.batch_loss(images, step, range(config.batch_size))
-        return loss, {**batch_logs, **logs}
+        return objective.batch_loss(images, step, range(config.batch_size))
+
+    device = lambda: next(objective.model.parameters()).device  # noqa: E731
+    held_out = HeldOut(lambda: {"loss": objective.held_out_loss(eval_images.to(device()))}, config.eval_every)
 
     result: PhaseResult = run_phase(
         config.objective, run.work / config.objective, objective.model, step_fn, steps=steps, lr=config.lr,
         lr_lambda=lambda s: lr_warmup_cosine(s, steps, warmup, config.min_lr_ratio), seed=config.seed,
         weight_decay=config.weight_decay, decay_1d=False, grad_clip=config.grad_clip, budget_s=TimeBudget.left(end),
         reserve_steps=n_final, ema=objective.ema, extra_state={"steps": steps},
-        save_every_s=config.checkpoint_every_s, config=config, progress=progress,
+        save_every_s=config.checkpoint_every_s, config=config, progress=progress, held_out=held_out,
     )  # fmt: skip
     run.wall["train"] = time.monotonic() - t
 
     t = time.monotonic()
-    held_out_curve = [
-        [int(r["step"]) - 1, round(r["held_out/loss"], 5)] for r in result.rows if "held_out/loss" in r
-    ]
-    final_loss = objective.held_out_loss(eval_images)
-    held_out_curve.append([result.steps, round(final_loss, 5)])
+    held_out_curve = result.held_out_curve(["loss"], digits=5)  # [step, loss], step 0 to the last
     evaluation = evaluate_encoder(objective, frame_set, config, normalize)
     last = result.rows[-1] if result.rows else {}
     run.wall["eval"] = time.monotonic() - t
@@ -408,6 +407,7 @@ def pretrain_encoder(
         },
         "held_out": {
             "frames": len(eval_images),
+            "every": config.eval_every,
             "loss_curve": held_out_curve,
             "loss_start": held_out_curve[0][1],
             "loss_end": held_out_curve[-1][1],
@@ -425,7 +425,27 @@ def pretrain_encoder(
     with run.export(report, REPORT_FILE) as tmp:
         ViTEncoder(backbone, export_config, mean, std).save_weights(tmp)
         write_encoder_json(tmp, export_config)
+        save_curves_png(
+            tmp / HELD_OUT_PNG, [held_out_panel(report)],
+            f"{config.objective} stand-in: held-out loss every {config.eval_every} steps (the weights after that many)",
+        )  # fmt: skip
     return run.finish(done=result.stopped_by == "steps")
+
+
+def held_out_panel(report: dict) -> CurvePanel:
+    """held_out_curve.png's panel: the held-out loss against steps, beside the loss of a uniform
+    prediction and that of the random start (the curve's step 0)."""
+    h = report["held_out"]
+    curve = h["loss_curve"]
+    return CurvePanel(
+        f"{report['objective']} stand-in ({h['frames']} held-out frames, fixed views)",
+        f"held-out {report['objective']} loss",
+        {"teacher / student at that step": ([p[0] for p in curve], [p[1] for p in curve])},
+        {
+            "uniform prediction (log K)": h["uniform_prediction_loss"],
+            "random start (step 0)": h["loss_start"],
+        },
+    )
 
 
 def format_encoder_report(report: dict) -> str:

@@ -1,5 +1,11 @@
 """The tiny teacher on held-out frames: reconstruction MSE, denoising loss against the random-weight
-start it was trained from, which U-Net weights ship, and DDIM samples from held-out captions."""
+start it was trained from, which U-Net weights ship, and DDIM samples from held-out captions; and
+the same two losses as `HeldOut` measures for the curves over training steps (`held_out_every`).
+
+Every held-out number is measured on the same `eval_frames` frames (`held_out_subset`), the
+denoising loss with the same seeded noise at every call, so points of a curve are comparable and
+its last point is the final check's number.
+"""
 
 from __future__ import annotations
 
@@ -11,9 +17,81 @@ import torch
 import torch.nn.functional as F
 
 from robot_dift.backbone.latents import to_signed_unit
-from robot_dift.teacher.diffusion import TeacherConfig, denoising_loss
+from robot_dift.precision import ResolvedPrecision
+from robot_dift.teacher.diffusion import TeacherConfig, autocast, denoising_loss, vae_precision
+from robot_dift.teacher.phase import HeldOut
 
 EVAL_SEED_OFFSET, SAMPLE_SEED_OFFSET = 2, 3
+
+
+def held_out_subset(config: TeacherConfig, n_val: int) -> tuple[torch.Tensor, torch.Generator]:
+    """The indices of the `eval_frames` held-out frames (of `n_val`, a seeded draw) that every held-out
+    number is measured on, and the generator, which `evaluate_teacher` goes on drawing from."""
+    gen = torch.Generator().manual_seed(config.seed + EVAL_SEED_OFFSET)
+    return torch.randperm(n_val, generator=gen)[: config.eval_frames], gen
+
+
+@torch.no_grad()
+def held_out_recon_mse(
+    vae, frames: torch.Tensor, precision: ResolvedPrecision, batch_size: int = 128
+) -> float:
+    """Reconstruction MSE on [-1, 1] of uint8 frames (N, 3, S, S) through the posterior mode,
+    decode(mode(q(z|x))) clamped to [-1, 1]: encoded at `precision`, decoded in fp32, as
+    `evaluate_teacher` measures it from the cached latents."""
+    device = next(vae.parameters()).device
+    x = to_signed_unit(frames, "uint8")  # (N, 3, S, S)
+    total = 0.0
+    for i in range(0, len(x), batch_size):
+        xb = x[i : i + batch_size].to(device)
+        with autocast(precision, device.type):
+            z = vae.encode(xb).latent_dist.mode()  # (b, 4, S/4, S/4), unscaled
+        recon = vae.decode(z.float()).sample.clamp(-1, 1)  # (b, 3, S, S)
+        total += float(F.mse_loss(recon.float(), xb, reduction="sum"))
+    return total / x.numel()
+
+
+def denoise_columns(timesteps: Sequence[int]) -> list[str]:
+    """The held-out denoising curve's value columns: the loss at each timestep, then their mean."""
+    return [f"t{int(t)}" for t in timesteps] + ["mean"]
+
+
+def vae_held_out(config: TeacherConfig, vae, val_frames: torch.Tensor) -> HeldOut | None:
+    """The VAE phase's `HeldOut` (None without `held_out_every`): `held_out_recon_mse` of the
+    `held_out_subset` of the held-out frames (N, 3, S, S) uint8, at the VAE's precision."""
+    if config.held_out_every is None:
+        return None
+    frames = val_frames[held_out_subset(config, len(val_frames))[0]]
+
+    def measure() -> dict[str, float]:
+        precision = vae_precision(config, next(vae.parameters()).device)
+        return {"recon_mse": held_out_recon_mse(vae, frames, precision)}
+
+    return HeldOut(measure, config.held_out_every)
+
+
+def unet_held_out(
+    config: TeacherConfig, unet, ema_unet, ema, scheduler, val_latents: torch.Tensor,
+    val_caps: torch.Tensor, text_emb: torch.Tensor,
+) -> HeldOut | None:  # fmt: skip
+    """The U-Net phase's `HeldOut` (None without `held_out_every`): `held_out_denoising_loss` at
+    `eval_timesteps` (and their mean) of the raw weights as they are (`raw_t20`, ..., `raw_mean`) and
+    of their EMA, copied into `ema_unet` (`ema_*`), on the `held_out_subset` of the held-out
+    latents z0 (N, c, s, s) (scaled) with their captions' embeddings text_emb[val_caps] (n, L, D)."""
+    if config.held_out_every is None:
+        return None
+    idx, _ = held_out_subset(config, len(val_latents))
+    z0, cond = val_latents[idx], text_emb[val_caps[idx]]  # (n, c, s, s), (n, L, D)
+    ts, names = config.eval_timesteps, denoise_columns(config.eval_timesteps)
+
+    def measure() -> dict[str, float]:
+        ema.copy_to(ema_unet.parameters())
+        out = {}
+        for prefix, model in (("raw", unet), ("ema", ema_unet)):
+            losses = held_out_denoising_loss(model, scheduler, z0, cond, ts, config.seed)
+            out.update(zip([f"{prefix}_{n}" for n in names], [*losses, float(np.mean(losses))], strict=True))
+        return out
+
+    return HeldOut(measure, config.held_out_every)
 
 
 @torch.no_grad()
@@ -114,8 +192,7 @@ def evaluate_teacher(
     MSE on [-1, 1] (vs predicting the training mean frame), denoising loss at `eval_timesteps` for the
     EMA and raw U-Nets and the random-weight U-Net they started from, the shipped weights' loss with
     shuffled captions, and DDIM samples from the captions of `num_samples` frames."""
-    gen = torch.Generator().manual_seed(config.seed + EVAL_SEED_OFFSET)
-    val_idx = torch.randperm(len(val_frames), generator=gen)[: config.eval_frames]
+    val_idx, gen = held_out_subset(config, len(val_frames))
     ev_frames, ev_caps, ev_latents = val_frames[val_idx], val_caps[val_idx], val_latents[val_idx]
     scaling_factor = float(vae.config.scaling_factor)
     x = to_signed_unit(ev_frames, "uint8")  # (n, 3, S, S)

@@ -8,12 +8,20 @@ steps (the budget, when set, is shown beside them).
 Every batch is a pure function of (seed, step) (`global_batch_indices`, keyed noise), so a resume
 continues exactly without saving generator state. Every step is logged to `metrics.jsonl`; the
 phase's loss curve is read back from it (it spans resumes).
+
+A `HeldOut` evaluation runs before step s when s is a multiple of its `every` (so on the weights
+after s steps: step 0 is the random start) and once after the last step, with the model in eval
+mode and no gradient; its numbers are logged with step s's row (`held_out/<name>`), so the held-out
+curve spans resumes as the loss curve does. Its draws must come from its own seeded generators:
+the training batches are keyed, so an evaluation that leaves the weights and the global RNG alone
+leaves the run bitwise unchanged.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -24,7 +32,16 @@ import torch
 from robot_dift.rng import key
 from robot_dift.train.runner import METRICS_FILE, STATE_FILE, RunConfig, StepRunner, checkpoint_dirs
 
-__all__ = ["PhaseResult", "global_batch_indices", "keyed_uniform", "lr_factor", "run_phase"]
+__all__ = [
+    "HeldOut",
+    "PhaseResult",
+    "evaluating",
+    "global_batch_indices",
+    "keyed_uniform",
+    "lr_factor",
+    "run_phase",
+]
+HELD_OUT_PREFIX = "held_out/"  # metrics.jsonl keys of a phase's held-out evaluation
 
 
 def global_batch_indices(step: int, num_samples: int, batch_size: int, seed: int) -> np.ndarray:
@@ -61,6 +78,31 @@ def make_accelerator():
     return Accelerator(cpu=not torch.cuda.is_available())
 
 
+@contextlib.contextmanager
+def evaluating(model: torch.nn.Module) -> Iterator[None]:
+    """Eval mode and no gradient inside; the model's train/eval mode as it was afterwards."""
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            yield
+    finally:
+        model.train(was_training)
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """A phase's held-out evaluation: `measure() -> {name: value}` on the model as it is, every
+    `every` steps (from step 0) and after the last step."""
+
+    measure: Callable[[], Mapping[str, float]]
+    every: int
+
+    def __post_init__(self):
+        if self.every < 1:
+            raise ValueError(f"HeldOut.every must be >= 1, got {self.every=}")
+
+
 @dataclass
 class PhaseResult:
     """What a phase did, across resumes; `summary` is its block of the report."""
@@ -72,6 +114,19 @@ class PhaseResult:
     train_seconds_total: float  # across resumes
     skipped_nonfinite: int
     rows: list[dict[str, float]] = field(default_factory=list)  # metrics.jsonl, one row per step
+    held_out_last: dict[str, float] | None = None  # the HeldOut's numbers after the last step
+
+    def held_out_curve(self, names: Sequence[str], digits: int = 6) -> list[list[float]]:
+        """[step, *names] of every held-out evaluation, on the weights after `step` steps: those logged
+        during training (across resumes) and the one after the last step."""
+        if self.held_out_last is None:
+            raise ValueError("this phase ran without a HeldOut evaluation")
+        keys = [HELD_OUT_PREFIX + n for n in names]
+        points = [  # a row's step counts the step it logs, whose evaluation ran before it
+            [int(r["step"]) - 1, *(r[k] for k in keys)] for r in self.rows if all(k in r for k in keys)
+        ]
+        points.append([self.steps, *(self.held_out_last[n] for n in names)])
+        return [[s, *(round(float(v), digits) for v in values)] for s, *values in points]
 
     def summary(self, columns: Mapping[str, str], points: int = 40) -> dict[str, Any]:
         """Steps, speed and a downsampled loss curve (mean of each window of steps); `columns` maps
@@ -146,14 +201,29 @@ def run_phase(
     config: Any | None = None,
     progress: bool = True,
     accelerator: Any | None = None,
+    held_out: HeldOut | None = None,
 ) -> PhaseResult:
     """Train `model` (its parameters that require grad) for `steps` optimizer steps or `budget_s`
     seconds, resuming from `run_dir`'s newest checkpoint; `step_fn(step, accelerator) -> (loss, logs)`.
 
-    `decay_1d=False` exempts 1-d parameters (biases, norms) from weight decay. The LR is `lr` times `lr_lambda(step)` (default: the linear warmup `lr_factor`). Returns the
-    phase's result (curve across resumes)."""
+    `decay_1d=False` exempts 1-d parameters (biases, norms) from weight decay. The LR is `lr` times
+    `lr_lambda(step)` (default: the linear warmup `lr_factor`). `held_out`: an evaluation every
+    `held_out.every` steps and after the last (module docstring). Returns the phase's result
+    (curves across resumes)."""
+
+    def measure() -> dict[str, float]:
+        with evaluating(model):
+            return {k: float(v) for k, v in held_out.measure().items()}
+
     if steps == 0:  # nothing to train (the model keeps its initial weights)
-        return PhaseResult(0, 0, "steps", 0.0, 0.0, 0)
+        return PhaseResult(0, 0, "steps", 0.0, 0.0, 0, held_out_last=measure() if held_out else None)
+
+    def train_step(step: int, acc) -> tuple[torch.Tensor, Mapping[str, Any]]:
+        due = held_out is not None and step % held_out.every == 0
+        logs = {HELD_OUT_PREFIX + k: v for k, v in measure().items()} if due else {}
+        loss, step_logs = step_fn(step, acc)
+        return loss, {**step_logs, **logs}
+
     acc = accelerator or make_accelerator()
     params = [p for p in model.parameters() if p.requires_grad]
     groups = [{"params": params}]
@@ -183,7 +253,7 @@ def run_phase(
         extra_state=extra_state, reserve_steps=reserve_steps, progress=progress,
     )  # fmt: skip
     try:
-        result = runner.run(lambda step, micro: step_fn(step, acc), resume=True)
+        result = runner.run(lambda step, micro: train_step(step, acc), resume=True)
     finally:
         model.eval()
     totals = result["totals"]
@@ -195,4 +265,5 @@ def run_phase(
         train_seconds_total=totals["train_s"],
         skipped_nonfinite=totals["skipped_steps"],
         rows=read_metrics(run_dir),
+        held_out_last=measure() if held_out else None,
     )

@@ -7,6 +7,12 @@
     4. evaluate   `teacher.evaluate` on held-out frames; `ship` picks the EMA or the raw U-Net
     5. export     `<out>/`: unet/ vae/ text_encoder/ tokenizer/ scheduler/ clip_text/ +
                   robot_dift_source.json + teacher_report.json + samples.png, written atomically
+                  (+ held_out_curve.png with `held_out_every`)
+
+`held_out_every=N`: both phases also measure their held-out loss (the VAE's reconstruction MSE, the
+raw and EMA U-Net's denoising loss at `eval_timesteps`) on the final check's frames every N steps
+and after their last, into the report's `held_out_curve`s beside the trivial baselines: where the
+curve flattens is where more steps stop paying.
 
 Time budget: after the frames, the VAE gets `vae_time_fraction` of what is left before a final
 reserve (max(5 s, 2 %) for the export); the U-Net runs to that reserve, keeping time for the
@@ -18,6 +24,7 @@ restarts the U-Net.
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import shutil
@@ -26,6 +33,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from robot_dift.backbone.text import CachedTextEncoder
@@ -40,9 +48,15 @@ from robot_dift.teacher.diffusion import (
     unet_precision,
     vae_precision,
 )
-from robot_dift.teacher.evaluate import evaluate_teacher
-from robot_dift.teacher.phase import checkpoint_extra
-from robot_dift.teacher.report import save_samples_png, to_uint8_hwc
+from robot_dift.teacher.evaluate import denoise_columns, evaluate_teacher, unet_held_out, vae_held_out
+from robot_dift.teacher.phase import PhaseResult, checkpoint_extra
+from robot_dift.teacher.report import (
+    HELD_OUT_PNG,
+    CurvePanel,
+    save_curves_png,
+    save_samples_png,
+    to_uint8_hwc,
+)
 from robot_dift.teacher.standin import StandInRun, standin_config
 from robot_dift.teacher.workdir import (
     TimeBudget,
@@ -86,12 +100,68 @@ def _raw_latents(path: Path, vae, frames, vae_steps: int, config: TeacherConfig,
     return raw_latents
 
 
+def _held_out_curves(
+    config: TeacherConfig, vae_result: PhaseResult, unet_result: PhaseResult, ev
+) -> tuple[dict, dict]:
+    """The VAE's and the U-Net's held-out curves with their trivial baselines (the mean training frame;
+    the random-weight start and predicting eps = 0), for their report blocks ({} without
+    `held_out_every`)."""
+    if config.held_out_every is None:
+        return {}, {}
+    columns = denoise_columns(config.eval_timesteps)
+    random_unet = ev.denoise["random_unet"]
+    vae = {
+        "held_out_every": config.held_out_every,
+        "held_out_curve_columns": ["step", "recon_mse"],
+        "held_out_curve": vae_result.held_out_curve(["recon_mse"]),
+        "held_out_baselines": {"mean_frame_mse": ev.mean_frame_mse},
+    }
+    unet = {
+        "held_out_every": config.held_out_every,
+        "held_out_curve_columns": ["step", *columns],
+        "held_out_curve": unet_result.held_out_curve([f"raw_{c}" for c in columns]),
+        "held_out_curve_ema": unet_result.held_out_curve([f"ema_{c}" for c in columns]),
+        "held_out_baselines": {
+            "random_unet": [*random_unet, float(np.mean(random_unet))],
+            "zero_prediction": 1.0,
+        },
+    }
+    return vae, unet
+
+
+def _save_held_out_png(path: Path, config: TeacherConfig, report: dict) -> None:
+    """held_out_curve.png (with `held_out_every`): the report's curves of both phases and their baselines."""
+    if config.held_out_every is None:
+        return
+    v, u = report["vae"], report["unet"]
+    steps = lambda curve: [p[0] for p in curve]  # noqa: E731
+    mean = lambda curve: [p[-1] for p in curve]  # noqa: E731
+    ts = ", ".join(c[1:] for c in u["held_out_curve_columns"][1:-1])
+    panels = [
+        CurvePanel(
+            "VAE", "held-out reconstruction MSE on [-1, 1]",
+            {"VAE": (steps(v["held_out_curve"]), [p[1] for p in v["held_out_curve"]])},
+            {"mean training frame": v["held_out_baselines"]["mean_frame_mse"]},
+        ),
+        CurvePanel(
+            "U-Net", f"held-out eps MSE, mean over t = {ts}",
+            {"raw weights": (steps(u["held_out_curve"]), mean(u["held_out_curve"])),
+             "EMA": (steps(u["held_out_curve_ema"]), mean(u["held_out_curve_ema"]))},
+            {"random U-Net (its start)": u["held_out_baselines"]["random_unet"][-1],
+             "predicting eps = 0": u["held_out_baselines"]["zero_prediction"]},
+        ),
+    ]  # fmt: skip
+    title = f"tiny teacher: held-out loss every {config.held_out_every} steps (the weights after that many)"
+    save_curves_png(path, panels, title)
+
+
 def _source_and_report(
     config: TeacherConfig, out_dir: Path, frame_set, train_mask, latents, raw_latents, scaling_factor: float,
     vae, unet, vae_result, unet_result, ev,
 ) -> tuple[dict, dict]:  # fmt: skip
     """The folder's `robot_dift_source.json` (what loading needs) and its report (what the run did)."""
     n_params = lambda m: int(sum(p.numel() for p in m.parameters()))  # noqa: E731
+    vae_curve, unet_curve = _held_out_curves(config, vae_result, unet_result, ev)
     latent_shape = list(latents.shape[1:])
     sample_captions = [frame_set.captions[c] for c in ev.sample_captions]
     source = {
@@ -122,6 +192,7 @@ def _source_and_report(
             "params": n_params(vae),
             "batch_size": config.vae_batch_size,
             "precision": vae_precision(config, next(vae.parameters()).device).as_dict(),
+            **vae_curve,
         },
         "latents": {
             "scaling_factor": scaling_factor,
@@ -134,6 +205,7 @@ def _source_and_report(
             "batch_size": config.unet_batch_size,
             "precision": unet_precision(config, next(unet.parameters()).device).as_dict(),
             "shipped_weights": ev.shipped,
+            **unet_curve,
         },
         "held_out": {
             "frames": ev.frames,
@@ -166,11 +238,27 @@ def _unet_run_dir(work: Path, vae_steps: int) -> tuple[Path, dict]:
     return unet_dir, extra
 
 
+def _tiny_components(config: TeacherConfig):
+    """SD2.1 block types at CPU widths, every weight seeded by `config.seed` (a second call gives the
+    same random start)."""
+    # lazy: keeps 'pretrain-*/distill-* --help' free of the diffusers model stack
+    from robot_dift.backbone.sd import build_tiny_components
+
+    return build_tiny_components(
+        config.seed,
+        unet_config={"sample_size": config.latent_size},
+        vae_config={"sample_size": config.image_size},
+    )
+
+
 def _eval_reserve_steps(config: TeacherConfig) -> float:
-    """The evaluation's U-Net forwards (4 models x timesteps x frames, CFG sampling) in training steps
-    (a forward costs ~1/3 of a training step; 1/2 leaves a margin), kept at the end of the budget."""
+    """The evaluation's U-Net forwards (4 models x timesteps x frames, CFG sampling, and the held-out
+    curve's last point: 2 models) in training steps (a forward costs ~1/3 of a training step; 1/2
+    leaves a margin), kept at the end of the budget."""
+    models = 4 + (2 if config.held_out_every else 0)
     forwards = (
-        4 * len(config.eval_timesteps) * config.eval_frames + 2 * config.num_samples * config.sample_steps
+        models * len(config.eval_timesteps) * config.eval_frames
+        + 2 * config.num_samples * config.sample_steps
     )
     return forwards / (2 * config.unet_batch_size)
 
@@ -198,10 +286,8 @@ def pretrain_teacher(
     )  # fmt: skip
     work, out_dir = run.work, run.out_dir
 
-    from diffusers import UNet2DConditionModel  # lazy: heavy dependency (diffusers)
-
     # lazy: keeps 'pretrain-*/distill-* --help' free of the diffusers model stack
-    from robot_dift.backbone.sd import SDComponents, build_tiny_clip_text, build_tiny_components
+    from robot_dift.backbone.sd import SDComponents, build_tiny_clip_text
     from robot_dift.policy.ema import make_ema
 
     # 0. frames --------------------------------------------------------------------------------
@@ -214,12 +300,7 @@ def pretrain_teacher(
     end = run.deadline()
     vae_deadline = None if end is None else time.monotonic() + config.vae_time_fraction * TimeBudget.left(end)
 
-    # models: SD2.1 block types at CPU widths, all seeded (text encoder and tokenizer ship as built)
-    components = build_tiny_components(
-        config.seed,
-        unet_config={"sample_size": config.latent_size},
-        vae_config={"sample_size": config.image_size},
-    )
+    components = _tiny_components(config)  # the text encoder and tokenizer ship as built
     vae, unet, scheduler = components.vae, components.unet, components.scheduler
     if progress:
         device = next(vae.parameters()).device
@@ -230,8 +311,9 @@ def pretrain_teacher(
     # 1. VAE -----------------------------------------------------------------------------------
     with run.phase("vae"):
         vae_result = train_vae(
-            vae, train_frames, config, work / "vae", TimeBudget.left(vae_deadline), progress
-        )
+            vae, train_frames, config, work / "vae", TimeBudget.left(vae_deadline), progress,
+            vae_held_out(config, vae, val_frames),
+        )  # fmt: skip
         vae.requires_grad_(False).eval()
 
     # 2. latents -------------------------------------------------------------------------------
@@ -249,23 +331,23 @@ def pretrain_teacher(
     empty_emb = text([""]).float()  # (1, 77, D)
     unet_dir, unet_extra = _unet_run_dir(work, vae_result.steps)
     ema = make_ema(unet.parameters(), power=config.ema_power, max_decay=config.ema_max_decay)
+    ema_unet = copy.deepcopy(unet).requires_grad_(False).eval()  # the EMA's weights go here to be evaluated
+    held_out = unet_held_out(
+        config, unet, ema_unet, ema, scheduler, latents[frame_set.is_val], val_caps, text_emb
+    )
     unet_result = train_unet(
         unet, scheduler, latents[train_mask], train_caps, text_emb, empty_emb, config, unet_dir,
         TimeBudget.left(end), progress, ema, unet_extra, reserve_steps=_eval_reserve_steps(config),
+        held_out=held_out,
     )  # fmt: skip
     unet.requires_grad_(False).eval()
-    ema_unet = UNet2DConditionModel.from_config(unet.config).requires_grad_(False).eval()
     ema_unet.load_state_dict(unet.state_dict())
     ema.copy_to(ema_unet.parameters())
     run.wall["unet"] = time.monotonic() - t
 
     # 4. evaluation on held-out frames ---------------------------------------------------------
     t = time.monotonic()
-    random_unet = build_tiny_components(
-        config.seed,
-        unet_config={"sample_size": config.latent_size},
-        vae_config={"sample_size": config.image_size},
-    ).unet.eval()  # the random weights the teacher started from
+    random_unet = _tiny_components(config).unet.eval()  # the random weights the teacher started from
     ev = evaluate_teacher(
         config, vae, unet, ema_unet, random_unet, scheduler, val_frames, val_caps,
         latents[frame_set.is_val], train_frames, text_emb, empty_emb,
@@ -294,4 +376,5 @@ def pretrain_teacher(
             f"tiny teacher: VAE {vae_result.steps} steps, U-Net {unet_result.steps} steps; "
             f"held-out recon MSE {ev.recon_mse:.4f}",
         )  # fmt: skip
+        _save_held_out_png(tmp / HELD_OUT_PNG, config, report)
     return run.finish(done=vae_result.stopped_by == "steps" and unet_result.stopped_by == "steps")

@@ -1,14 +1,19 @@
-"""What a tiny-teacher run leaves for people: samples.png and the summary table of teacher_report.json."""
+"""What a stand-in run leaves for people: the tiny teacher's samples.png, held_out_curve.png (both
+stand-ins: held-out loss against steps, the baselines as horizontal lines) and the summary table of
+teacher_report.json."""
 
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from robot_dift.io_utils import atomic_file
+
+HELD_OUT_PNG = "held_out_curve.png"
 
 
 def to_uint8_hwc(x: torch.Tensor) -> np.ndarray:
@@ -63,6 +68,43 @@ def save_samples_png(
     plt.close(fig)
 
 
+@dataclass(frozen=True)
+class CurvePanel:
+    """One panel of held_out_curve.png: curves (label -> (steps, values)) and baselines (label -> a
+    value, drawn as a horizontal line)."""
+
+    title: str
+    ylabel: str
+    curves: Mapping[str, tuple[Sequence[int], Sequence[float]]]
+    baselines: Mapping[str, float]
+
+
+def save_curves_png(path: str | os.PathLike, panels: Sequence[CurvePanel], title: str) -> None:
+    """Held-out loss against training steps, one panel per phase, each baseline a dashed line."""
+    import matplotlib  # lazy: heavy dependency (matplotlib), plotting only
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # lazy: heavy dependency (matplotlib), plotting only
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.6), squeeze=False)
+    for ax, panel in zip(axes[0], panels, strict=True):
+        for label, (steps, values) in panel.curves.items():
+            ax.plot(steps, values, marker="o", markersize=3, label=label)
+        for i, (label, value) in enumerate(panel.baselines.items()):
+            ax.axhline(value, color=f"C{len(panel.curves) + i}", linestyle="--", linewidth=1, label=label)
+        ax.set_title(panel.title, fontsize=9)
+        ax.set_xlabel("training step", fontsize=8)
+        ax.set_ylabel(panel.ylabel, fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
 def format_report(report: dict) -> str:
     """A readable summary table of teacher_report.json."""
     v, u, h = report["vae"], report["unet"], report["held_out"]
@@ -95,5 +137,12 @@ def format_report(report: dict) -> str:
     for key, label in rows:
         if key in d:
             lines.append(f"  {label:<16}" + "".join(f"{x:>9.4f}" for x in d[key]))
+    if "held_out_curve" in v:
+        span = lambda c: f"{c[0][-1]:.4f} (step {c[0][0]}) -> {c[-1][-1]:.4f} (step {c[-1][0]})"  # noqa: E731
+        lines.append(
+            f"held-out curves every {v['held_out_every']} steps ({HELD_OUT_PNG}): VAE recon MSE "
+            f"{span(v['held_out_curve'])}; U-Net mean eps MSE, raw {span(u['held_out_curve'])}, "
+            f"EMA {span(u['held_out_curve_ema'])}"
+        )
     lines.append("wall time (s): " + ", ".join(f"{k} {x:.1f}" for k, x in report["wall_time_s"].items()))
     return "\n".join(lines)
