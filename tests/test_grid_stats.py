@@ -252,6 +252,12 @@ def test_targets_are_checked_and_printed(tmp_path):
     early = collect(one, resamples=200)
     assert [t["status"] for t in early["targets"]] == ["pending"] * 3
     assert "**big: NOT YET DECIDED**" in markdown(early)
+    # short of the spec's seeds, an unresolved target is still open, not missed; a resolved one is met
+    two = GridPlan(parse_spec(data), tmp_path / "two")
+    _fill(two, tmp_path / "two", {k: v for k, v in made.items() if k[1] < 2})
+    partial = collect(two, resamples=200)
+    assert [t["status"] for t in partial["targets"]][2] == "pending"
+    assert "waiting for the spec's 3 paired seeds of robot-dift - resnet18-gn (has 2)" in markdown(partial)
     bad = {**data, "targets": [{"name": "x", "arms": ["dinov3"], "minus": "dino"}]}
     with pytest.raises(SpecError, match="'dinov3' is not an arm"):
         parse_spec(bad)

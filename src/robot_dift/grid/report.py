@@ -22,8 +22,8 @@ results.json:
     statistics  the family: alpha, the number of comparisons, the spec's seeds, the pooled seed-level
               sd and the spec's MDD at 80% power on each average
     targets   the spec's [[targets]]: each comparison (Holm over the targets), resolved or not, and
-              whether the target is met (`status`: "met", "not met", or "pending" while a comparison
-              it needs has < 2 paired seeds)
+              whether the target is met (`status`: "met", "not met", or "pending" while it is not met and
+              a comparison it needs has fewer paired seeds than the spec: "not met" is final)
 results.md: the Table 1 layout (arms as columns, tasks / categories as rows), the Table 2 layout
 (arms as rows, the difference from the reference with its headline interval and the layout-crossed
 bootstrap beside it; ** marks a marked difference), the seed-level statistics, the targets, and a
@@ -294,8 +294,9 @@ def _targets(spec, success, tasks, contact_tasks, resamples: int) -> list[dict]:
             ok = bool(e and e.get("marked") and e["diff"] >= t.at_least)
             rows.append({"comparison": label, "seeds": comparisons[label]["seeds"], **(e or {}), "met": ok})
         met = all(r["met"] for r in rows) if t.every else any(r["met"] for r in rows)
-        # not met yet but still open: a comparison without a headline (< 2 paired seeds) may decide it
-        open_ = [r["comparison"] for r in rows if not r.get("headline")]
+        # not met yet but still open: a comparison short of the spec's seeds (a grid still running, or run
+        # with --seeds) may decide it; "not met" is said only with every seed of the spec in
+        open_ = [r["comparison"] for r in rows if r["seeds"] < len(spec.seeds)]
         status = "met" if met else ("pending" if open_ else "not met")
         out.append(
             {
@@ -307,6 +308,7 @@ def _targets(spec, success, tasks, contact_tasks, resamples: int) -> list[dict]:
                 "met": met,
                 "status": status,
                 "pending": open_,
+                "spec_seeds": len(spec.seeds),
                 "comparisons": rows,
                 "family": len(pairs),
             }
@@ -502,7 +504,12 @@ def targets_table(result: dict) -> list[str]:
         need = "every" if t["every"] else "at least one"
         status = {"met": "MET", "not met": "NOT MET"}.get(t["status"], "NOT YET DECIDED")
         wait = (
-            f"; waiting for >= 2 paired seeds of {', '.join(t['pending'])}"
+            f"; waiting for the spec's {t['spec_seeds']} paired seeds of "
+            + ", ".join(
+                f"{r['comparison']} (has {r['seeds']})"
+                for r in t["comparisons"]
+                if r["comparison"] in t["pending"]
+            )
             if t["status"] == "pending"
             else ""
         )
