@@ -54,6 +54,7 @@ LITE_MEAN = 127.0 / 255
 LITE_STD = 128.0 / 255
 # map -> (index of the block whose output it is, channels), coarse to fine
 MAPS: dict[str, tuple[int, int]] = {"s32": (15, 320), "s16": (10, 112), "s8": (4, 40), "s4": (2, 24)}
+MAP_CHANNELS: dict[str, int] = {m: channels for m, (_, channels) in MAPS.items()}  # coarse to fine
 HEAD = ("_conv_head", "_bn1", "_fc")  # the classifier's modules, dropped after the strict load
 
 
@@ -135,7 +136,7 @@ class EfficientNetEncoder(Encoder):
         return encoder.to(torch_dtype) if torch_dtype is not None else encoder
 
     def map_channels(self) -> dict[str, int]:
-        return {m: channels for m, (_, channels) in MAPS.items()}  # coarse (stride 32) to fine (4)
+        return dict(MAP_CHANNELS)  # coarse (stride 32) to fine (4)
 
     def encode_inputs(self, images: torch.Tensor) -> torch.Tensor:
         """[0, 1] (N, 3, H, W) -> (255 x - 127) / 128, in the weights' dtype (normalised in fp32)."""
