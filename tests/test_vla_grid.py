@@ -10,7 +10,7 @@ from robot_dift.grid.spec import SPECS_DIR, SpecError, load_spec
 def test_cpu_vla_plans_vla_jobs_on_cpu_table1s_demonstrations_and_stage1(tmp_path):
     spec = load_spec("cpu-vla")
     assert {a.name: a.training for a in spec.arms} == {
-        "dp-robot-dift": "stage2",
+        "robot-dift": "stage2",
         "vla-dinosiglip": "vla",
         "dift-vla": "vla",
     }
@@ -28,7 +28,9 @@ def test_cpu_vla_plans_vla_jobs_on_cpu_table1s_demonstrations_and_stage1(tmp_pat
     assert any(d.startswith("standins/dino-") for d in ds.deps)
     shared = set(vla.jobs) & set(table1.jobs)
     assert stage1 in shared and any(n.startswith("demos/target-") for n in shared)
-    assert any(n.startswith("train/dp-robot-dift-") for n in vla.jobs)
+    dp = {n for n in vla.jobs if n.startswith("train/robot-dift-")}  # DP+rep. is cpu-table1's Robot-DIFT arm
+    assert len(dp) == len(spec.seeds) and dp <= shared
+    assert {n for n in vla.jobs if n.startswith("eval/robot-dift-")} <= shared
     evals = [j for j in vla.jobs.values() if j.kind == "eval" and j.deps == (dift.name,)]
     assert len(evals) == len(spec.target_tasks) and evals[0].params["policy"] == str(
         tmp_path / dift.name / "policy"
@@ -38,6 +40,6 @@ def test_cpu_vla_plans_vla_jobs_on_cpu_table1s_demonstrations_and_stage1(tmp_pat
 def test_tower_parts_are_only_for_vla_arms(tmp_path):
     text = tmp_path / "s.toml"
     base = (SPECS_DIR / "cpu-vla.toml").read_text()
-    text.write_text(base.replace('name = "dp-robot-dift"', 'name = "dp-robot-dift"\ntower = ["siglip:L0"]'))
+    text.write_text(base.replace('name = "robot-dift"', 'name = "robot-dift"\ntower = ["siglip:L0"]'))
     with pytest.raises(SpecError, match='tower parts are for training = "vla"'):
         load_spec(text)
