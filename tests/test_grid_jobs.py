@@ -131,7 +131,8 @@ def test_the_committed_cells_restore_with_their_numbers(tmp_path, archived_cpu, 
     assert len(of_the_run) == 135
     # no archived cell is an orphan: each restores under a committed spec, planned on the CPU that made it
     # (the cells of 2026-12-25 on, on an AVX2-only CPU: their teacher is an fp32 one)
-    later = ("cpu-calibrate", REPO / "docs" / "measured" / "grid" / "robot-dift-s" / "robot-dift-s.toml")
+    # the CPU specs that ship, and every spec committed beside a run's results (sub-specs, pilots)
+    later = ("cpu-calibrate", "cpu-vla", *sorted((REPO / "docs" / "measured" / "grid").glob("*/*.toml")))
     named = set()
     for native_bf16 in (True, False):
         cpu_bf16(native_bf16)
