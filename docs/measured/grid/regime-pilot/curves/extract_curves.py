@@ -30,7 +30,11 @@ def main(run: str, out: str) -> None:
             "last_step": json.loads(rows[-1])["step"] if rows else 0,
             "held_out": held_out_points(metrics),
         }
-    doc = {"run": str(run_dir), "extracted_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()), "phases": phases}
+    doc = {
+        "run": str(run_dir),
+        "extracted_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+        "phases": phases,
+    }
     tmp = Path(out).with_suffix(".tmp")
     tmp.write_text(json.dumps(doc, indent=1))
     os.replace(tmp, out)
@@ -45,7 +49,7 @@ def plot(doc: dict, png: Path) -> None:
 
     phases = {k: v for k, v in doc["phases"].items() if v["held_out"]}
     fig, axes = plt.subplots(1, len(phases), figsize=(5 * len(phases), 3.6), squeeze=False)
-    for ax, (name, phase) in zip(axes[0], phases.items()):
+    for ax, (name, phase) in zip(axes[0], phases.items(), strict=True):
         keys = [k for k in phase["held_out"][0] if k != "step" and not k.startswith("ema_")]
         steps = [p["step"] for p in phase["held_out"]]
         for k in keys:
