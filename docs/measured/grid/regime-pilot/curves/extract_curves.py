@@ -1,43 +1,43 @@
-"""The held-out points of a stand-in's run so far, from its metrics.jsonl files (the run's own report and
-held_out_curve.png are written only when it finishes): one JSON per run, written atomically, with a note of
-how far the run had got, and a PNG of the curves beside it. Usage:
-python extract_curves.py RUN_DIR_OR_PARTIAL OUT.json"""
+"""The held-out points of a stand-in's run so far, from its phases' metrics.jsonl (the run's own report and
+held_out_curve.png are written only when it finishes): one JSON per run with how far each phase had got,
+and a PNG of the curves beside it. Steps follow `PhaseResult.held_out_curve`: a point at step s is the
+weights after s steps. Usage:
 
-import json
-import os
+    python extract_curves.py RUN_DIR_OR_PARTIAL OUT.json
+"""
+
 import sys
 import time
 from pathlib import Path
 
+from robot_dift.io_utils import atomic_file, write_json_atomic
+from robot_dift.teacher.phase import HELD_OUT_PREFIX, read_metrics
 
-def held_out_points(metrics: Path) -> list[dict]:
-    points, seen = [], set()
-    for line in metrics.read_text().splitlines():
-        row = json.loads(line)
-        held = {k.removeprefix("held_out/"): v for k, v in row.items() if k.startswith("held_out/")}
-        if held and row["step"] not in seen:  # a resumed phase re-measures its first point: keep one
-            seen.add(row["step"])
-            points.append({"step": row["step"], **held})
-    return points
+
+def held_out_points(rows: list[dict]) -> list[dict]:
+    points = {}  # by step: a resumed phase re-measures its first point, and one is kept
+    for row in rows:
+        held = {k.removeprefix(HELD_OUT_PREFIX): v for k, v in row.items() if k.startswith(HELD_OUT_PREFIX)}
+        if held:  # a row's step counts the step it logs, whose evaluation ran before it
+            points.setdefault(int(row["step"]) - 1, {"step": int(row["step"]) - 1, **held})
+    return list(points.values())
 
 
 def main(run: str, out: str) -> None:
     run_dir = Path(run)
     phases = {}
-    for metrics in sorted(run_dir.glob("*/metrics.jsonl")):
-        rows = metrics.read_text().splitlines()
-        phases[metrics.parent.name] = {
-            "last_step": json.loads(rows[-1])["step"] if rows else 0,
-            "held_out": held_out_points(metrics),
+    for phase_dir in sorted(p.parent for p in run_dir.glob("*/metrics.jsonl")):
+        rows = read_metrics(phase_dir)
+        phases[phase_dir.name] = {
+            "last_step": rows[-1]["step"] if rows else 0,
+            "held_out": held_out_points(rows),
         }
     doc = {
         "run": str(run_dir),
         "extracted_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
         "phases": phases,
     }
-    tmp = Path(out).with_suffix(".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, out)
+    write_json_atomic(out, doc, indent=1)
     plot(doc, Path(out).with_suffix(".png"))
 
 
@@ -60,9 +60,9 @@ def plot(doc: dict, png: Path) -> None:
         ax.legend(fontsize=7)
     fig.suptitle(f"{Path(doc['run']).name}, extracted {doc['extracted_utc']} UTC", fontsize=9)
     fig.tight_layout()
-    tmp = png.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, png)
+    with atomic_file(png, keep_suffix=True) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
