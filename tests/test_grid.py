@@ -13,6 +13,10 @@ from robot_dift.grid.plan import GridPlan
 from robot_dift.grid.spec import SpecError, load_spec, parse_spec
 from robot_dift.grid.stats import paired_bootstrap, wilson
 
+# the 2026-12-21 run's cpu-table1 as it stood (its regime, kept beside its report): a fixed shape for
+# hand-made cells (7 arms, 3 seeds, its three tasks), where the shipped spec follows the current regime
+OLD_TABLE1 = Path(__file__).resolve().parents[1] / "docs/measured/grid/run-2026-12-21/cpu-table1.toml"
+
 
 def test_wilson_hand_computed():
     lo, hi = wilson(12, 20)
@@ -185,7 +189,8 @@ def test_several_specs_run_as_one_seed_major_plan(tmp_path):
     t1, t2 = (GridPlan(load_spec(n), tmp_path) for n in ("cpu-table1", "cpu-table2"))
     union = UnionPlan([t1, t2])
     assert set(union.jobs) == set(t1.jobs) | set(t2.jobs)  # the shared arm's jobs once
-    ranks = [_seed_rank(n, [0, 1, 2]) for n in union.jobs]
+    assert t1.spec.seeds == t2.spec.seeds
+    ranks = [_seed_rank(n, list(t1.spec.seeds)) for n in union.jobs]
     assert ranks == sorted(ranks)  # prerequisites, then every spec's seed 0, then seed 1, ...
     first_seed1 = ranks.index(1)
     assert {n for n in list(union.jobs)[:first_seed1] if n.startswith("eval/")} >= {
@@ -481,7 +486,7 @@ def test_grid_cli_restores_from_an_archive_and_reports(tmp_path, capsys):
     from robot_dift.cli import main
     from robot_dift.grid.archive import save_cells
 
-    spec = load_spec("cpu-table1")
+    spec = load_spec(OLD_TABLE1)
     old = GridPlan(spec, tmp_path / "old")
     cells = _arm_cells(old, "dino", 0)
     for job in cells:
@@ -490,7 +495,7 @@ def test_grid_cli_restores_from_an_archive_and_reports(tmp_path, capsys):
     args = [
         "grid",
         "--spec",
-        "cpu-table1",
+        str(OLD_TABLE1),
         "--out",
         str(tmp_path / "new"),
         "--archive",
@@ -611,7 +616,7 @@ def test_a_resumed_job_is_not_counted_in_the_pace(tmp_path, monkeypatch, capsys)
 def test_report_gives_each_seeds_average_and_difference(tmp_path):
     from robot_dift.grid.report import _signed, collect, markdown
 
-    spec = load_spec("cpu-table1")
+    spec = load_spec(OLD_TABLE1)
     plan = GridPlan(spec, tmp_path)
     assert spec.eval.episodes == 50
     # successes per (arm, seed) for button-press-topdown, coffee-button (contact) and faucet-open (lever)

@@ -124,7 +124,8 @@ def test_the_committed_cells_restore_with_their_numbers(tmp_path, archived_cpu, 
     from robot_dift.grid.plan import UnionPlan
     from robot_dift.grid.report import collect
 
-    plans = [GridPlan(load_spec(name), tmp_path) for name in ("cpu-table1", "cpu-table2")]
+    # the run's specs as they stood (the shipped ones moved to another regime on 2026-12-25)
+    plans = [GridPlan(load_spec(RUN / f"{name}.toml"), tmp_path) for name in ("cpu-table1", "cpu-table2")]
     union = UnionPlan(plans)
     archived = {str(f.parent.relative_to(CELLS)) for f in CELLS.glob("eval/*/*/*/results.json")}
     of_the_run = {j.name for j in restorable(union, CELLS)}  # (a spec may have gained arms since)
@@ -132,11 +133,14 @@ def test_the_committed_cells_restore_with_their_numbers(tmp_path, archived_cpu, 
     # no archived cell is an orphan: each restores under a committed spec, planned on the CPU that made it
     # (the cells of 2026-12-25 on, on an AVX2-only CPU: their teacher is an fp32 one)
     # the CPU specs that ship, and every spec committed beside a run's results (sub-specs, pilots)
-    later = ("cpu-calibrate", "cpu-vla", *sorted((REPO / "docs" / "measured" / "grid").glob("*/*.toml")))
+    later = (
+        "cpu-table1", "cpu-table2", "cpu-calibrate", "cpu-vla",
+        *sorted((REPO / "docs" / "measured" / "grid").glob("*/*.toml")),
+    )  # fmt: skip
     named = set()
     for native_bf16 in (True, False):
         cpu_bf16(native_bf16)
-        specs = [load_spec(s) for s in ("cpu-table1", "cpu-table2", *later)]
+        specs = [load_spec(s) for s in later]
         named |= {j.name for j in restorable(UnionPlan([GridPlan(s, tmp_path) for s in specs]), CELLS)}
     assert named >= archived, sorted(archived - named)[:5]
     cpu_bf16(True)

@@ -22,6 +22,8 @@ from robot_dift.grid.stats import (
 REPO = Path(__file__).resolve().parents[1]
 ARCHIVE = REPO / "docs/measured/grid/cells"
 RUN = REPO / "docs/measured/grid/run-2026-12-21"
+# the 2026-12-21 run's specs (their regime, kept beside its report): fixed shapes for hand-made cells
+OLD_SPEC = {name: RUN / f"{name}.toml" for name in ("cpu-table1", "cpu-table2")}
 
 
 def test_seed_t_interval_three_seeds_by_hand():
@@ -155,7 +157,7 @@ def _fill(plan, root, made):
 def test_report_has_the_seed_level_fields_and_marks_only_what_holm_keeps(tmp_path):
     from robot_dift.grid.report import collect, markdown
 
-    plan = GridPlan(load_spec("cpu-table1"), tmp_path)  # 50 layouts per task; 6 comparisons
+    plan = GridPlan(load_spec(OLD_SPEC["cpu-table1"]), tmp_path)  # 50 layouts per task; 6 comparisons
     made = {}
     for seed in (0, 1, 2):
         made[("robot-dift", seed)] = (20, 20, 20)
@@ -273,7 +275,7 @@ def test_the_committed_run_re_reports_with_the_same_counts(tmp_path, name, archi
     from robot_dift.grid.archive import restore_cells
     from robot_dift.grid.report import collect
 
-    plan = GridPlan(load_spec(name), tmp_path)
+    plan = GridPlan(load_spec(OLD_SPEC[name]), tmp_path)
     restore_cells(plan, ARCHIVE)
     new = collect(plan, resamples=200)
     committed = json.loads((RUN / name / "results.json").read_text())
@@ -299,21 +301,21 @@ def test_the_committed_run_re_reports_with_the_same_counts(tmp_path, name, archi
 
 
 @pytest.mark.slow
-def test_the_committed_layout_crossed_intervals_are_unchanged(tmp_path):
+def test_the_committed_layout_crossed_intervals_are_unchanged(tmp_path, archived_cpu):
     """At the report's 10,000 resamples, the layout-crossed column is the committed report's interval,
     draw for draw (about 25 s)."""
     from robot_dift.grid.archive import restore_cells
     from robot_dift.grid.report import collect
 
-    plan = GridPlan(load_spec("cpu-table1"), tmp_path)
+    plan = GridPlan(load_spec(OLD_SPEC["cpu-table1"]), tmp_path)
     restore_cells(plan, ARCHIVE)
     new = collect(plan)
     committed = json.loads((RUN / "cpu-table1" / "results.json").read_text())
     for arm, a in committed["arms"].items():
         for key in ("average", "contact_sensitive_average"):
-            if "vs_reference" in a:
+            if a.get("vs_reference"):  # the reference arm has none
                 got = new["arms"][arm]["vs_reference"][key]["layout_crossed_bootstrap"]["ci"]
-                assert a["vs_reference"][key]["ci95"] == got
+                assert a["vs_reference"][key]["layout_crossed_bootstrap"]["ci"] == got
 
 
 def test_cpu_calibrate_shares_cpu_table1s_jobs_and_names_its_targets(tmp_path):

@@ -13,6 +13,8 @@ def test_cpu_vla_plans_vla_jobs_on_cpu_table1s_demonstrations_and_stage1(tmp_pat
         "robot-dift": "stage2",
         "vla-dinosiglip": "vla",
         "dift-vla": "vla",
+        "blind": "stage2",  # the floor and the ceiling beside the comparison, cpu-table1's own jobs
+        "oracle-state": "stage2",
     }
     assert len(spec.seeds) >= 3
     t1 = load_spec("cpu-table1")
@@ -31,6 +33,7 @@ def test_cpu_vla_plans_vla_jobs_on_cpu_table1s_demonstrations_and_stage1(tmp_pat
     dp = {n for n in vla.jobs if n.startswith("train/robot-dift-")}  # DP+rep. is cpu-table1's Robot-DIFT arm
     assert len(dp) == len(spec.seeds) and dp <= shared
     assert {n for n in vla.jobs if n.startswith("eval/robot-dift-")} <= shared
+    assert {n for n in vla.jobs if n.startswith(("eval/blind-", "eval/oracle-state-"))} <= shared
     evals = [j for j in vla.jobs.values() if j.kind == "eval" and j.deps == (dift.name,)]
     assert len(evals) == len(spec.target_tasks) and evals[0].params["policy"] == str(
         tmp_path / dift.name / "policy"
