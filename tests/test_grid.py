@@ -659,3 +659,26 @@ def test_report_gives_each_seeds_average_and_difference(tmp_path):
     assert "| robot-dift | 0.40 | 0.60 | - | 0.14 | - |" in text
     assert "| resnet18-gn | - | - | - | - | - |" in text
     assert _signed(-1e-17) == "+0.00" and _signed(-0.051) == "-0.05"
+
+
+def test_the_cpu_specs_share_one_regime_and_cpu_table1_holds_cpu_calibrate(tmp_path):
+    """The CPU specs are one regime (tasks, data, stand-ins, budgets, layouts, seeds), so one root builds
+    their common jobs once; cpu-table1 has every cpu-calibrate arm as the same jobs (its reference arms)."""
+    specs = {n: load_spec(n) for n in ("cpu-table1", "cpu-table2", "cpu-calibrate", "cpu-vla")}
+    t1 = specs["cpu-table1"]
+    assert t1.target_tasks == ("button-press-topdown-v3", "button-press-v3", "faucet-open-v3")
+    assert t1.budgets.stage2_steps == 2667 and len(t1.seeds) == 5
+    assert (t1.standins.teacher_vae_steps, t1.standins.teacher_unet_steps, t1.standins.dino_steps) == (
+        1600,
+        1000,
+        3000,
+    )
+    for name, spec in specs.items():
+        same = (spec.tasks, spec.data, spec.standins, spec.eval, spec.seeds)
+        assert same == (t1.tasks, t1.data, t1.standins, t1.eval, t1.seeds), name
+        budgets = {k: v for k, v in vars(spec.budgets).items() if not k.startswith("vla_")}  # VLA arms' own
+        assert budgets == {k: v for k, v in vars(t1.budgets).items() if not k.startswith("vla_")}, name
+        assert {"blind", "oracle-state"} <= {a.name for a in spec.arms}, name  # a floor and a ceiling
+    table1, calibrate = GridPlan(t1, tmp_path), GridPlan(specs["cpu-calibrate"], tmp_path)
+    assert {a.name for a in specs["cpu-calibrate"].arms} <= {a.name for a in t1.arms}
+    assert set(calibrate.jobs) <= set(table1.jobs)
