@@ -2,11 +2,19 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import torch
 
 from robot_dift.constants import OBS_IMAGES, TASK
+
+REPO = Path(__file__).resolve().parents[1]
+# the committed 2026-12-21 grid run (its reports), and its specs as they stood in that run's regime, kept
+# beside them when the shipped cpu-table1 / cpu-table2 moved regime (2026-12-25): a fixed shape for the tests
+# of that run's reports and for hand-made cells (7 / 10 arms, 3 seeds, its three tasks)
+COMMITTED_RUN = REPO / "docs/measured/grid/run-2026-12-21"
+COMMITTED_RUN_SPECS = {name: COMMITTED_RUN / f"{name}.toml" for name in ("cpu-table1", "cpu-table2")}
 
 
 def tiny_policy_config(

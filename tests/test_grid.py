@@ -8,14 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import COMMITTED_RUN_SPECS
 
 from robot_dift.grid.plan import GridPlan
 from robot_dift.grid.spec import SpecError, load_spec, parse_spec
 from robot_dift.grid.stats import paired_bootstrap, wilson
 
-# the 2026-12-21 run's cpu-table1 as it stood (its regime, kept beside its report): a fixed shape for
-# hand-made cells (7 arms, 3 seeds, its three tasks), where the shipped spec follows the current regime
-OLD_TABLE1 = Path(__file__).resolve().parents[1] / "docs/measured/grid/run-2026-12-21/cpu-table1.toml"
+OLD_TABLE1 = COMMITTED_RUN_SPECS["cpu-table1"]  # where the shipped spec follows the current regime
 
 
 def test_wilson_hand_computed():

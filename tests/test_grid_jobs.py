@@ -3,9 +3,10 @@ as that config; every field names the job; the committed cells keep their names;
 is refused."""
 
 import json
-from pathlib import Path
 
 import pytest
+from helpers import COMMITTED_RUN as RUN
+from helpers import COMMITTED_RUN_SPECS, REPO
 
 from robot_dift.grid import plan as plan_module
 from robot_dift.grid.jobs import KINDS, EvalJob, job_hash_material
@@ -17,9 +18,7 @@ from robot_dift.sim.demos import DemoConfig
 from robot_dift.teacher.diffusion import TeacherConfig
 from robot_dift.teacher.encoder import EncoderPretrainConfig
 
-REPO = Path(__file__).resolve().parents[1]
 CELLS = REPO / "docs" / "measured" / "grid" / "cells"
-RUN = REPO / "docs" / "measured" / "grid" / "run-2026-12-21"
 
 
 def _read_back(job):
@@ -125,7 +124,7 @@ def test_the_committed_cells_restore_with_their_numbers(tmp_path, archived_cpu, 
     from robot_dift.grid.report import collect
 
     # the run's specs as they stood (the shipped ones moved to another regime on 2026-12-25)
-    plans = [GridPlan(load_spec(RUN / f"{name}.toml"), tmp_path) for name in ("cpu-table1", "cpu-table2")]
+    plans = [GridPlan(load_spec(path), tmp_path) for path in COMMITTED_RUN_SPECS.values()]
     union = UnionPlan(plans)
     archived = {str(f.parent.relative_to(CELLS)) for f in CELLS.glob("eval/*/*/*/results.json")}
     of_the_run = {j.name for j in restorable(union, CELLS)}  # (a spec may have gained arms since)

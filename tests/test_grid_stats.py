@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import COMMITTED_RUN as RUN
+from helpers import COMMITTED_RUN_SPECS as OLD_SPEC
+from helpers import REPO
 
 from robot_dift.grid.plan import GridPlan
 from robot_dift.grid.spec import SpecError, load_spec, parse_spec
@@ -19,11 +21,7 @@ from robot_dift.grid.stats import (
     seed_t_interval,
 )
 
-REPO = Path(__file__).resolve().parents[1]
 ARCHIVE = REPO / "docs/measured/grid/cells"
-RUN = REPO / "docs/measured/grid/run-2026-12-21"
-# the 2026-12-21 run's specs (their regime, kept beside its report): fixed shapes for hand-made cells
-OLD_SPEC = {name: RUN / f"{name}.toml" for name in ("cpu-table1", "cpu-table2")}
 
 
 def test_seed_t_interval_three_seeds_by_hand():
