@@ -1,6 +1,7 @@
 """The comparison grid: statistics against hand-computed cases, spec errors before any work, and a tiny
 grid run end to end (slow) that resumes without recomputing and recomputes only a deleted cell."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -681,3 +682,27 @@ def test_the_cpu_specs_share_one_regime_and_cpu_table1_holds_cpu_calibrate(tmp_p
     table1, calibrate = GridPlan(t1, tmp_path), GridPlan(specs["cpu-calibrate"], tmp_path)
     assert {a.name for a in specs["cpu-calibrate"].arms} <= {a.name for a in t1.arms}
     assert set(calibrate.jobs) <= set(table1.jobs)
+
+
+def test_dry_run_estimates_grow_with_the_image_side_as_measured(tmp_path):
+    """`--dry-run`'s costs were measured at 64 px; at 96 px the convolutional jobs (the teacher stand-in, an
+    encoder trained in Stage II) grow by 1.5 ** 1.7, a Stage II step on cached maps not at all, an
+    evaluation episode by 1.5 ** 0.25: the exponents fitted to the same jobs at both sizes."""
+    spec = load_spec("cpu-calibrate")
+    small = GridPlan(spec, tmp_path)
+    big_spec = dataclasses.replace(spec, data=dataclasses.replace(spec.data, image_size=96))
+    big = GridPlan(big_spec, tmp_path)
+
+    def est(plan, prefix, suffix=""):
+        (job,) = [j for n, j in plan.jobs.items() if n.startswith(prefix) and n.endswith(suffix)]
+        return job.estimate_s
+
+    setup = 60.0  # a stand-in's frames, evaluation and export: not a per-step cost
+    teacher = est(small, "standins/teacher"), est(big, "standins/teacher")
+    assert teacher[1] - setup == pytest.approx((teacher[0] - setup) * 1.5**1.7)
+    resnet = [est(p, "train/resnet18-gn", "/seed1") for p in (small, big)]
+    assert resnet[1] == pytest.approx(resnet[0] * 1.5**1.7)
+    # seed 1: the first seed's estimate also holds the frozen encoder's shared cache build
+    assert est(big, "train/frozen-random", "/seed1") == est(small, "train/frozen-random", "/seed1")
+    e = [est(p, "eval/blind", f"/seed1/{spec.target_tasks[0]}") for p in (small, big)]
+    assert e[1] == pytest.approx(e[0] * 1.5**0.25)

@@ -66,6 +66,18 @@ _EST_STANDIN_STEP_S = {
     "latent.steps": 2.3,  # 264 in 600 s under load (2026-12-16)
 }
 _EST_STANDIN_SETUP_S = 60.0  # frames, evaluation, export
+# How those costs grow with the image side, as (side / 64) ** exponent: fitted to the same jobs at 64 and
+# 96 px (2026-12-25, AMD EPYC AVX2, beside one other lane; docs/measured/grid/regime-pilot/README.md):
+# the convolutional parts (teacher VAE x2.0, U-Net x2.2, ResNet-18-GN trained in Stage II x1.98 per step)
+# nearly follow the pixel count (x2.25), the tiny DINO ViT less (x1.3), and a Stage II step on cached maps
+# (x1.0) and an evaluation episode (x1.1, the simulator's share) barely move.
+_EST_SIDE_EXPONENT = {"conv": 1.7, "vit": 0.65, "cached": 0.0, "sim": 0.25}
+
+
+def _side_scale(image_size: int, part: str) -> float:
+    """The factor by which a cost measured at 64 px grows at `image_size` px (`_EST_SIDE_EXPONENT`)."""
+    return (image_size / 64) ** _EST_SIDE_EXPONENT[part]
+
 
 # the stand-ins' recipe at grid scale, beside the spec's [standins] fields: fields of each job's config,
 # so of its name (a step count left to the time budget is a cap that the budget stops first)
@@ -132,11 +144,15 @@ def _relative_to(obj: Any, prefix: str) -> Any:
     return obj
 
 
-def _standin_estimate(kind: str, steps: dict[str, int | None], budget_s: float | None) -> float:
-    """Seconds a stand-in trains: its step count at the measured speed, or its cap if that comes first."""
+def _standin_estimate(
+    kind: str, steps: dict[str, int | None], budget_s: float | None, image_size: int = 64
+) -> float:
+    """Seconds a stand-in trains: its step count at the measured speed (scaled to `image_size`), or its
+    cap if that comes first."""
     if any(v is None for v in steps.values()):
         return float(budget_s)  # the time budget decides
-    est = sum(n * _EST_STANDIN_STEP_S[f"{kind}.{k}"] for k, n in steps.items()) + _EST_STANDIN_SETUP_S
+    scale = _side_scale(image_size, "vit" if kind == "dino" else "conv")
+    est = sum(n * _EST_STANDIN_STEP_S[f"{kind}.{k}"] for k, n in steps.items()) * scale + _EST_STANDIN_SETUP_S
     return min(est, budget_s) if budget_s else est
 
 
@@ -287,7 +303,7 @@ class GridPlan(_PlanViews):
             params = {"datasets": [str(self.demos["pretrain"])], **self._standin_config(kind, steps, budget)}
             name = f"standins/{kind}-{self._name_hash(kind, params)}"
             self._standins[kind] = name
-            est = _standin_estimate(kind, steps, budget)
+            est = _standin_estimate(kind, steps, budget, d.image_size)
             self._add(Job(name, kind, params, deps=self.demos_job("pretrain"), estimate_s=est))
         if needs_latent and spec.standins.latent_source is None:
             sd, sd_deps = self.sd_source()
@@ -310,7 +326,7 @@ class GridPlan(_PlanViews):
             self._standins["latent"] = name
             deps = (*self.demos_job("pretrain"), *sd_deps)
             est = _standin_estimate(
-                "latent", {"steps": spec.standins.latent_steps}, spec.standins.latent_budget_s
+                "latent", {"steps": spec.standins.latent_steps}, spec.standins.latent_budget_s, d.image_size
             )
             self._add(Job(name, "latent", params, deps=deps, estimate_s=est))
         for seed in spec.seeds:  # seed-major: a complete seed lands before the next starts
@@ -431,7 +447,8 @@ class GridPlan(_PlanViews):
         )
         params = {**recipe.to_dict(), "export": "policy" if finetune else "backbone"}
         steps = overrides["run.steps"]
-        est = (overrides["run.time_budget_s"] or steps * 2.0) + 80.0
+        side = _side_scale(self.spec.data.image_size, "conv")
+        est = (overrides["run.time_budget_s"] or steps * 2.0 * side) + 80.0
         head, _, seed_part = name.rpartition("/")
         name = f"{head}-{self._name_hash('train', params, seed=None)}/{seed_part}"
         return self._add(Job(name, "train", params, deps=(*deps, *src_deps), estimate_s=est))
@@ -449,7 +466,8 @@ class GridPlan(_PlanViews):
             * _EST_FRAMES_PER_EPISODE
             * len(spec.data.cameras)
         )
-        return images * self._passes(arm, draws=_NOISE_DRAWS) / _EST_PASSES_PER_S
+        side = _side_scale(spec.data.image_size, "conv")
+        return images * self._passes(arm, draws=_NOISE_DRAWS) / _EST_PASSES_PER_S * side
 
     def _arm_jobs(self, arm: Arm, seed: int) -> None:
         spec = self.spec
@@ -498,16 +516,17 @@ class GridPlan(_PlanViews):
                 overrides=overrides,
             )
             params = {**recipe.to_dict(), "export": "policy"}
-            est = (
-                spec.budgets.stage2_budget_s
-                or spec.budgets.stage2_steps * _EST_STEP_S[get_spec(arm.encoder).stage2]
-            )
-            if get_spec(arm.encoder).stage2 == "frozen" and (arm.stage1 != "none" or seed == spec.seeds[0]):
+            stage2 = get_spec(arm.encoder).stage2
+            side = _side_scale(spec.data.image_size, "cached" if stage2 == "frozen" else "conv")
+            est = spec.budgets.stage2_budget_s or spec.budgets.stage2_steps * _EST_STEP_S[stage2] * side
+            if stage2 == "frozen" and (arm.stage1 != "none" or seed == spec.seeds[0]):
                 est += self._cache_estimate(arm)  # a source-frozen encoder's cache is shared by its seeds
             material = job_hash_material("train", params)
             unseeded = {**material["overrides"], "run.seed": None}  # the folder names the seed
             name = f"train/{arm.name}-{self._hash(material | {'overrides': unseeded})}/seed{seed}"
             train = self._add(Job(name, "train", params, deps=(*deps, *src_deps), estimate_s=est))
+        side = _side_scale(spec.data.image_size, "sim")
+        eval_est = spec.eval.episodes * _EST_EPISODE_S * self._passes(arm, draws=1) * side
         for task in spec.target_tasks:
             self._add(
                 Job(
@@ -523,7 +542,7 @@ class GridPlan(_PlanViews):
                         policy_name=arm.name,
                     ).to_dict(),
                     deps=(train.name,),
-                    estimate_s=spec.eval.episodes * _EST_EPISODE_S * self._passes(arm, draws=1),
+                    estimate_s=eval_est,
                     cells=((arm.name, task, seed),),
                 )
             )
