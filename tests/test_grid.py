@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from helpers import COMMITTED_RUN_SPECS
 
-from robot_dift.grid.plan import GridPlan
+from robot_dift.grid.plan import _EST_STANDIN_SETUP_S, GridPlan
 from robot_dift.grid.spec import SpecError, load_spec, parse_spec
 from robot_dift.grid.stats import paired_bootstrap, wilson
 
@@ -697,7 +697,7 @@ def test_dry_run_estimates_grow_with_the_image_side_as_measured(tmp_path):
         (job,) = [j for n, j in plan.jobs.items() if n.startswith(prefix) and n.endswith(suffix)]
         return job.estimate_s
 
-    setup = 60.0  # a stand-in's frames, evaluation and export: not a per-step cost
+    setup = _EST_STANDIN_SETUP_S  # a stand-in's frames, evaluation and export: not a per-step cost
     teacher = est(small, "standins/teacher"), est(big, "standins/teacher")
     assert teacher[1] - setup == pytest.approx((teacher[0] - setup) * 1.5**1.7)
     resnet = [est(p, "train/resnet18-gn", "/seed1") for p in (small, big)]

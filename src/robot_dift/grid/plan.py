@@ -525,8 +525,8 @@ class GridPlan(_PlanViews):
             unseeded = {**material["overrides"], "run.seed": None}  # the folder names the seed
             name = f"train/{arm.name}-{self._hash(material | {'overrides': unseeded})}/seed{seed}"
             train = self._add(Job(name, "train", params, deps=(*deps, *src_deps), estimate_s=est))
-        side = _side_scale(spec.data.image_size, "sim")
-        eval_est = spec.eval.episodes * _EST_EPISODE_S * self._passes(arm, draws=1) * side
+        sim = _side_scale(spec.data.image_size, "sim")  # the share of an episode that grows with the side
+        eval_est = spec.eval.episodes * _EST_EPISODE_S * self._passes(arm, draws=1) * sim
         for task in spec.target_tasks:
             self._add(
                 Job(
