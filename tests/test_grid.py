@@ -689,9 +689,11 @@ def test_dry_run_estimates_grow_with_the_image_side_as_measured(tmp_path):
     encoder trained in Stage II) grow by 1.5 ** 1.7, a Stage II step on cached maps not at all, an
     evaluation episode by 1.5 ** 0.25: the exponents fitted to the same jobs at both sizes."""
     spec = load_spec("cpu-calibrate")
-    small = GridPlan(spec, tmp_path)
-    big_spec = dataclasses.replace(spec, data=dataclasses.replace(spec.data, image_size=96))
-    big = GridPlan(big_spec, tmp_path)
+
+    def at(side):
+        return GridPlan(dataclasses.replace(spec, data=dataclasses.replace(spec.data, image_size=side)), tmp_path)
+
+    small, big = at(64), at(96)
 
     def est(plan, prefix, suffix=""):
         (job,) = [j for n, j in plan.jobs.items() if n.startswith(prefix) and n.endswith(suffix)]
