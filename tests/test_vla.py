@@ -297,6 +297,24 @@ def test_action_dim_that_does_not_match_the_data_gets_one_line(demo_file, tmp_pa
     )
 
 
+def test_a_random_weight_tower_part_sees_the_frames_at_their_size_and_a_trained_one_keeps_its_own(tmp_path):
+    """cpu-vla at 96 px: the DINO stand-in trained at 96 px beside a random tiny SigLIP (preset size 64)."""
+    from robot_dift.encoders import build_encoder
+    from robot_dift.presets import resolve_encoder
+
+    for side in (96, 64):
+        build_encoder(resolve_encoder("tiny", "dinov2", input_size=side)).save_pretrained(tmp_path / f"d{side}")
+    cfg = resolve_vla("tiny", [f"dinov2@{tmp_path / 'd96'}:L2", "siglip:L0"], action_dim=4)
+    assert cfg.image_size == 96 and [p.encoder.input_size for p in cfg.tower.parts] == [96, 96]
+    tokens = VLAPolicy(cfg, IDENTITY).tower(torch.rand(2, 3, 96, 96), ["a", "b"])
+    assert tokens.shape == (2, 144, 64)  # both 12 x 12, as OpenVLA's two ViTs share one grid
+    # a part with weights keeps the size it was trained at: its frames are resized to it
+    cfg = resolve_vla("tiny", [f"dinov2@{tmp_path / 'd64'}:L2", "siglip:L0"], action_dim=4, image_size=96)
+    assert [p.encoder.input_size for p in cfg.tower.parts] == [64, 96]
+    with pytest.raises(ValueError, match=r"different token counts \[64, 144\]"):
+        VLAPolicy(cfg, IDENTITY).tower(torch.rand(2, 3, 96, 96), ["a", "b"])
+
+
 def test_dift_vla_reads_a_stage1_exports_s2fpn_and_round_trips_through_its_folder(tmp_path):
     from robot_dift.encoders import build_encoder
     from robot_dift.policy import load_policy

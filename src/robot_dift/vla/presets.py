@@ -100,4 +100,19 @@ def resolve_vla(
         else:
             sizes = [p.encoder.input_size for p in tower.parts if p.encoder.input_size]
             fields["image_size"] = max(sizes) if sizes else (TINY_SIZE if preset == "tiny" else PAPER_SIZE)
+    if tower.kind == "registry":
+        tower = tower.replace(parts=_at_frame_size(tower.parts, int(fields["image_size"])))
     return VLAConfig(tower=tower, llm=llm, **fields)
+
+
+def _at_frame_size(parts: Sequence[TowerPart], size: int) -> tuple[TowerPart, ...]:
+    """A part with no source (random weights, so no resolution of its own) sees the frames at their size,
+    as OpenVLA's two ViTs see one 224 px image: at the tiny preset a random SigLIP beside a DINO stand-in
+    trained at 96 px then gives its 12 x 12 grid, not its preset's 64 px 8 x 8. A part with weights keeps the
+    size it was trained or exported at (its frames are resized to it)."""
+    return tuple(
+        p
+        if p.encoder.source or p.encoder.input_size == size
+        else p.replace(encoder=p.encoder.replace(input_size=size))
+        for p in parts
+    )
